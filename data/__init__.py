@@ -1,0 +1,1 @@
+"""data: oracle demonstrations (generation, sharded store) and the five co-training tasks."""

@@ -1,0 +1,77 @@
+"""The five co-training tasks of RT-2's Language-Table model: their prompts and answers.
+
+The one home of every prompt string. The loader builds training examples with these functions
+and the policy builds its action prompt with `action_prompt`, so training and rollout cannot
+disagree. Each example is (two frames, prompt, target):
+
+| task        | frames                         | prompt                                                        | target            |
+|-------------|--------------------------------|---------------------------------------------------------------|-------------------|
+| action      | previous, current              | `Q: what action should the robot take to <instr>? A:`          | `X Y` (or a chunk)|
+| instruction | first, last of an episode      | `Q: what instruction is the robot following? A:`              | `<instr>`         |
+| position    | previous, current              | `Q: where is the arm? A:`                                     | `R C` (grid cell) |
+| timesteps   | earlier, later (same episode)  | `Q: how many steps are between the frames? A:`                | `N`               |
+| success     | first, later                   | `Q: did the robot <instr>? A:`                                | `yes` / `no`      |
+
+With the effector option, the action prompt carries the arm's grid cell as integers:
+`Q: the arm is at R C. what action should the robot take to <instr>? A:`.
+Positions are written as a row and column on a POS_GRID x POS_GRID grid over the board
+(row along x, column along y, 0-based; board.py's image convention).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from langtable import board
+
+TASKS = ("action", "instruction", "position", "timesteps", "success")
+POS_GRID = 50  # cells per board axis for the arm-position answer: 9 mm x 12 mm cells
+MAX_TIMESTEPS = 40  # the timesteps task draws gaps of 1..MAX_TIMESTEPS steps
+YES, NO = "yes", "no"
+
+
+def position_cell(xy: np.ndarray) -> tuple[int, int]:
+    """Effector position (2,) metres -> (row, col) integers in [0, POS_GRID)."""
+    uv = np.clip(board.to_unit(xy), 0.0, 1.0 - 1e-9)
+    r, c = (uv * POS_GRID).astype(np.int64)
+    return int(r), int(c)
+
+
+def action_prompt(instruction: str, effector: np.ndarray | None = None) -> str:
+    """The action task's prompt (RT-2's VQA form); `effector` (2,) metres adds the arm cell."""
+    arm = ""
+    if effector is not None:
+        r, c = position_cell(effector)
+        arm = f"the arm is at {r} {c}. "
+    return f"Q: {arm}what action should the robot take to {instruction}? A:"
+
+
+def instruction_prompt() -> str:
+    return "Q: what instruction is the robot following? A:"
+
+
+def position_prompt() -> str:
+    return "Q: where is the arm? A:"
+
+
+def position_answer(xy: np.ndarray) -> str:
+    r, c = position_cell(xy)
+    return f"{r} {c}"
+
+
+def timesteps_prompt() -> str:
+    return "Q: how many steps are between the frames? A:"
+
+
+def success_prompt(instruction: str) -> str:
+    return f"Q: did the robot {instruction}? A:"
+
+
+def is_action_prompt(prompt: str) -> bool:
+    """Whether decoding must obey the action grammar (integers -10..10 only)."""
+    return "what action should the robot take to" in prompt
+
+
+def answer_integers() -> tuple[int, ...]:
+    """Every integer any task's answer may contain: actions, grid cells and step counts."""
+    return tuple(sorted(set(range(-10, 11)) | set(range(POS_GRID)) | set(range(MAX_TIMESTEPS + 1))))

@@ -1,0 +1,1 @@
+"""eval: closed-loop rollouts, success tables with error bars, videos and plots."""
