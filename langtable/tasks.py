@@ -150,6 +150,12 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(p - (a + t * ab)))
 
 
+def _beside(p: np.ndarray, t: np.ndarray, offset: np.ndarray) -> bool:
+    """block2blockrelativelocation: is p within 4 cm of the segment t + [0.5, 1.1] x offset?"""
+    lo, hi = BLOCK_RELATIVE_SEGMENT
+    return _segment_distance(p, t + lo * offset, t + hi * offset) < BLOCK_RELATIVE_SUCCESS
+
+
 def absolute_threshold(goal) -> float:
     """Success radius (metres) for a block2absolutelocation goal: smaller at the centre."""
     is_center = np.allclose(goal, LOCATIONS["center"], rtol=0.0, atol=1e-9)
@@ -184,9 +190,7 @@ def is_success(task: Task, positions: dict[str, np.ndarray]) -> bool:
             return bool(np.linalg.norm(p - t) < BLOCK2BLOCK_SUCCESS)
         if np.linalg.norm(t - np.asarray(task.target_start)) > BLOCK_RELATIVE_MAX_DRAG:
             return False
-        off = np.asarray(task.offset)
-        lo, hi = BLOCK_RELATIVE_SEGMENT
-        return _segment_distance(p, t + lo * off, t + hi * off) < BLOCK_RELATIVE_SUCCESS
+        return _beside(p, t, np.asarray(task.offset))
     dist = float(np.linalg.norm(p - np.asarray(task.goal)))
     if f == "block2absolutelocation":
         return dist < absolute_threshold(task.goal)
@@ -304,21 +308,18 @@ def sample_task(family: str, positions: dict[str, np.ndarray], rng: np.random.Ge
         return pose(task, instructions.block2relativelocation(_name(rng, phrases, a), d, near))
 
     if family == "block2blockrelativelocation":
-        options = []
-        for a, b in itertools.permutations(names, 2):
-            for d in instructions.DIRECTIONS:
-                off = block_relative_offset(d)
-                if not _goal_ok(xy[b] + off):
-                    continue
-                task = Task(family, a, "", tuple(xy[b] + off), target=b, offset=tuple(off),
-                            target_start=tuple(xy[b]))
-                if not is_success(task, positions):
-                    options.append((task, d))
+        offsets = {d: block_relative_offset(d) for d in instructions.DIRECTIONS}
+        options = [(a, b, d) for a, b in itertools.permutations(names, 2)
+                   for d, off in offsets.items()
+                   if _goal_ok(xy[b] + off) and not _beside(xy[a], xy[b], off)]
         if not options:
             return None
-        task, d = _choice(rng, options)
+        a, b, d = _choice(rng, options)
+        off = offsets[d]
+        task = Task(family, a, "", tuple(xy[b] + off), target=b, offset=tuple(off),
+                    target_start=tuple(xy[b]))
         return pose(task, instructions.block2blockrelativelocation(
-            _name(rng, phrases, task.block), _name(rng, phrases, task.target), d))
+            _name(rng, phrases, a), _name(rng, phrases, b), d))
 
     picked = separation(positions)
     if picked is None:
