@@ -1,0 +1,110 @@
+"""`langtable plot DIR1 DIR2 ...`: success per family, one bar group per family, one bar per result.
+
+Each DIR holds a results.json from `langtable eval`. Bars are the mean over seed repeats,
+error bars the std over them. Also prints one markdown table with a column per result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+
+def load_results(path: str | Path) -> dict:
+    """results.json of an eval directory (or the file itself); ValueError if it is not one."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "results.json"
+    if not p.exists():
+        raise ValueError(f"no eval results at {str(path)!r} (expected DIR/results.json from `langtable eval`)")
+    try:
+        res = json.loads(p.read_text())
+    except ValueError as e:
+        raise ValueError(f"{p} is not valid JSON: {e}") from e
+    if not isinstance(res, dict) or not str(res.get("schema", "")).startswith("langtable.eval/"):
+        raise ValueError(f"{p} is not a `langtable eval` results file")
+    return res
+
+
+def default_label(res: dict) -> str:
+    return f"{Path(str(res['policy']['spec'])).name} ({res['split']})"
+
+
+def plot_success(results: list[dict], path: str | Path, labels: list[str] | None = None,
+                 title: str = "Language-Table success per family") -> Path:
+    """Grouped bar chart PNG: x = families (+ mean), one bar per result, error bar = std."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    labels = labels or [default_label(r) for r in results]
+    families = list(dict.fromkeys(f for r in results for f in r["families"]))
+    groups = families + ["mean"]
+    width = 0.8 / len(results)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(groups)), 3.8), dpi=120)
+    x = np.arange(len(groups))
+    for k, (res, label) in enumerate(zip(results, labels, strict=True)):
+        stats = [res["summary"].get(f) for f in families] + [res["overall"]]
+        mean = [100 * s["mean"] if s else math.nan for s in stats]
+        std = [100 * s["std"] if s else 0.0 for s in stats]
+        ax.bar(x - 0.4 + width * (k + 0.5), mean, width, yerr=std, capsize=2, label=label)
+    ax.set_xticks(x, [g.replace("block2", "b2").replace("relativelocation", "relloc")
+                      .replace("absolutelocation", "absloc") for g in groups], fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success % (mean ± std over seeds)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def comparison_table(results: list[dict], labels: list[str]) -> str:
+    """family | label1 | label2 ... with success % mean ± std over seeds."""
+    families = list(dict.fromkeys(f for r in results for f in r["families"]))
+    head = "| family | " + " | ".join(labels) + " |"
+    rows = [head, "|---" * (len(labels) + 1) + "|"]
+
+    def cell(s):
+        return "n/a" if s is None else f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f}"
+
+    for f in families:
+        rows.append(f"| {f} | " + " | ".join(cell(r["summary"].get(f)) for r in results) + " |")
+    rows.append("| **mean** | " + " | ".join(cell(r["overall"]) for r in results) + " |")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="langtable plot", description=__doc__)
+    p.add_argument("dirs", nargs="+", help="eval output directories (or results.json files)")
+    p.add_argument("--out", type=Path, default=Path("success.png"), help="PNG to write")
+    p.add_argument("--labels", default=None, help="comma-separated bar labels, one per DIR")
+    p.add_argument("--title", default="Language-Table success per family")
+    args = p.parse_args(argv)
+    try:
+        results = [load_results(d) for d in args.dirs]
+    except ValueError as e:
+        p.error(str(e))
+    labels = [s.strip() for s in args.labels.split(",")] if args.labels else [default_label(r) for r in results]
+    if len(labels) != len(results):
+        p.error(f"--labels gives {len(labels)} labels for {len(results)} results")
+    plot_success(results, args.out, labels, args.title)
+    print(comparison_table(results, labels))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

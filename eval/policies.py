@@ -1,0 +1,173 @@
+"""Policies for closed-loop evaluation, behind one protocol, built from a spec string.
+
+The protocol (runs/CONTRACT.md): `reset(n)` before a batch of n episodes, then
+`policy(obs, states) -> (n, 2) float64` deltas in metres, where `obs` is the batched env
+observation (rgb uint8 (n, H, W, 3), effector (n, 2) m, effector_target (n, 2) m, instruction
+list[str]) and `states` the scene states (env.unwrapped.get_state()) or None.
+
+Two optional extensions the rollout uses when a policy has them:
+- `needs_states = True`: the rollout collects the scene states (the oracle); otherwise None.
+- `reset_slots(slots, seeds)`: reset only some batch slots, so a finished episode's slot takes
+  the next episode at once (continuous batching). Without it the rollout runs in waves.
+`seeds` are the episodes' env seeds: a stochastic policy seeds each slot from its episode, so an
+episode's actions do not depend on the batch it ran in.
+"""
+
+from __future__ import annotations
+
+import inspect
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from langtable import codec
+
+SPECS = ("oracle", "random")  # plus a checkpoint path
+
+
+@runtime_checkable
+class Policy(Protocol):
+    def reset(self, n: int) -> None: ...
+
+    def __call__(self, obs: dict[str, Any], states: list[dict] | None) -> np.ndarray: ...
+
+
+def _slot_seed(seed: int | None, episode_seed: int | None) -> np.random.SeedSequence | None:
+    if seed is None and episode_seed is None:
+        return None
+    return np.random.SeedSequence([0 if seed is None else seed, 0 if episode_seed is None else episode_seed])
+
+
+class RandomPolicy:
+    """Uniform random codec bins on each axis: the floor every policy is compared with.
+
+    Slot i draws from a generator seeded by (seed, its episode's env seed), so a rollout is
+    reproducible whatever the batch size.
+    """
+
+    needs_states = False
+
+    def __init__(self, seed: int = 0):
+        self.seed = int(seed)
+        self._rngs: list[np.random.Generator] = []
+
+    @property
+    def config(self) -> dict:
+        return {"kind": "random", "seed": self.seed}
+
+    def reset(self, n: int, seeds: list[int] | None = None) -> None:
+        self._rngs = [np.random.default_rng(self.seed) for _ in range(n)]
+        if seeds is not None:
+            self.reset_slots(list(range(n)), seeds)
+
+    def reset_slots(self, slots: list[int], seeds: list[int]) -> None:
+        for i, s in zip(slots, seeds, strict=True):
+            self._rngs[i] = np.random.default_rng(_slot_seed(self.seed, s))
+
+    def __call__(self, obs: dict[str, Any], states: list[dict] | None) -> np.ndarray:
+        n = len(obs["instruction"])
+        if n != len(self._rngs):
+            raise ValueError(f"policy was reset for {len(self._rngs)} envs, got a batch of {n}")
+        bins = np.stack([r.integers(-codec.N, codec.N + 1, size=2) for r in self._rngs])
+        return codec.from_bins(bins)
+
+
+class OraclePolicy:
+    """The scripted oracle (langtable.oracle.Oracle) on each env's scene state: the ceiling."""
+
+    needs_states = True
+
+    def __init__(self, noise: float = 0.0, seed: int = 0):
+        self.noise = float(noise)
+        self.seed = int(seed)
+        self._oracles: list = []
+
+    @property
+    def config(self) -> dict:
+        from langtable.oracle import Oracle
+
+        return {"kind": "oracle", "seed": self.seed, **Oracle(noise=self.noise).config.__dict__}
+
+    def _make(self, episode_seed: int | None):
+        from langtable.oracle import Oracle
+
+        return Oracle(noise=self.noise, seed=_slot_seed(self.seed, episode_seed))
+
+    def reset(self, n: int, seeds: list[int] | None = None) -> None:
+        seeds = [None] * n if seeds is None else list(seeds)
+        self._oracles = [self._make(s) for s in seeds]
+
+    def reset_slots(self, slots: list[int], seeds: list[int]) -> None:
+        for i, s in zip(slots, seeds, strict=True):
+            self._oracles[i] = self._make(s)
+
+    def __call__(self, obs: dict[str, Any], states: list[dict] | None) -> np.ndarray:
+        if states is None:
+            raise ValueError("the oracle policy needs the scene states (states=None given)")
+        if len(states) != len(self._oracles):
+            raise ValueError(f"policy was reset for {len(self._oracles)} envs, got {len(states)} states")
+        bins = np.stack([o.act(s) for o, s in zip(self._oracles, states, strict=True)])
+        return codec.from_bins(bins)
+
+
+def check_checkpoint(path: str | Path) -> Path:
+    """A checkpoint path that exists, or ValueError naming the problem."""
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"checkpoint not found: {str(path)!r} (expected 'oracle', 'random' or a checkpoint path)")
+    return p
+
+
+def load_checkpoint_policy(path: str | Path, **kw) -> Policy:
+    """model.policy.load_policy(path), with a missing or unreadable checkpoint as a ValueError."""
+    p = check_checkpoint(path)
+    try:
+        from model.policy import load_policy
+    except ImportError as e:  # the model package is not there (yet)
+        raise ValueError(f"cannot load checkpoint {str(p)!r}: model.policy is unavailable ({e})") from e
+    try:
+        policy = load_policy(str(p), **kw)
+    except Exception as e:  # any failure to read it means it is not a checkpoint we can use
+        raise ValueError(f"not a checkpoint: {str(p)!r}: {type(e).__name__}: {e}") from e
+    return policy
+
+
+def make_policy(spec: str, **kw) -> Policy:
+    """"oracle" | "random" | a checkpoint path -> a Policy. kw go to the policy's constructor
+    (oracle: noise, seed; random: seed; checkpoint: model.policy.load_policy's keywords)."""
+    if spec == "oracle":
+        return OraclePolicy(**kw)
+    if spec == "random":
+        return RandomPolicy(**kw)
+    return load_checkpoint_policy(spec, **kw)
+
+
+def policy_config(policy: Any, spec: str) -> dict:
+    """The policy's config as JSON-able data, for the results file."""
+    cfg = getattr(policy, "config", None)
+    if cfg is None:
+        out: dict = {}
+    elif isinstance(cfg, dict):
+        out = dict(cfg)
+    elif hasattr(cfg, "__dataclass_fields__"):
+        out = {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}
+    else:
+        out = {"repr": repr(cfg)}
+    out = {k: (v if isinstance(v, (int, float, str, bool, type(None), list, dict)) else repr(v)) for k, v in out.items()}
+    return {"spec": spec, "class": type(policy).__name__, **out}
+
+
+def _accepts_seeds(fn) -> bool:
+    try:
+        return "seeds" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def reset_policy(policy: Any, seeds: list[int]) -> None:
+    """policy.reset(n), passing the episodes' seeds when the policy takes them."""
+    if _accepts_seeds(policy.reset):
+        policy.reset(len(seeds), seeds=list(seeds))
+    else:
+        policy.reset(len(seeds))

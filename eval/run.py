@@ -1,0 +1,308 @@
+"""`langtable eval`: the closed-loop benchmark, with error bars, videos and resumable output.
+
+    langtable eval --policy oracle --tasks all --blocks block8 --episodes 50 --seeds 3 \
+        --split seen --out runs/eval/oracle_seen --video 4
+
+Protocol (ANCHORS.md): each family x `episodes` episodes, 8 blocks, at most 200 steps, success as
+the env reports it, repeated over `seeds` seed repeats. An episode's scene comes from its env
+seed, a hash of (family, seed repeat, episode index) alone, so all policies meet the same scenes.
+
+Output directory:
+    run.json        the run's config (a --resume must match it)
+    episodes.jsonl  one line per finished episode, appended as it ends (--resume skips them)
+    results.json    summary per family and overall, every episode, policy, version, command
+    table.md        the markdown table printed at the end
+    success.png     bar chart of success per family
+    videos/         --video K: K episode MP4s (H.264), grid.mp4 and grid.gif
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from eval import metrics
+from eval.policies import SPECS, check_checkpoint, make_policy, policy_config
+from eval.rollout import SPLITS, BatchRollout, EnvConfig, EpisodeSpec, episode_specs
+
+SCHEMA = "langtable.eval/1"
+CONFIG_KEYS = ("policy", "split", "env", "policy_kw")  # must match on --resume
+
+
+class UsageError(ValueError):
+    """Bad command-line input, found before any rollout."""
+
+
+def families_from(tasks: str) -> list[str]:
+    """"all" or a comma list of family names -> families; ValueError naming an unknown one."""
+    from langtable.tasks import FAMILIES
+
+    if tasks == "all":
+        return list(FAMILIES)
+    names = [t.strip() for t in tasks.split(",") if t.strip()]
+    bad = [t for t in names if t not in FAMILIES]
+    if bad or not names:
+        raise ValueError(f"unknown task {', '.join(map(repr, bad)) or repr(tasks)}: expected 'all' or some of {FAMILIES}")
+    return list(dict.fromkeys(names))
+
+
+def code_version() -> dict:
+    import langtable
+
+    out = {"langtable": langtable.__version__, "git_commit": None, "git_dirty": None}
+    root = Path(langtable.__file__).resolve().parents[1]
+    try:
+        out["git_commit"] = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                                           text=True, timeout=10, check=True).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                capture_output=True, text=True, timeout=10, check=True).stdout
+        out["git_dirty"] = bool(status.strip())
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return out
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+
+
+def read_episodes(path: Path) -> list[dict]:
+    """Finished episodes from an episodes.jsonl. Each line is written in one append ending in a
+    newline, so bytes after the last newline are a torn append: they are cut off the file. A bad
+    complete line is a ValueError naming it."""
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    end = data.rfind(b"\n") + 1
+    if end < len(data):
+        with open(path, "r+b") as f:
+            f.truncate(end)
+    out = []
+    for k, line in enumerate(data[:end].split(b"\n")):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except ValueError as e:
+            raise ValueError(f"{path}: line {k + 1} is not valid JSON ({e})") from e
+    return out
+
+
+class EpisodeLog:
+    """Appends one JSON line per episode; each line is one write, flushed and fsynced."""
+
+    def __init__(self, path: Path):
+        self._f = open(path, "ab")
+
+    def append(self, record: dict) -> None:
+        self._f.write((json.dumps(record) + "\n").encode())
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def video_specs(families: list[str], episodes: int, k: int) -> list[EpisodeSpec]:
+    """The K episodes to film: seed repeat 0, cycling through the families."""
+    out = [EpisodeSpec(families[i % len(families)], 0, i // len(families)) for i in range(k)]
+    return [s for s in out if s.episode < episodes]
+
+
+def video_path(out: Path, spec: EpisodeSpec) -> Path:
+    return out / "videos" / f"{spec.family}_s{spec.seed}_e{spec.episode:03d}.mp4"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="langtable eval", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", required=True, help="'oracle', 'random' or a checkpoint path")
+    p.add_argument("--tasks", default="all", help="'all' or a comma list of task families")
+    p.add_argument("--blocks", default="block8", help="block mode (langtable.objects.MODES)")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per family per seed repeat")
+    p.add_argument("--seeds", type=int, default=3, help="seed repeats (error bars over them)")
+    p.add_argument("--split", default="seen", help=f"one of {tuple(SPLITS)}")
+    p.add_argument("--max-steps", type=int, default=200, help="step limit per episode")
+    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument("--video", type=int, default=0, metavar="K", help="film K episodes (+ grid video and GIF)")
+    p.add_argument("--resume", action="store_true", help="keep the finished episodes in --out and run the rest")
+    p.add_argument("--num-envs", type=int, default=16, help="envs stepped together per policy call")
+    p.add_argument("--policy-seed", type=int, default=0, help="seed of a stochastic policy (random, noisy oracle)")
+    p.add_argument("--oracle-noise", type=float, default=0.0, help="oracle action noise std, metres")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
+    """Every check that needs no rollout; ValueError naming the problem."""
+    from langtable.objects import MODES
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
+    if args.num_envs < 1:
+        raise ValueError(f"--num-envs must be >= 1, got {args.num_envs}")
+    if args.video < 0:
+        raise ValueError(f"--video must be >= 0, got {args.video}")
+    if args.split not in SPLITS:
+        raise ValueError(f"unknown split {args.split!r}: expected one of {tuple(SPLITS)}")
+    if args.blocks not in MODES:
+        raise ValueError(f"unknown block mode {args.blocks!r}: expected one of {MODES}")
+    families = families_from(args.tasks)
+    if args.policy not in SPECS:
+        check_checkpoint(args.policy)
+    return families, EnvConfig.for_split(args.split, blocks=args.blocks, max_steps=args.max_steps)
+
+
+def policy_kwargs(args: argparse.Namespace) -> dict:
+    if args.policy == "oracle":
+        return {"noise": args.oracle_noise, "seed": args.policy_seed}
+    if args.policy == "random":
+        return {"seed": args.policy_seed}
+    return {}
+
+
+def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print) -> dict:
+    """Run (or resume) an evaluation; returns the results dict also written to results.json."""
+    families, env_cfg = validate(args)
+    out: Path = args.out
+    kw = policy_kwargs(args)
+    config = {"policy": args.policy, "split": args.split, "env": asdict(env_cfg), "policy_kw": kw}
+    jsonl = out / "episodes.jsonl"
+    if jsonl.exists() and not args.resume:
+        raise UsageError(f"{out} already holds episodes: pass --resume to continue that run, or choose another --out")
+    if args.resume and (out / "run.json").exists():
+        old = json.loads((out / "run.json").read_text())
+        diff = [k for k in CONFIG_KEYS if json.dumps(old.get(k)) != json.dumps(config[k])]
+        if diff:
+            raise UsageError(f"--resume: {out} was run with a different {', '.join(diff)}: "
+                             f"{ {k: old.get(k) for k in diff} } vs { {k: config[k] for k in diff} }")
+    try:  # a bad checkpoint fails here, before any rollout
+        policy = make_policy(args.policy, **kw)
+    except ValueError as e:
+        raise UsageError(str(e)) from e
+
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / "run.json", config)
+    specs = episode_specs(families, args.seeds, args.episodes)
+    wanted = {s.key for s in specs}
+    done = {}
+    for e in read_episodes(jsonl):
+        done[(e["family"], e["seed"], e["episode"])] = e
+    todo = [s for s in specs if s.key not in done]
+    if done:
+        log(f"resume: {sum(k in wanted for k in done)} finished episodes kept, {len(todo)} to run")
+
+    filmed = {s.key: s for s in video_specs(families, args.episodes, args.video)}
+    recorder = None
+    if filmed:
+        from eval.video import EpisodeVideo
+
+        def recorder(spec: EpisodeSpec):
+            if spec.key not in filmed:
+                return None
+            return EpisodeVideo(video_path(out, spec), header=f"{spec.family}  ")
+
+    runner = BatchRollout(policy, env_cfg, num_envs=args.num_envs, recorder=recorder,
+                          progress=not args.no_progress, desc=f"eval {args.policy} {args.split}")
+    episode_log = EpisodeLog(jsonl)
+    t0 = time.perf_counter()
+    try:
+        for res in runner.run(todo):
+            rec = res.to_dict()
+            episode_log.append(rec)
+            done[res.family, res.seed, res.episode] = rec
+    finally:
+        episode_log.close()
+        runner.close()
+    wall = time.perf_counter() - t0
+
+    episodes = [done[s.key] for s in specs]
+    summary = metrics.summarize(episodes, families, range(args.seeds))
+    videos = []
+    if filmed:
+        videos = write_videos(out, [filmed[k] for k in filmed if video_path(out, filmed[k]).exists()], log=log)
+    results = {
+        "schema": SCHEMA,
+        "policy": policy_config(policy, args.policy),
+        "split": args.split,
+        "split_env": SPLITS[args.split],
+        "env": asdict(env_cfg),
+        "families": families,
+        "episodes_per_family": args.episodes,
+        "seeds": args.seeds,
+        "std": "sample std (ddof=1) over seed repeats of the success rate",
+        "version": code_version(),
+        "command": "langtable eval " + shlex.join(argv if argv is not None else sys.argv[1:]),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "summary": summary["families"],
+        "overall": summary["overall"],
+        "throughput": {**runner.stats.to_dict(), "num_envs": args.num_envs, "episodes_run": len(todo),
+                       "total_s": wall},
+        "videos": videos,
+        "episodes": episodes,
+    }
+    _write_json(out / "results.json", results)
+    title = (f"**{args.policy}**, split `{args.split}`, {args.blocks}, {args.episodes} episodes x "
+             f"{args.seeds} seeds per family, max {args.max_steps} steps")
+    table = metrics.markdown_table(summary, title)
+    (out / "table.md").write_text(table + "\n")
+    from eval.plot import plot_success
+
+    plot_success([results], out / "success.png", labels=[f"{args.policy} ({args.split})"])
+    log(table)
+    st = runner.stats
+    if st.env_steps:
+        log(f"\nthroughput: {st.env_steps} env steps in {st.wall_s:.1f} s = {st.steps_per_s:.0f} steps/s "
+            f"({args.num_envs} envs; policy {100 * st.policy_s / max(st.wall_s, 1e-9):.0f}% of the time)")
+    log(f"wrote {out / 'results.json'}, {out / 'table.md'}, {out / 'success.png'}"
+        + (f", {len(videos)} videos in {out / 'videos'}" if videos else ""))
+    return results
+
+
+def write_videos(out: Path, specs: list[EpisodeSpec], log=print, gif_clips: int = 4) -> list[str]:
+    """The grid video and GIF, tiled from the episode videos on disk (so a resumed run has them)."""
+    from eval.video import grid_frames, read_video, thumbnail, write_gif, write_video
+
+    paths = [video_path(out, s) for s in specs]
+    if not paths:
+        return []
+    clips = [[thumbnail(f, 240) for f in read_video(p)] for p in paths]
+    names = [str(p.relative_to(out)) for p in paths]
+    if len(clips) > 1:
+        write_video(out / "videos" / "grid.mp4", grid_frames(clips))
+        names.append("videos/grid.mp4")
+    small = [c[::2] for c in clips[:gif_clips]]  # 5 fps
+    gif = write_gif(out / "videos" / "grid.gif", grid_frames(small, cols=2 if len(small) > 1 else 1), fps=5)
+    names.append(str(gif.relative_to(out)))
+    return names
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        validate(args)
+    except ValueError as e:
+        parser.error(str(e))
+    try:
+        evaluate(args, argv)
+    except UsageError as e:
+        parser.error(str(e))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
