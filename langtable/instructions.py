@@ -5,7 +5,10 @@ which direction...) as display phrases ("red moon", "star", "pen") and returns e
 of it as `(text, held_out)` pairs. `held_out` is True when the phrasing uses at least one
 test-only word (a held-out verb or phrase): such phrasings are produced only for the "test"
 instruction split and never for "train", so an evaluation on the test split measures
-generalisation to unseen phrasings of seen meanings. Sampling (tasks.sample_task) and counting
+generalisation to unseen phrasings of seen meanings. The held-out words: the verbs "shift",
+"scoot", "drag"; "alongside" / "up against" (block2block); "all the way to" (absolute
+location); "a tad" (relative location); "directly above/below/left of/right of" (block-relative
+location); "isolate" and "cluster" (separate). Sampling (tasks.sample_task) and counting
 (tasks.enumerate_instructions) both go through these functions, so they cannot disagree.
 
 Directions follow board.py's image convention: "up"/"top" = small x, "left" = small y.

@@ -342,3 +342,41 @@ def test_task_json_round_trip_and_errors():
         Task.from_dict({**d, "goal": [0.1, float("nan")]})
     with pytest.raises(ValueError, match="target"):
         Task("block2block", "red_moon", "x", (0.3, 0.1))
+
+
+def _held_out_words() -> set[str]:
+    lists = [instructions.HELD_OUT_VERBS, instructions.BLOCK2BLOCK_PREPOSITIONS,
+             instructions.LOCATION_PREPOSITIONS, instructions.SLIGHTLY_WORDS,
+             instructions.GROUP_WORDS, instructions.SEPARATE_FIXED,
+             *instructions.RELATION_PHRASES.values(), *instructions.VERBS.values()]
+    return {w.split(" the ")[0].split("{")[0].strip() for ws in lists for w, held in ws if held}
+
+
+@pytest.mark.parametrize("family", tasks.FAMILIES)
+def test_test_split_uses_held_out_words(family):
+    words = _held_out_words()
+    assert {"shift", "scoot", "drag", "a tad", "cluster", "isolate"} <= words
+    for text in instruction_set(family, "block8", "test"):
+        assert any(f" {w} " in f" {text} " for w in words), text
+    for text in instruction_set(family, "block8", "train"):
+        assert not any(f" {w} " in f" {text} " for w in words), text
+
+
+point = st.tuples(st.floats(0.15, 0.60), st.floats(-0.3048, 0.3048)).map(np.array)
+
+
+@settings(max_examples=100, deadline=None)
+@given(p=point, q=point, g=point)
+def test_rules_match_distances(p, q, g):
+    b2b = Task("block2block", "red_moon", "x", tuple(q), target="blue_cube", target_start=tuple(q))
+    assert tasks.is_success(b2b, {"red_moon": p, "blue_cube": q}) == (np.linalg.norm(p - q) < 0.05)
+    for family, radius in (("block2relativelocation", 0.10), ("separate", 0.025),
+                           ("block2absolutelocation", tasks.absolute_threshold(g))):
+        t = Task(family, "red_moon", "x", tuple(g))
+        assert tasks.is_success(t, {"red_moon": p, "blue_cube": q}) == \
+            (np.linalg.norm(p - g) < radius)
+    # extra objects and dict order never change a verdict
+    rel = Task("block2blockrelativelocation", "red_moon", "x", tuple(q + [0.08, 0.0]),
+               target="blue_cube", offset=(0.08, 0.0), target_start=tuple(q))
+    a = tasks.is_success(rel, {"red_moon": p, "blue_cube": q})
+    assert a == tasks.is_success(rel, {"green_star": g, "blue_cube": q, "red_moon": p})
