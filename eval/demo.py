@@ -1,0 +1,101 @@
+"""`langtable demo`: roll out the shipped policy on a few episodes of each family.
+
+    langtable demo --out runs/demo [--episodes N] [--policy PATH]
+
+Prints the success table and writes a browser-playable video per family (H.264 MP4), a grid
+video of all of them and a GIF, with no dataset and no training. The policy is the checkpoint
+shipped in the repo (`DEFAULT_CHECKPOINT`); while none is shipped it falls back to the scripted
+oracle and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from eval import run
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_CHECKPOINT = REPO / "model" / "checkpoints" / "default"
+# files a previous demo in the same directory left; removed so the demo can be rerun in place
+_OUTPUTS = ("episodes.jsonl", "run.json", "results.json", "table.md", "success.png")
+
+
+def shipped_policy() -> str | None:
+    """The shipped checkpoint path (model.policy.DEFAULT_CHECKPOINT if the model package names
+    one, else DEFAULT_CHECKPOINT) when it exists, else None."""
+    path = DEFAULT_CHECKPOINT
+    try:
+        from model import policy as mp
+
+        path = Path(getattr(mp, "DEFAULT_CHECKPOINT", path))
+    except ImportError:
+        pass
+    return str(path) if path.exists() else None
+
+
+def _clear(out: Path) -> None:
+    for name in _OUTPUTS:
+        (out / name).unlink(missing_ok=True)
+    videos = out / "videos"
+    if videos.is_dir():
+        for p in list(videos.glob("*.mp4")) + list(videos.glob("*.gif")):
+            p.unlink()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="langtable demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory")
+    p.add_argument("--episodes", type=int, default=2, help="episodes per task family")
+    p.add_argument("--policy", default=None, help="checkpoint path, 'oracle' or 'random' (default: the shipped checkpoint)")
+    p.add_argument("--split", default="seen", help=f"one of {tuple(run.SPLITS)}")
+    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--num-envs", type=int, default=10)
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {args.episodes}")
+    note = ""
+    policy = args.policy
+    if policy is None:
+        policy = shipped_policy()
+        if policy is None:
+            policy = "oracle"
+            note = (f"note: no shipped checkpoint at {DEFAULT_CHECKPOINT.relative_to(REPO)} yet, "
+                    "so this demo runs the scripted oracle (the ceiling), not a learned policy")
+    if note:
+        print(note)
+    print(f"langtable demo: policy {policy}, {args.episodes} episode(s) per family, split {args.split}")
+    families = run.families_from("all")
+    ev_argv = [
+        "--policy", policy, "--tasks", "all", "--episodes", str(args.episodes), "--seeds", "1",
+        "--split", args.split, "--max-steps", str(args.max_steps), "--out", str(args.out),
+        "--video", str(len(families)), "--num-envs", str(args.num_envs),
+    ] + (["--no-progress"] if args.no_progress else [])
+    ev = run.build_parser().parse_args(ev_argv)
+    try:
+        run.validate(ev)
+    except ValueError as e:
+        p.error(str(e))
+    _clear(args.out)
+    t0 = time.perf_counter()
+    try:
+        res = run.evaluate(ev, argv=ev_argv, log=print)  # results name the equivalent eval command
+    except run.UsageError as e:
+        p.error(str(e))
+    videos = [v for v in res["videos"] if v.endswith(".mp4")]
+    gif = [v for v in res["videos"] if v.endswith(".gif")]
+    print(f"\nvideos (H.264, play in a browser): {', '.join(str(args.out / v) for v in videos)}")
+    if gif:
+        print(f"GIF: {args.out / gif[0]}")
+    if note:
+        print(note)
+    print(f"demo took {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,162 @@
+"""`langtable eval` end to end on the real env: results schema, same scenes for every policy,
+vector == single-env rollouts, resume, bad input, and video round trips. Tiny runs: a few
+episodes of a few families with short step limits."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from eval import run
+from eval.policies import make_policy
+from eval.rollout import EnvConfig, episode_specs, rollout
+from eval.video import read_video, write_gif, write_video
+
+FAMS = ["block2block", "separate"]
+CFG = EnvConfig(max_steps=20)
+
+
+def _eval(tmp_path, *extra, name="out", policy="oracle"):
+    out = tmp_path / name
+    argv = ["--policy", policy, "--tasks", ",".join(FAMS), "--episodes", "2", "--seeds", "2",
+            "--max-steps", "20", "--num-envs", "3", "--out", str(out), "--no-progress", *extra]
+    assert run.main(argv) == 0
+    return out, json.loads((out / "results.json").read_text())
+
+
+def test_results_schema_and_outputs(tmp_path, capsys):
+    out, res = _eval(tmp_path)
+    for key in ("schema", "policy", "split", "env", "families", "episodes_per_family", "seeds",
+                "version", "command", "summary", "overall", "throughput", "episodes"):
+        assert key in res, key
+    assert res["policy"]["spec"] == "oracle" and res["split"] == "seen"
+    assert res["env"]["odd_objects"] is False and res["env"]["instruction_split"] == "train"
+    assert res["version"]["langtable"] and "--episodes 2" in res["command"]
+    assert set(res["summary"]) == set(FAMS)
+    for fam in res["summary"].values():
+        for key in ("successes", "episodes", "rate", "mean", "std", "per_seed", "wilson95",
+                    "mean_steps", "median_steps"):
+            assert key in fam, key
+        assert fam["episodes"] == 4 and 0 <= fam["rate"] <= 1 and set(fam["per_seed"]) == {"0", "1"}
+        assert fam["wilson95"][0] <= fam["rate"] <= fam["wilson95"][1]
+    assert res["overall"]["episodes"] == 8
+    assert len(res["episodes"]) == 8
+    for e in res["episodes"]:
+        assert set(e) >= {"family", "seed", "episode", "env_seed", "instruction", "success", "steps"}
+        assert 1 <= e["steps"] <= 20 and isinstance(e["instruction"], str) and e["instruction"]
+    assert sum(e["success"] for e in res["episodes"]) == res["overall"]["successes"]
+    assert res["throughput"]["env_steps"] == sum(e["steps"] for e in res["episodes"])
+    assert (out / "success.png").stat().st_size > 1000
+    table = (out / "table.md").read_text()
+    assert "| block2block |" in table and "**mean**" in table
+    assert "| separate |" in capsys.readouterr().out
+
+
+def test_same_scenes_for_every_policy_and_split_settings():
+    specs = episode_specs(FAMS, seeds=1, episodes=3)
+    a = rollout(make_policy("oracle"), specs, CFG, num_envs=2, progress=False)
+    b = rollout(make_policy("random", seed=5), specs, CFG, num_envs=3, progress=False)
+    assert [r.scene_sha for r in a] == [r.scene_sha for r in b]
+    assert [r.instruction for r in a] == [r.instruction for r in b]
+    assert [r.final_sha for r in a] != [r.final_sha for r in b]
+    assert len({r.scene_sha for r in a}) == len(specs)  # episodes differ from each other
+    other = rollout(make_policy("oracle"), episode_specs(FAMS, seeds=2, episodes=3)[6:], CFG,
+                    num_envs=2, progress=False)
+    assert not {r.scene_sha for r in other} & {r.scene_sha for r in a}  # seed repeats differ
+
+
+@pytest.mark.parametrize("spec", ["oracle", "random"])
+def test_vector_rollout_equals_single_env_rollouts(spec):
+    specs = episode_specs(FAMS, seeds=1, episodes=3)
+    single = [rollout(make_policy(spec), [s], CFG, num_envs=1, progress=False)[0] for s in specs]
+    batched = rollout(make_policy(spec), specs, CFG, num_envs=4, progress=False)
+    assert [r.to_dict() for r in batched] == [r.to_dict() for r in single]
+
+
+def test_resume_keeps_finished_episodes(tmp_path):
+    out, first = _eval(tmp_path)
+    lines = (out / "episodes.jsonl").read_bytes().splitlines(keepends=True)
+    # keep 3 episodes and a torn fourth line, as an interrupted run leaves them
+    (out / "episodes.jsonl").write_bytes(b"".join(lines[:3]) + lines[3][:17])
+    with pytest.raises(SystemExit):  # no --resume: refuses to mix runs
+        run.main(["--policy", "oracle", "--tasks", ",".join(FAMS), "--episodes", "2", "--out", str(out)])
+    _, res = _eval(tmp_path, "--resume")
+    assert res["throughput"]["episodes_run"] == 5
+    assert res["episodes"] == first["episodes"]  # same episodes, same outcomes
+    kept = [json.loads(x) for x in lines[:3]]
+    assert all(k in res["episodes"] for k in kept)
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 8
+    with pytest.raises(SystemExit):  # --resume with another policy is refused
+        run.main(["--policy", "random", "--tasks", ",".join(FAMS), "--episodes", "2", "--seeds", "2",
+                  "--max-steps", "20", "--out", str(out), "--resume"])
+
+
+@pytest.mark.parametrize("bad, message", [
+    (["--policy", "no/such/checkpoint"], "checkpoint not found"),
+    (["--tasks", "block2moon"], "unknown task"),
+    (["--split", "unseen_colours"], "unknown split"),
+    (["--episodes", "0"], "--episodes must be >= 1"),
+    (["--seeds", "0"], "--seeds must be >= 1"),
+    (["--blocks", "block9"], "unknown block mode"),
+])
+def test_bad_input_is_a_clear_error_before_any_work(tmp_path, capsys, bad, message):
+    out = tmp_path / "never"
+    argv = ["--policy", "oracle", "--out", str(out), *bad]
+    with pytest.raises(SystemExit) as e:
+        run.main(argv)
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_directory_that_is_not_a_checkpoint_is_refused(tmp_path, capsys):
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "notes.txt").write_text("not a checkpoint")
+    with pytest.raises(SystemExit):
+        run.main(["--policy", str(junk), "--out", str(tmp_path / "never")])
+    err = capsys.readouterr().err
+    assert "checkpoint" in err and str(junk) in err
+    assert not (tmp_path / "never").exists()
+
+
+def test_episode_videos_decode_with_one_frame_per_step(tmp_path):
+    out, res = _eval(tmp_path, "--video", "3")
+    mp4s = sorted((out / "videos").glob("*_s0_e*.mp4"))
+    assert len(mp4s) == 3
+    steps = {(e["family"], e["seed"], e["episode"]): e["steps"] for e in res["episodes"]}
+    lengths = []
+    for p in mp4s:
+        fam, s, e = p.stem.rsplit("_", 2)
+        frames = read_video(p)
+        # one frame per step (with its action) + the final frame held for 1 s at 10 fps
+        lengths.append(steps[fam, int(s[1:]), int(e[1:])] + 10)
+        assert len(frames) == lengths[-1]
+        assert frames[0].ndim == 3 and frames[0].shape[2] == 3
+        assert p.read_bytes()[4:8] == b"ftyp"
+    grid = read_video(out / "videos" / "grid.mp4")
+    assert len(grid) == max(lengths)
+    gif = out / "videos" / "grid.gif"
+    assert 0 < gif.stat().st_size < 2_000_000
+    assert {"videos/grid.mp4", "videos/grid.gif"} <= set(res["videos"])
+
+
+@pytest.mark.parametrize("suffix", [".mp4", ".webm"])
+def test_video_round_trip(tmp_path, suffix):
+    rng = np.random.default_rng(0)
+    frames = [np.repeat(np.repeat(rng.integers(0, 255, (9, 13, 3), dtype=np.uint8), 8, 0), 8, 1)
+              for _ in range(17)]  # 72 x 104, blocky so lossy codecs keep it
+    path = write_video(tmp_path / f"v{suffix}", frames)
+    back = read_video(path)
+    assert len(back) == 17 and back[0].shape == (72, 104, 3)
+    assert np.abs(back[5].astype(int) - frames[5].astype(int)).mean() < 20
+    assert not list(tmp_path.glob(".*"))  # no temporary left behind
+
+
+def test_gif_is_shrunk_under_the_limit(tmp_path):
+    rng = np.random.default_rng(1)
+    frames = [rng.integers(0, 255, (200, 300, 3), dtype=np.uint8) for _ in range(12)]
+    path = write_gif(tmp_path / "noise.gif", frames, max_bytes=200_000)
+    assert path.stat().st_size <= 200_000
