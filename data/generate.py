@@ -1,0 +1,404 @@
+"""`langtable generate`: oracle demonstrations in K processes, sharded, resumable.
+
+    langtable generate --out DIR --episodes N --tasks all --blocks block8 --workers 2 --seed 0
+
+Episode i is fully determined by (seed, i): its env reset seed, its oracle noise seed, its task
+family and its relabel-policy seed are drawn from np.random.SeedSequence(seed, spawn_key=(i, j)).
+Episode indices are cut into fixed shards of --shard-size, so `--shards a:b` on several machines
+unions to the same dataset, and rerunning the same command after a crash (even kill -9) writes
+only the shards that are missing. Each shard is written to a temporary name, fsync'd and renamed
+when complete; the manifest is updated under a file lock after every shard.
+
+--relabel-with POLICY (DAgger): POLICY ("random" or a checkpoint path) drives the env and the
+oracle's action for each visited state is stored as the label. The policy is loaded through
+`eval.policies.make_policy`, imported lazily here: this is data/'s one upward import, used only on
+this CLI path (the library modules of data/ never import eval/ or model/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import multiprocessing as mp
+import os
+import queue
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from langtable.env import positions
+
+import langtable
+from data import store
+from langtable import codec, tasks
+from langtable.oracle import Oracle
+
+DEFAULT_SHARD_SIZE = 100
+MAX_STEPS = 200
+
+
+@dataclass(frozen=True)
+class GenConfig:
+    """The content-determining generation args (what the manifest's `args` holds)."""
+
+    episodes: int
+    tasks: tuple[str, ...]
+    blocks: str = "block8"
+    seed: int = 0
+    keep_failed: bool = False
+    noise: float = 0.0  # oracle action noise std, metres
+    obs_size: tuple[int, int] = (96, 128)  # (H, W) pixels
+    max_steps: int = MAX_STEPS
+    relabel_with: str | None = None
+    shard_size: int = DEFAULT_SHARD_SIZE
+
+    def to_args(self) -> dict:
+        return {"episodes": self.episodes, "tasks": list(self.tasks), "blocks": self.blocks,
+                "seed": self.seed, "keep_failed": self.keep_failed, "noise": float(self.noise),
+                "obs_size": list(self.obs_size), "max_steps": self.max_steps,
+                "relabel_with": self.relabel_with, "shard_size": self.shard_size}
+
+    @staticmethod
+    def from_args(a: dict) -> GenConfig:
+        return GenConfig(episodes=a["episodes"], tasks=tuple(a["tasks"]), blocks=a["blocks"], seed=a["seed"],
+                         keep_failed=a["keep_failed"], noise=a["noise"], obs_size=tuple(a["obs_size"]),
+                         max_steps=a["max_steps"], relabel_with=a["relabel_with"], shard_size=a["shard_size"])
+
+    def env_kwargs(self, family: str) -> dict:
+        return {"task": family, "blocks": self.blocks, "obs_size": tuple(self.obs_size),
+                "max_steps": self.max_steps}
+
+
+def episode_seeds(seed: int, i: int) -> dict[str, int]:
+    """The per-episode seeds of episode i (64-bit, independent streams)."""
+    def draw(j: int) -> int:
+        return int(np.random.SeedSequence(seed, spawn_key=(i, j)).generate_state(1, np.uint64)[0])
+    return {"env": draw(0), "oracle": draw(1), "family": draw(2), "policy": draw(3)}
+
+
+def episode_family(cfg: GenConfig, i: int) -> str:
+    seeds = episode_seeds(cfg.seed, i)
+    rng = np.random.default_rng(seeds["family"])
+    return cfg.tasks[int(rng.integers(len(cfg.tasks)))]
+
+
+def _poses(state: dict, names: list[str]) -> np.ndarray:
+    """(len(names), 3) float32 (x, y, angle); NaN for objects no longer on the table."""
+    out = np.full((len(names), 3), np.nan, np.float32)
+    where = {o["name"]: o for o in state["objects"]}
+    for j, n in enumerate(names):
+        if n in where:
+            o = where[n]
+            out[j] = (o["x"], o["y"], o["angle"])
+    return out
+
+
+class Roller:
+    """One worker's envs (one per family), oracle and optional relabel policy."""
+
+    def __init__(self, cfg: GenConfig):
+        import gymnasium as gym
+
+        self.cfg = cfg
+        self._gym = gym
+        self.envs: dict = {}
+        self.policy = None
+        if cfg.relabel_with:
+            # the one upward import of data/ (see module docstring)
+            self.policies = importlib.import_module("eval.policies")
+            self.policy = self.policies.make_policy(cfg.relabel_with)
+
+    def env(self, family: str):
+        if family not in self.envs:
+            self.envs[family] = self._gym.make(langtable.ENV_ID, **self.cfg.env_kwargs(family))
+        return self.envs[family]
+
+    def rollout(self, i: int) -> store.Episode:
+        """Episode i: reset with its seed, step the oracle (or the relabel policy) to the end."""
+        cfg, seeds = self.cfg, episode_seeds(self.cfg.seed, i)
+        env = self.env(episode_family(cfg, i))
+        oracle = Oracle(noise=cfg.noise, seed=seeds["oracle"])
+        obs, _ = env.reset(seed=seeds["env"])
+        u = env.unwrapped
+        state = u.get_state()
+        initial = json.loads(json.dumps(state))
+        task = u.task
+        names = [o["name"] for o in state["objects"]]
+        frames, eff, tgt = [obs["rgb"]], [obs["effector"]], [obs["effector_target"]]
+        poses, flags = [_poses(state, names)], [bool(tasks.is_success(task, positions(state)))]
+        labels, executed = [], []
+        if self.policy is not None:
+            self.policies.reset_policy(self.policy, [seeds["policy"]])
+        done = False
+        while not done:
+            bins = oracle.act(state)
+            labels.append(bins)
+            if self.policy is None:
+                action = codec.from_bins(bins)
+            else:
+                batch = {"rgb": obs["rgb"][None], "effector": obs["effector"][None],
+                         "effector_target": obs["effector_target"][None], "instruction": [obs["instruction"]]}
+                action = np.asarray(self.policy(batch, [state]), dtype=np.float64)[0]
+                executed.append(action)
+            obs, _, terminated, truncated, info = env.step(action)
+            state = u.get_state()
+            frames.append(obs["rgb"])
+            eff.append(obs["effector"])
+            tgt.append(obs["effector_target"])
+            poses.append(_poses(state, names))
+            flags.append(bool(info["success"]))
+            done = terminated or truncated
+        return store.Episode(
+            index=i, seed=seeds["env"], family=task.family, instruction=task.instruction,
+            success=bool(flags[-1]), frames=np.stack(frames), action=np.array(labels, np.int8).reshape(-1, 2),
+            effector=np.array(eff, np.float32), effector_target=np.array(tgt, np.float32),
+            success_flags=np.array(flags), names=names, poses=np.stack(poses), initial_state=initial,
+            task=task.to_dict(), executed=np.array(executed, np.float64).reshape(-1, 2) if self.policy else None,
+        )
+
+    def shard(self, root: str, k: int, tick=None) -> dict:
+        """Generate and write shard k; returns its manifest entry."""
+        args = self.cfg.to_args()
+        a, b = store.shard_range(args, k)
+        episodes = []
+        for i in range(a, b):
+            ep = self.rollout(i)
+            if ep.success or self.cfg.keep_failed:
+                episodes.append(ep)
+            if tick is not None:
+                tick()
+        return store.write_shard(root, k, (a, b), episodes, store.fingerprint(args))
+
+
+# ----------------------------------------------------------------------------- worker processes
+
+_WORKER: dict = {}  # per worker process: its Roller, progress queue and parent pid
+
+
+def _init_worker(args: dict, progress) -> None:
+    _WORKER.update(roller=Roller(GenConfig.from_args(args)), progress=progress, parent=os.getppid())
+
+
+def _tick() -> None:
+    if os.getppid() != _WORKER["parent"]:  # the generator was killed: stop, don't finish orphaned work
+        os._exit(1)
+    _WORKER["progress"].put(1)
+
+
+def _work(job: tuple[str, int]) -> tuple[int, dict]:
+    root, k = job
+    return k, _WORKER["roller"].shard(root, k, _tick)
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def code_version() -> dict:
+    out = {"langtable": langtable.__version__, "git_commit": None}
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                           capture_output=True, text=True, timeout=10)
+        if r.returncode == 0:
+            out["git_commit"] = r.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return out
+
+
+def env_config(cfg: GenConfig) -> dict:
+    """The env kwargs and the env's own config dict (from one reset)."""
+    import gymnasium as gym
+
+    env = gym.make(langtable.ENV_ID, **cfg.env_kwargs(cfg.tasks[0]))
+    env.reset(seed=0)
+    own = env.unwrapped.get_state().get("config", {})
+    env.close()
+    return {"env_id": langtable.ENV_ID, "kwargs": {k: v for k, v in cfg.env_kwargs("<family>").items()},
+            "config": own}
+
+
+def _describe_diff(old: dict, new: dict) -> str:
+    keys = sorted(set(old) | set(new))
+    return ", ".join(f"{k}: manifest {old.get(k)!r} vs now {new.get(k)!r}" for k in keys if old.get(k) != new.get(k))
+
+
+def open_dataset(root: Path, cfg: GenConfig) -> dict:
+    """Create DIR/manifest.json, or check that the existing one has the same args."""
+    args = cfg.to_args()
+    with store.manifest_lock(root):
+        if store.manifest_path(root).exists():
+            manifest = store.load_manifest(root)
+            if manifest["args"] != args:
+                raise store.ManifestError(
+                    f"{store.manifest_path(root)} was generated with different args ({_describe_diff(manifest['args'], args)}); "
+                    f"rerun with the same args to resume (`{store.generate_command(manifest['args'], root)}`) "
+                    "or choose another --out")
+            if manifest["code_version"].get("git_commit") != code_version().get("git_commit"):
+                print(f"warning: {root} was started at commit {manifest['code_version'].get('git_commit')}, "
+                      f"resuming at {code_version().get('git_commit')}", file=sys.stderr)
+            return manifest
+        manifest = store.new_manifest(args, env_config(cfg), code_version())
+        store.write_manifest(root, manifest)
+        return manifest
+
+
+def adopt_unlisted(root: Path, manifest: dict, ks: list[int]) -> dict[int, dict]:
+    """Complete shard files that the manifest does not list yet (killed between rename and
+    manifest update, or copied in from another machine): checked and recorded, not regenerated."""
+    found = {}
+    for k in ks:
+        path = store.shard_path(root, k)
+        if str(k) in manifest["shards"] or not path.exists():
+            continue
+        data = path.read_bytes()
+        try:
+            shard = store.read_shard(root, k)
+        except (store.CorruptShardError, store.ManifestError) as e:
+            print(f"warning: {e}; regenerating it", file=sys.stderr)
+            path.unlink()
+            continue
+        if shard.meta["fingerprint"] != manifest["fingerprint"] or shard.meta["episodes"] != list(
+                store.shard_range(manifest["args"], k)):
+            raise store.ManifestError(f"{path} was generated with other args than {store.manifest_path(root)}: "
+                                      "remove it or use another --out")
+        summaries = [{"family": m["family"], "success": m["success"], "length": m["length"]}
+                     for m in shard.episodes_meta]
+        found[k] = store.shard_entry(k, tuple(shard.meta["episodes"]), data, summaries)
+    return found
+
+
+def missing_shards(root: Path, manifest: dict, ks: list[int]) -> list[int]:
+    """Shards of `ks` without a complete, listed file (a listed file that is gone or has the wrong
+    size is regenerated)."""
+    todo = []
+    for k in ks:
+        e = manifest["shards"].get(str(k))
+        p = store.shard_path(root, k)
+        if e is None or not p.exists() or p.stat().st_size != e["bytes"]:
+            todo.append(k)
+    return todo
+
+
+def parse_range(text: str | None, n: int) -> list[int]:
+    if text is None:
+        return list(range(n))
+    try:
+        a, b = (int(v) if v else d for v, d in zip(text.split(":"), (0, n), strict=True))
+    except ValueError:
+        raise ValueError(f"--shards must be A:B (shard indices, B exclusive), got {text!r}") from None
+    if not 0 <= a < b <= n:
+        raise ValueError(f"--shards {text!r} out of range: this dataset has shards 0:{n}")
+    return list(range(a, b))
+
+
+def parse_tasks(text: str) -> tuple[str, ...]:
+    from langtable.tasks import FAMILIES
+
+    if text == "all":
+        return tuple(FAMILIES)
+    fams = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [f for f in fams if f not in FAMILIES]
+    if bad or not fams:
+        raise ValueError(f"unknown task families {bad}: expected 'all' or a comma list of {FAMILIES}")
+    return fams
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--obs-size must be HxW pixels, e.g. 96x128, got {text!r}") from None
+    return h, w
+
+
+def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | None = None,
+             progress: bool = True) -> dict:
+    """Generate the missing shards of `shards` (default all); returns the final manifest."""
+    from tqdm import tqdm
+
+    root = Path(root)
+    manifest = open_dataset(root, cfg)
+    ks = parse_range(shards, manifest["num_shards"])
+    adopted = adopt_unlisted(root, manifest, ks)
+    if adopted:
+        manifest = store.add_shards(root, adopted)
+    todo = missing_shards(root, manifest, ks)
+    args = cfg.to_args()
+    total = sum(b - a for a, b in (store.shard_range(args, k) for k in todo))
+    bar = tqdm(total=total, unit="ep", desc=f"generate {root.name}", disable=not progress, smoothing=0.1)
+    t0 = time.perf_counter()
+    if todo and workers <= 1:
+        roller = Roller(cfg)
+        for k in todo:
+            manifest = store.add_shards(root, {k: roller.shard(str(root), k, lambda: bar.update(1))})
+    elif todo:
+        ctx = mp.get_context("spawn")  # clean workers: no inherited JAX/threads state
+        ticks = ctx.Queue()
+        with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(args, ticks)) as pool:
+            results = pool.imap_unordered(_work, [(str(root), k) for k in todo])
+            pending = len(todo)
+            while pending:
+                try:
+                    k, entry = results.next(timeout=0.2)
+                    manifest = store.add_shards(root, {k: entry})
+                    pending -= 1
+                except mp.TimeoutError:
+                    pass
+                while True:
+                    try:
+                        bar.update(ticks.get_nowait())
+                    except queue.Empty:
+                        break
+    bar.close()
+    dt = time.perf_counter() - t0
+    c = store.summarize(manifest)
+    if progress:
+        rate = f", {total / dt:.1f} episodes/s" if total and dt > 0 else ""
+        print(f"{root}: {c['shards_done']}/{c['shards_total']} shards, {c['episodes_stored']} episodes stored "
+              f"({c['successes']} successes), {c['frames']} frames, {c['bytes'] / 1e6:.1f} MB; "
+              f"generated {total} episodes in {dt:.1f} s{rate}")
+    return manifest
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="langtable generate", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="dataset directory")
+    p.add_argument("--episodes", type=int, required=True, help="episode indices to attempt")
+    p.add_argument("--tasks", default="all", help="'all' or a comma list of task families")
+    p.add_argument("--blocks", default="block8", help="block mode (objects.MODES)")
+    p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="processes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shards", default=None, help="A:B: only generate shards A..B-1 (default all)")
+    p.add_argument("--keep-failed", action="store_true", help="also store episodes the oracle failed")
+    p.add_argument("--noise", type=float, default=0.0, help="oracle action noise std, metres")
+    p.add_argument("--obs-size", default="96x128", help="stored frame size HxW pixels")
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    p.add_argument("--shard-size", type=int, default=DEFAULT_SHARD_SIZE, help="episodes per shard")
+    p.add_argument("--relabel-with", default=None,
+                   help="DAgger: roll out this policy ('random' or a checkpoint) and store oracle labels")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        if a.episodes < 1 or a.shard_size < 1 or a.workers < 1:
+            raise ValueError("--episodes, --shard-size and --workers must be positive")
+        cfg = GenConfig(episodes=a.episodes, tasks=parse_tasks(a.tasks), blocks=a.blocks, seed=a.seed,
+                        keep_failed=a.keep_failed, noise=a.noise, obs_size=parse_size(a.obs_size),
+                        max_steps=a.max_steps, relabel_with=a.relabel_with, shard_size=a.shard_size)
+        generate(a.out, cfg, workers=a.workers, shards=a.shards, progress=not a.quiet)
+    except (ValueError, store.ManifestError, store.CorruptShardError) as e:
+        print(f"langtable generate: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,401 @@
+"""CotrainLoader: a deterministic, resumable stream of the five co-training tasks.
+
+    loader = CotrainLoader("data/default", {"action": 0.6, "instruction": 0.1, "position": 0.1,
+                           "timesteps": 0.1, "success": 0.1}, batch_size=64, seed=0, split="train")
+    for batch in loader: ...   # {"frames": uint8 (B, 2, H, W, 3), "prompt": [str], "target": [str],
+                               #  "task": [str]}
+    state = loader.state()     # JSON; CotrainLoader(...same args...).restore(state) continues the
+                               # same stream exactly
+
+Every prompt and answer comes from data/prompts.py (its table documents them); per task:
+- action: frames (t-1, t) (t = 0 repeats frame 0); target codec.format_bins of the step-t label,
+  or with chunk = k the labels of steps t..t+k-1, padded past the episode end with "0 0".
+  Only from episodes the oracle solved, or from any relabelled episode (its labels are oracle
+  actions whatever the executing policy did).
+- instruction: (first, last) frame of a solved episode -> its instruction.
+- position: frames (t-1, t) of any episode -> position_answer(effector at t).
+- timesteps: frames (t, t+g) of one episode, g uniform in 1..min(MAX_TIMESTEPS, T) -> "g".
+- success: (first frame, frame t >= 1) + the instruction -> "yes" when the task is solved at t
+  (the per-step success flag), else "no"; half yes, half no. Negatives are every not-yet-solved
+  frame of any episode (solved episodes' earlier frames, and failed episodes when stored).
+
+Split: an episode belongs to "val" when a hash of its index is 0 mod VAL_EVERY (5%), so the split
+does not depend on shard size or on which shards exist.
+
+Why a rotating pool: PNG decoding is the cost (ANCHORS: LeRobot's loaders were bound by video
+decoding). The stream visits the split's shards in a seeded order per epoch, `pool_shards` at a
+time: the group's frames are decoded once into one uint8 array (a background thread decodes the
+next group meanwhile), then `reuse` x (frames in the group) examples are drawn from it at random
+(task by weight, then episode/step uniformly). A default 1M-frame dataset (37 GB decoded) never
+sits in memory at once; a group of 4 shards is ~1 GB. Stream position = (epoch, group, example
+index); the group's draws derive from SeedSequence(seed, split, epoch, group) alone, so restoring
+rebuilds the same group and skips to the same example.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from data import prompts, store
+from langtable import codec
+
+VAL_EVERY = 20
+SPLITS = ("train", "val")
+STATE_VERSION = 1
+
+
+def is_val(index: int) -> bool:
+    """Whether episode `index` is in the validation split (a fixed 1-in-VAL_EVERY hash)."""
+    h = int.from_bytes(hashlib.sha256(f"langtable-val:{index}".encode()).digest()[:8], "little")
+    return h % VAL_EVERY == 0
+
+
+@dataclass
+class Pool:
+    """The decoded frames and per-frame / per-step arrays of one group of shards (split only).
+
+    Frame arrays are indexed by pool frame f, step arrays by pool step s, episode arrays by e.
+    """
+
+    frames: np.ndarray  # uint8 (F, H, W, 3)
+    effector: np.ndarray  # float32 (F, 2) metres
+    success: np.ndarray  # bool (F,)
+    frame_ep: np.ndarray  # int64 (F,) episode of frame f
+    frame_t: np.ndarray  # int64 (F,) time index of frame f in its episode
+    action: np.ndarray  # int8 (N, 2) label bins
+    step_ep: np.ndarray  # int64 (N,)
+    ep_frame0: np.ndarray  # int64 (E,) first frame of episode e
+    ep_step0: np.ndarray  # int64 (E,) first step of episode e
+    ep_len: np.ndarray  # int64 (E,) steps T of episode e
+    ep_solved: np.ndarray  # bool (E,)
+    ep_actionable: np.ndarray  # bool (E,) labels usable for the action task
+    instructions: list[str]  # (E,)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.frames.shape[0])
+
+
+def _empty_pool(hw: tuple[int, int]) -> Pool:
+    z = np.zeros(0, np.int64)
+    return Pool(np.zeros((0, *hw, 3), np.uint8), np.zeros((0, 2), np.float32), np.zeros(0, bool), z, z,
+                np.zeros((0, 2), np.int8), z, z, z, z, np.zeros(0, bool), np.zeros(0, bool), [])
+
+
+def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int]) -> Pool:
+    """Decode the `split` episodes of these shards into one Pool."""
+    sel = []  # (shard, local episode)
+    for sh in shards:
+        for e, m in enumerate(sh.episodes_meta):
+            if is_val(m["index"]) == (split == "val"):
+                sel.append((sh, e))
+    if not sel:
+        return _empty_pool(hw)
+    lens = np.array([sh.episodes_meta[e]["length"] for sh, e in sel], np.int64)
+    n_frames = int((lens + 1).sum())
+    pool = _empty_pool(hw)
+    pool.frames = np.empty((n_frames, *hw, 3), np.uint8)
+    ep_frame0 = np.concatenate([[0], np.cumsum(lens + 1)[:-1]]).astype(np.int64)
+    ep_step0 = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+    eff, succ, act = [], [], []
+    for (sh, e), f0 in zip(sel, ep_frame0, strict=True):
+        fa, fb = sh.frame_range(e)
+        sa, sb = sh.step_range(e)
+        sh.decode(np.arange(fa, fb), out=pool.frames[f0:f0 + fb - fa])
+        eff.append(sh.arrays["effector"][fa:fb])
+        succ.append(sh.arrays["success"][fa:fb])
+        act.append(sh.arrays["action"][sa:sb])
+    E = len(sel)
+    pool.effector = np.concatenate(eff)
+    pool.success = np.concatenate(succ)
+    pool.action = np.concatenate(act).reshape(-1, 2)
+    pool.frame_ep = np.repeat(np.arange(E), lens + 1)
+    pool.frame_t = np.arange(n_frames) - ep_frame0[pool.frame_ep]
+    pool.step_ep = np.repeat(np.arange(E), lens)
+    pool.ep_frame0, pool.ep_step0, pool.ep_len = ep_frame0, ep_step0, lens
+    pool.ep_solved = np.array([sh.episodes_meta[e]["success"] for sh, e in sel], bool)
+    relabelled = np.array(["executed" in sh.arrays for sh, _ in sel], bool)
+    pool.ep_actionable = pool.ep_solved | relabelled
+    pool.instructions = [sh.episodes_meta[e]["instruction"] for sh, e in sel]
+    return pool
+
+
+@dataclass
+class Plan:
+    """The examples drawn from one pool: task id, two pool frames, and what the target needs."""
+
+    task: np.ndarray  # int64 (n,) index into prompts.TASKS
+    frame_a: np.ndarray  # int64 (n,)
+    frame_b: np.ndarray  # int64 (n,)
+    aux: np.ndarray  # int64 (n,): action: pool step; timesteps: gap; success: 1 yes / 0 no
+
+    def __len__(self) -> int:
+        return int(self.task.shape[0])
+
+
+def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator) -> Plan:
+    """n random examples from a pool; tasks with no eligible data in this pool are re-weighted out."""
+    T = len(prompts.TASKS)
+    steps = np.flatnonzero(pool.ep_actionable[pool.step_ep]) if pool.action.size else np.zeros(0, np.int64)
+    solved = np.flatnonzero(pool.ep_solved)
+    multi = np.flatnonzero(pool.ep_len >= 1)
+    later = pool.frame_t >= 1
+    pos_frames = np.flatnonzero(pool.success & later)
+    neg_frames = np.flatnonzero(~pool.success & later)
+    available = np.array([steps.size > 0, solved.size > 0, pool.num_frames > 0, multi.size > 0,
+                          pos_frames.size + neg_frames.size > 0])
+    w = np.where(available, weights, 0.0)
+    if n == 0 or w.sum() == 0:
+        z = np.zeros(0, np.int64)
+        return Plan(z, z, z, z)
+    task = rng.choice(T, size=n, p=w / w.sum())
+    fa, fb, aux = (np.zeros(n, np.int64) for _ in range(3))
+    idx = {name: np.flatnonzero(task == i) for i, name in enumerate(prompts.TASKS)}
+
+    def prev_cur(frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.where(pool.frame_t[frames] > 0, frames - 1, frames), frames
+
+    i = idx["action"]
+    s = steps[rng.integers(steps.size, size=i.size)] if i.size else i
+    ep = pool.step_ep[s]
+    cur = pool.ep_frame0[ep] + (s - pool.ep_step0[ep])
+    fa[i], fb[i] = prev_cur(cur)
+    aux[i] = s
+    i = idx["instruction"]
+    ep = solved[rng.integers(solved.size, size=i.size)] if i.size else i
+    fa[i], fb[i] = pool.ep_frame0[ep], pool.ep_frame0[ep] + pool.ep_len[ep]
+    i = idx["position"]
+    fa[i], fb[i] = prev_cur(rng.integers(pool.num_frames, size=i.size))
+    i = idx["timesteps"]
+    if i.size:
+        ep = multi[rng.integers(multi.size, size=i.size)]
+        gap = 1 + rng.integers(np.minimum(prompts.MAX_TIMESTEPS, pool.ep_len[ep]))
+        t0 = rng.integers(pool.ep_len[ep] - gap + 1)
+        fa[i] = pool.ep_frame0[ep] + t0
+        fb[i] = fa[i] + gap
+        aux[i] = gap
+    i = idx["success"]
+    if i.size:
+        yes = rng.random(i.size) < 0.5
+        yes = np.where(pos_frames.size == 0, False, np.where(neg_frames.size == 0, True, yes))
+        f = np.where(yes, pos_frames[rng.integers(max(pos_frames.size, 1), size=i.size)] if pos_frames.size else 0,
+                     neg_frames[rng.integers(max(neg_frames.size, 1), size=i.size)] if neg_frames.size else 0)
+        fa[i] = pool.ep_frame0[pool.frame_ep[f]]
+        fb[i] = f
+        aux[i] = yes
+    return Plan(task, fa, fb, aux)
+
+
+class CotrainLoader:
+    """Batches of the five co-training tasks from a generated dataset (see module docstring).
+
+    weights: {task: weight} over data.prompts.TASKS (missing tasks weigh 0). chunk: actions per
+    action target. effector_in_prompt: the action prompt carries the arm's grid cell.
+    pool_shards: shards decoded at a time; reuse: examples drawn per decoded frame;
+    skip_corrupt: warn and skip a damaged shard instead of raising CorruptShardError.
+    """
+
+    def __init__(self, data_dir: str | Path, weights: dict[str, float], batch_size: int, seed: int,
+                 split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, *,
+                 pool_shards: int = 4, reuse: float = 2.0, skip_corrupt: bool = False, prefetch: bool = True):
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}: expected one of {SPLITS}")
+        bad = sorted(set(weights) - set(prompts.TASKS))
+        if bad:
+            raise ValueError(f"unknown tasks {bad} in weights: expected keys from {prompts.TASKS}")
+        w = np.array([float(weights.get(t, 0.0)) for t in prompts.TASKS])
+        if np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
+            raise ValueError(f"task weights must be finite, non-negative and not all zero: {weights}")
+        if batch_size < 1 or chunk < 1 or pool_shards < 1 or reuse <= 0:
+            raise ValueError("batch_size, chunk, pool_shards and reuse must be positive")
+        self.root = Path(data_dir)
+        self.manifest = store.load_manifest(self.root)
+        self.weights, self.batch_size, self.seed, self.split = w, int(batch_size), int(seed), split
+        self.chunk, self.effector_in_prompt = int(chunk), bool(effector_in_prompt)
+        self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
+        self.hw = tuple(self.manifest["args"]["obs_size"])
+        self.shards = self._check_shards()
+        if not self.shards:
+            raise ValueError(f"{self.root} has no usable shards")
+        self._executor = cf.ThreadPoolExecutor(1) if prefetch else None
+        self._pending: dict[tuple[int, int], cf.Future] = {}
+        self._epoch, self._group, self._pos = 0, 0, 0
+        self._pool: Pool | None = None
+        self._plan: Plan | None = None
+        self._check_split_nonempty()
+
+    # ------------------------------------------------------------------ shards and groups
+
+    def _check_shards(self) -> list[int]:
+        m = self.manifest
+        listed = sorted(int(k) for k in m["shards"])
+        if len(listed) < m["num_shards"]:
+            warnings.warn(f"{self.root}: only {len(listed)} of {m['num_shards']} shards are complete; "
+                          f"finish it with `{store.generate_command(m['args'], self.root)}`", stacklevel=3)
+        ok = []
+        for k in listed:
+            p, e = store.shard_path(self.root, k), m["shards"][str(k)]
+            size = p.stat().st_size if p.exists() else None
+            if size != e["bytes"]:
+                why = "missing" if size is None else f"truncated or altered ({size} bytes, manifest says {e['bytes']})"
+                msg = f"shard {p} is {why}; {store.regenerate_hint(self.root, k, m)}"
+                if not self.skip_corrupt:
+                    raise store.CorruptShardError(msg)
+                warnings.warn(f"skipping: {msg}", stacklevel=3)
+                continue
+            ok.append(k)
+        return ok
+
+    def _check_split_nonempty(self) -> None:
+        n = sum(e["stored"] for e in self.manifest["shards"].values())
+        if n == 0:
+            raise ValueError(f"{self.root} stores no episodes")
+        args = self.manifest["args"]
+        any_in = any(is_val(i) == (self.split == "val") for k in self.shards
+                     for i in range(*store.shard_range(args, k)))
+        if not any_in:
+            raise ValueError(f"{self.root} has no {self.split!r} episodes (1 in {VAL_EVERY} episode "
+                             "indices go to val): generate more episodes")
+
+    def _order(self, epoch: int) -> list[int]:
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, SPLITS.index(self.split), epoch]))
+        return [self.shards[i] for i in rng.permutation(len(self.shards))]
+
+    def _groups(self) -> int:
+        return -(-len(self.shards) // self.pool_shards)
+
+    def _group_shards(self, epoch: int, group: int) -> list[int]:
+        return self._order(epoch)[group * self.pool_shards:(group + 1) * self.pool_shards]
+
+    def _load(self, epoch: int, group: int) -> tuple[Pool, Plan]:
+        shards = []
+        for k in self._group_shards(epoch, group):
+            try:
+                shards.append(store.read_shard(self.root, k, self.manifest["shards"][str(k)], self.manifest))
+            except store.CorruptShardError as e:
+                if not self.skip_corrupt:
+                    raise
+                warnings.warn(f"skipping: {e}", stacklevel=2)
+        pool = build_pool(shards, self.split, self.hw)
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, SPLITS.index(self.split), epoch, group, 1]))
+        plan = draw_plan(pool, self.weights, int(round(self.reuse * pool.num_frames)), rng)
+        return pool, plan
+
+    def _next_key(self, epoch: int, group: int) -> tuple[int, int]:
+        return (epoch, group + 1) if group + 1 < self._groups() else (epoch + 1, 0)
+
+    def _get(self, key: tuple[int, int]) -> tuple[Pool, Plan]:
+        fut = self._pending.pop(key, None)
+        result = fut.result() if fut is not None else self._load(*key)
+        for k in list(self._pending):  # stale prefetches (after a restore)
+            self._pending.pop(k).cancel()
+        if self._executor is not None:
+            nxt = self._next_key(*key)
+            self._pending[nxt] = self._executor.submit(self._load, *nxt)
+        return result
+
+    def _advance(self) -> None:
+        """Make the current plan non-exhausted, moving to the next group(s) as needed."""
+        empty_groups = 0
+        while self._plan is None or self._pos >= len(self._plan):
+            if self._plan is not None:
+                self._epoch, self._group = self._next_key(self._epoch, self._group)
+                self._pos = 0
+            self._pool, self._plan = self._get((self._epoch, self._group))
+            if len(self._plan) == 0:
+                empty_groups += 1
+                if empty_groups > self._groups():
+                    raise ValueError(f"{self.root}: no {self.split!r} examples for the weighted tasks")
+
+    # ------------------------------------------------------------------ examples
+
+    def _text(self, pool: Pool, task: int, fb: int, aux: int) -> tuple[str, str]:
+        name = prompts.TASKS[task]
+        ep = int(pool.frame_ep[fb])
+        instr = pool.instructions[ep]
+        if name == "action":
+            eff = pool.effector[fb].astype(np.float64) if self.effector_in_prompt else None
+            end = pool.ep_step0[ep] + pool.ep_len[ep]
+            bins = np.zeros((self.chunk, 2), np.int64)
+            take = min(self.chunk, int(end - aux))
+            bins[:take] = pool.action[aux:aux + take]
+            return prompts.action_prompt(instr, eff), codec.format_bins(bins)
+        if name == "instruction":
+            return prompts.instruction_prompt(), instr
+        if name == "position":
+            return prompts.position_prompt(), prompts.position_answer(pool.effector[fb].astype(np.float64))
+        if name == "timesteps":
+            return prompts.timesteps_prompt(), str(int(aux))
+        return prompts.success_prompt(instr), prompts.YES if aux else prompts.NO
+
+    def next_batch(self) -> dict:
+        B = self.batch_size
+        frames = np.empty((B, 2, *self.hw, 3), np.uint8)
+        prompt, target, task = [], [], []
+        filled = 0
+        while filled < B:
+            self._advance()
+            plan, pool = self._plan, self._pool
+            n = min(B - filled, len(plan) - self._pos)
+            sl = slice(self._pos, self._pos + n)
+            frames[filled:filled + n, 0] = pool.frames[plan.frame_a[sl]]
+            frames[filled:filled + n, 1] = pool.frames[plan.frame_b[sl]]
+            for t, fb, aux in zip(plan.task[sl].tolist(), plan.frame_b[sl].tolist(), plan.aux[sl].tolist(), strict=True):
+                p, y = self._text(pool, t, fb, aux)
+                prompt.append(p)
+                target.append(y)
+                task.append(prompts.TASKS[t])
+            self._pos += n
+            filled += n
+        return {"frames": frames, "prompt": prompt, "target": target, "task": task}
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        return self.next_batch()
+
+    # ------------------------------------------------------------------ resume
+
+    def _config(self) -> dict:
+        return {"data": self.manifest["fingerprint"], "weights": self.weights.tolist(), "batch_size": self.batch_size,
+                "seed": self.seed, "split": self.split, "chunk": self.chunk,
+                "effector_in_prompt": self.effector_in_prompt, "pool_shards": self.pool_shards,
+                "reuse": self.reuse, "shards": self.shards}
+
+    def state(self) -> dict:
+        """The stream position as JSON-able data (taken between batches)."""
+        return {"version": STATE_VERSION, "epoch": self._epoch, "group": self._group, "pos": self._pos,
+                "started": self._plan is not None, "config": self._config()}
+
+    def restore(self, state: dict) -> CotrainLoader:
+        """Continue from `state` (from a loader built with the same args over the same data)."""
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(f"loader state version {state.get('version')!r}, expected {STATE_VERSION}")
+        if state["config"] != self._config():
+            diff = sorted(k for k in state["config"] if state["config"][k] != self._config().get(k))
+            raise ValueError(f"loader state is from a different loader config or dataset (differs in {diff})")
+        self._epoch, self._group, self._pos = int(state["epoch"]), int(state["group"]), int(state["pos"])
+        self._pool, self._plan = (None, None)
+        if state["started"]:
+            self._pool, self._plan = self._get((self._epoch, self._group))
+        return self
+
+    def close(self) -> None:
+        if self._executor is not None:
+            for f in self._pending.values():
+                f.cancel()
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass

@@ -1,0 +1,415 @@
+"""The episode store: fixed-range shards of PNG frames and per-step arrays, plus a JSON manifest.
+
+Layout of a dataset directory DIR:
+
+    DIR/manifest.json           schema version, generation args, env config, code version,
+                                counts, and {shard name: entry with sha256}; see `new_manifest`
+    DIR/shards/shard-00000.npz  episodes [0, S), S = shard_size episode indices per shard
+    DIR/shards/shard-00001.npz  episodes [S, 2S), ...
+
+Shard k always holds the episode indices [k*S, (k+1)*S) (fewer stored when failed episodes are
+dropped), so slices generated on different machines (`--shards a:b`) union to one dataset.
+
+A shard is one `np.savez` archive (no pickle; strings are JSON in a 0-d unicode array):
+
+    meta          0-d str     JSON {"schema", "shard", "episodes": [start, stop], "fingerprint",
+                              "episodes_meta": [{"index", "seed", "family", "instruction",
+                              "success", "length", "names", "initial_state", "task"}, ...]}
+    png           uint8 (B,)  all frames, each a PNG (RGB, lossless) byte string, concatenated
+    png_offsets   int64 (F+1,) frame f is png[png_offsets[f]:png_offsets[f+1]]
+    ep_offsets    int64 (E+1,) episode e owns frames [ep_offsets[e], ep_offsets[e+1]): T_e + 1
+                              frames; its steps are [ep_offsets[e] - e, ep_offsets[e+1] - e - 1)
+    action        int8 (N, 2)  label bins per step (oracle action; the DAgger label when relabelled)
+    executed      float64 (N, 2) metres the env stepped; only in relabelled datasets (otherwise
+                              the executed action is exactly codec.from_bins(action))
+    effector      float32 (F, 2) effector position, metres, at each frame
+    effector_target float32 (F, 2) effector target, metres
+    success       bool (F,)   tasks.is_success at each frame
+    poses         float32 (F, K, 3) (x, y, angle) of each object in `names` order (metres,
+                              radians), NaN once it fell off; K = most objects of any episode
+
+F = total frames, N = F - E steps. Frames are PNG because replay must be bit for bit (lossless)
+and the flat-shaded renders compress about 10x; see README for sizes and decode speeds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import io
+import json
+import os
+import shlex
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+SCHEMA_VERSION = 1
+FORMAT = "langtable-episodes"
+MANIFEST = "manifest.json"
+SHARD_DIR = "shards"
+PNG_LEVEL = 3  # zlib level: 1 is ~10% larger and barely faster to write; decode speed is equal
+
+
+class CorruptShardError(RuntimeError):
+    """A shard is missing, truncated or fails its checksum; the message says how to regenerate it."""
+
+
+class ManifestError(RuntimeError):
+    """A manifest of another schema version or of different generation args."""
+
+
+def shard_name(k: int) -> str:
+    return f"shard-{k:05d}.npz"
+
+
+def shard_path(root: str | Path, k: int) -> Path:
+    return Path(root) / SHARD_DIR / shard_name(k)
+
+
+@dataclass
+class Episode:
+    """One stored episode of T steps. Arrays in metres/radians; frames RGB uint8."""
+
+    index: int  # episode index in the dataset (its seed derives from (dataset seed, index))
+    seed: int  # env reset seed
+    family: str
+    instruction: str
+    success: bool  # the episode ended in success
+    frames: np.ndarray  # uint8 (T+1, H, W, 3)
+    action: np.ndarray  # int8 (T, 2) label bins
+    effector: np.ndarray  # float32 (T+1, 2)
+    effector_target: np.ndarray  # float32 (T+1, 2)
+    success_flags: np.ndarray  # bool (T+1,)
+    names: list[str]  # object names, creation order
+    poses: np.ndarray  # float32 (T+1, len(names), 3), NaN when fallen
+    initial_state: dict  # env.get_state() at reset, for replay
+    task: dict = field(default_factory=dict)  # Task.to_dict()
+    executed: np.ndarray | None = None  # float64 (T, 2) metres, relabelled datasets only
+
+    @property
+    def length(self) -> int:
+        return int(self.action.shape[0])
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+def encode_frame(rgb: np.ndarray) -> np.ndarray:
+    """RGB uint8 (H, W, 3) -> PNG bytes as uint8 (n,)."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
+    if not ok:
+        raise RuntimeError("cv2.imencode failed to write a PNG")
+    return buf.reshape(-1)
+
+
+def decode_frame(buf: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """PNG bytes uint8 (n,) -> RGB uint8 (H, W, 3), written into `out` when given."""
+    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError("not a decodable PNG")
+    if out is None:
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out)
+    return out
+
+
+# ----------------------------------------------------------------------------- shards
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write bytes to a temporary name in the same directory, fsync, rename, fsync the directory."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def pack_shard(k: int, episode_range: tuple[int, int], episodes: list[Episode], fingerprint: str) -> bytes:
+    """Episodes -> the bytes of one shard archive (see the module docstring)."""
+    pngs, meta = [], []
+    ep_offsets = [0]
+    for ep in episodes:
+        if ep.frames.shape[0] != ep.length + 1:
+            raise ValueError(f"episode {ep.index}: {ep.frames.shape[0]} frames for {ep.length} steps")
+        pngs += [encode_frame(f) for f in ep.frames]
+        ep_offsets.append(ep_offsets[-1] + ep.length + 1)
+        meta.append({
+            "index": ep.index, "seed": ep.seed, "family": ep.family, "instruction": ep.instruction,
+            "success": bool(ep.success), "length": ep.length, "names": list(ep.names),
+            "initial_state": ep.initial_state, "task": ep.task,
+        })
+    sizes = np.array([0] + [p.size for p in pngs], dtype=np.int64)
+    n_obj = max([len(ep.names) for ep in episodes], default=0)
+
+    def cat(key: str, shape: tuple, dtype) -> np.ndarray:
+        parts = [np.asarray(getattr(ep, key), dtype=dtype).reshape(-1, *shape) for ep in episodes]
+        return np.concatenate(parts) if parts else np.zeros((0, *shape), dtype)
+
+    poses = np.full((int(ep_offsets[-1]), n_obj, 3), np.nan, np.float32)
+    for ep, start in zip(episodes, ep_offsets, strict=False):
+        poses[start:start + ep.length + 1, :len(ep.names)] = ep.poses
+    arrays = {
+        "meta": np.array(json.dumps({
+            "schema": SCHEMA_VERSION, "shard": k, "episodes": list(episode_range),
+            "fingerprint": fingerprint, "episodes_meta": meta,
+        })),
+        "png": np.concatenate(pngs) if pngs else np.zeros(0, np.uint8),
+        "png_offsets": np.cumsum(sizes),
+        "ep_offsets": np.array(ep_offsets, dtype=np.int64),
+        "action": cat("action", (2,), np.int8),
+        "effector": cat("effector", (2,), np.float32),
+        "effector_target": cat("effector_target", (2,), np.float32),
+        "success": cat("success_flags", (), bool).reshape(-1),
+        "poses": poses,
+    }
+    if any(ep.executed is not None for ep in episodes):
+        arrays["executed"] = cat("executed", (2,), np.float64)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)  # stored, not deflated: the PNG payload is already compressed
+    return buf.getvalue()
+
+
+def write_shard(root: str | Path, k: int, episode_range: tuple[int, int], episodes: list[Episode],
+                fingerprint: str) -> dict:
+    """Write shard k atomically; returns its manifest entry (sha256, sizes, counts)."""
+    data = pack_shard(k, episode_range, episodes, fingerprint)
+    atomic_write(shard_path(root, k), data)
+    return shard_entry(k, episode_range, data, [_ep_summary(ep) for ep in episodes])
+
+
+def _ep_summary(ep: Episode) -> dict:
+    return {"family": ep.family, "success": bool(ep.success), "length": ep.length}
+
+
+def shard_entry(k: int, episode_range: tuple[int, int], data: bytes, summaries: list[dict]) -> dict:
+    families: dict[str, int] = {}
+    for s in summaries:
+        families[s["family"]] = families.get(s["family"], 0) + 1
+    return {
+        "file": f"{SHARD_DIR}/{shard_name(k)}", "episodes": list(episode_range),
+        "stored": len(summaries), "successes": sum(s["success"] for s in summaries),
+        "steps": sum(s["length"] for s in summaries),
+        "frames": sum(s["length"] + 1 for s in summaries),
+        "families": families, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(),
+    }
+
+
+@dataclass
+class Shard:
+    """A loaded shard: its arrays (see module docstring) and the parsed meta JSON."""
+
+    path: Path
+    meta: dict
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def episodes_meta(self) -> list[dict]:
+        return self.meta["episodes_meta"]
+
+    def frame_range(self, e: int) -> tuple[int, int]:
+        off = self.arrays["ep_offsets"]
+        return int(off[e]), int(off[e + 1])
+
+    def step_range(self, e: int) -> tuple[int, int]:
+        a, b = self.frame_range(e)
+        return a - e, b - e - 1
+
+    def decode(self, frames: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Decode shard-local frame indices (n,) -> uint8 (n, H, W, 3) (into `out` if given)."""
+        png, off = self.arrays["png"], self.arrays["png_offsets"]
+        frames = np.asarray(frames, dtype=np.int64)
+        for i, f in enumerate(frames):
+            img = decode_frame(png[off[f]:off[f + 1]], None if out is None else out[i])
+            if out is None:
+                if i == 0:
+                    out = np.empty((len(frames), *img.shape), np.uint8)
+                out[i] = img
+        return out if out is not None else np.zeros((0, 0, 0, 3), np.uint8)
+
+    def episode(self, e: int) -> Episode:
+        """Shard-local episode e, frames decoded."""
+        m = self.episodes_meta[e]
+        fa, fb = self.frame_range(e)
+        sa, sb = self.step_range(e)
+        a = self.arrays
+        executed = a["executed"][sa:sb] if "executed" in a else None
+        return Episode(
+            index=m["index"], seed=m["seed"], family=m["family"], instruction=m["instruction"],
+            success=m["success"], frames=self.decode(np.arange(fa, fb)), action=a["action"][sa:sb],
+            effector=a["effector"][fa:fb], effector_target=a["effector_target"][fa:fb],
+            success_flags=a["success"][fa:fb], names=m["names"],
+            poses=a["poses"][fa:fb, :len(m["names"])], initial_state=m["initial_state"],
+            task=m["task"], executed=executed,
+        )
+
+
+def regenerate_hint(root: str | Path, k: int, manifest: dict | None) -> str:
+    """The shell command that regenerates shard k of this dataset."""
+    path = shard_path(root, k)
+    if manifest is None or "args" not in manifest:
+        return f"delete {path} and rerun the `langtable generate` command that made {root}"
+    cmd = generate_command(manifest["args"], root, shards=(k, k + 1))
+    return f"regenerate it with: rm -f {shlex.quote(str(path))} && {cmd}"
+
+
+def generate_command(args: dict, root: str | Path, shards: tuple[int, int] | None = None) -> str:
+    """The `langtable generate` command line of a manifest's args (`--workers` left out)."""
+    parts = ["langtable", "generate", "--out", str(root), "--episodes", str(args["episodes"]),
+             "--tasks", ",".join(args["tasks"]), "--blocks", args["blocks"], "--seed", str(args["seed"]),
+             "--obs-size", "x".join(map(str, args["obs_size"])), "--noise", repr(args["noise"]),
+             "--max-steps", str(args["max_steps"]), "--shard-size", str(args["shard_size"])]
+    if args.get("keep_failed"):
+        parts.append("--keep-failed")
+    if args.get("relabel_with"):
+        parts += ["--relabel-with", args["relabel_with"]]
+    if shards is not None:
+        parts += ["--shards", f"{shards[0]}:{shards[1]}"]
+    return shlex.join(parts)
+
+
+def read_shard(root: str | Path, k: int, entry: dict | None = None, manifest: dict | None = None) -> Shard:
+    """Load shard k, checking its sha256 against `entry`; CorruptShardError names the fix."""
+    path = shard_path(root, k)
+    hint = regenerate_hint(root, k, manifest)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise CorruptShardError(f"shard {path} is missing; {hint}") from None
+    if entry is not None:
+        if len(data) != entry["bytes"]:
+            raise CorruptShardError(
+                f"shard {path} is truncated or altered: {len(data)} bytes, manifest says {entry['bytes']}; {hint}")
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != entry["sha256"]:
+            raise CorruptShardError(f"shard {path} fails its sha256 checksum ({digest[:12]}... != "
+                                    f"{entry['sha256'][:12]}...); {hint}")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+        meta = json.loads(str(arrays.pop("meta")))
+    except Exception as e:  # zipfile/npy/JSON errors of a damaged file
+        raise CorruptShardError(f"shard {path} cannot be read ({type(e).__name__}: {e}); {hint}") from e
+    if meta.get("schema") != SCHEMA_VERSION:
+        raise ManifestError(f"shard {path} has schema version {meta.get('schema')}, this code reads "
+                            f"version {SCHEMA_VERSION}; regenerate the dataset with this code")
+    return Shard(path=path, meta=meta, arrays=arrays)
+
+
+# ----------------------------------------------------------------------------- manifest
+
+
+def manifest_path(root: str | Path) -> Path:
+    return Path(root) / MANIFEST
+
+
+def load_manifest(root: str | Path) -> dict:
+    """Read and schema-check DIR/manifest.json."""
+    path = manifest_path(root)
+    if not path.exists():
+        raise FileNotFoundError(f"no dataset at {root}: {path} does not exist (make one with `langtable generate`)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ManifestError(f"manifest {path} is not valid JSON: {e}") from e
+    check_schema(manifest, path)
+    return manifest
+
+
+def check_schema(manifest: dict, path: str | Path) -> None:
+    if manifest.get("format") != FORMAT or manifest.get("schema") != SCHEMA_VERSION:
+        raise ManifestError(
+            f"manifest {path} has format {manifest.get('format')!r} schema version "
+            f"{manifest.get('schema')!r}; this code reads {FORMAT!r} schema version {SCHEMA_VERSION}. "
+            "Regenerate the dataset with this code (or use the code version named in the manifest).")
+
+
+def fingerprint(args: dict) -> str:
+    """A short hash of the content-determining generation args."""
+    return hashlib.sha256(json.dumps(args, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def num_shards(args: dict) -> int:
+    return -(-args["episodes"] // args["shard_size"])
+
+
+def shard_range(args: dict, k: int) -> tuple[int, int]:
+    """Episode indices [start, stop) of shard k."""
+    s = args["shard_size"]
+    return k * s, min((k + 1) * s, args["episodes"])
+
+
+def new_manifest(args: dict, env_config: dict, code_version: dict) -> dict:
+    return {
+        "format": FORMAT, "schema": SCHEMA_VERSION, "args": args, "fingerprint": fingerprint(args),
+        "env_config": env_config, "code_version": code_version,
+        "seeds": {"seed": args["seed"], "episode_seed": "np.random.SeedSequence(seed, spawn_key=(episode, j)); "
+                  "j=0 env reset seed, j=1 oracle noise seed, j=2 task family, j=3 relabel policy"},
+        "num_shards": num_shards(args), "counts": {}, "shards": {},
+    }
+
+
+def summarize(manifest: dict) -> dict:
+    """Totals over the manifest's shards (recomputed, never trusted from an old write)."""
+    shards = manifest["shards"].values()
+    families: dict[str, int] = {}
+    for e in shards:
+        for f, n in e["families"].items():
+            families[f] = families.get(f, 0) + n
+    done = [shard_range(manifest["args"], int(k)) for k in manifest["shards"]]
+    return {
+        "shards_done": len(manifest["shards"]), "shards_total": manifest["num_shards"],
+        "episodes_attempted": sum(b - a for a, b in done), "episodes_total": manifest["args"]["episodes"],
+        "episodes_stored": sum(e["stored"] for e in shards), "successes": sum(e["successes"] for e in shards),
+        "steps": sum(e["steps"] for e in shards), "frames": sum(e["frames"] for e in shards),
+        "bytes": sum(e["bytes"] for e in shards), "families": dict(sorted(families.items())),
+    }
+
+
+@contextlib.contextmanager
+def manifest_lock(root: str | Path):
+    """Exclusive lock for read-modify-write of the manifest (several generators, one directory)."""
+    Path(root).mkdir(parents=True, exist_ok=True)
+    with open(Path(root) / ".manifest.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def write_manifest(root: str | Path, manifest: dict) -> None:
+    manifest = dict(manifest, counts=summarize(manifest))
+    manifest["shards"] = dict(sorted(manifest["shards"].items(), key=lambda kv: int(kv[0])))
+    atomic_write(manifest_path(root), (json.dumps(manifest, indent=1) + "\n").encode())
+
+
+def add_shards(root: str | Path, entries: dict[int, dict]) -> dict:
+    """Merge shard entries into the on-disk manifest under the lock; returns the new manifest."""
+    with manifest_lock(root):
+        manifest = load_manifest(root)
+        for k, e in entries.items():
+            manifest["shards"][str(k)] = e
+        write_manifest(root, manifest)
+    return manifest

@@ -1,0 +1,167 @@
+"""CotrainLoader on a synthetic dataset: well-formed examples per task, determinism, resume."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_data_store import make_dataset, synthetic_episode
+
+from data import prompts, store
+from data.loader import CotrainLoader, is_val
+from langtable import codec
+
+ALL = {t: 1.0 for t in prompts.TASKS}
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds")
+    make_dataset(root, episodes=80, shard_size=10)
+    return root
+
+
+def _episodes(n: int = 80) -> dict[str, store.Episode]:
+    return {f"push task {i}": synthetic_episode(i) for i in range(n)}
+
+
+def _instr(prompt: str) -> str:
+    for head in ("what action should the robot take to ", "did the robot "):
+        if head in prompt:
+            return prompt.split(head)[1].rsplit("? A:", 1)[0]
+    raise AssertionError(prompt)
+
+
+def _find(frame: np.ndarray, ep: store.Episode) -> int:
+    hits = [t for t in range(ep.length + 1) if np.array_equal(ep.frames[t], frame)]
+    assert len(hits) == 1
+    return hits[0]
+
+
+def test_examples_are_well_formed_and_true(ds):
+    eps = _episodes()
+    by_frame0 = {ep.frames[0].tobytes(): ep for ep in eps.values()}
+    loader = CotrainLoader(ds, ALL, batch_size=64, seed=1, pool_shards=2, prefetch=False)
+    seen = set()
+    for _ in range(10):
+        b = next(loader)
+        assert b["frames"].shape == (64, 2, 24, 32, 3) and b["frames"].dtype == np.uint8
+        assert len(b["prompt"]) == len(b["target"]) == len(b["task"]) == 64
+        for f, p, y, task in zip(b["frames"], b["prompt"], b["target"], b["task"], strict=True):
+            seen.add(task)
+            if task == "action":
+                ep = eps[_instr(p)]
+                assert p == prompts.action_prompt(ep.instruction)
+                t = _find(f[1], ep)
+                assert _find(f[0], ep) == max(t - 1, 0)
+                np.testing.assert_array_equal(codec.parse(y), ep.action[t])
+                assert ep.success
+            elif task == "instruction":
+                ep = eps[y]
+                assert p == prompts.instruction_prompt() and ep.success
+                assert np.array_equal(f[0], ep.frames[0]) and np.array_equal(f[1], ep.frames[-1])
+            elif task == "position":
+                ep = next(e for e in eps.values() if any(np.array_equal(f[1], x) for x in e.frames))
+                t = _find(f[1], ep)
+                assert p == prompts.position_prompt() and y == prompts.position_answer(ep.effector[t])
+                r, c = (int(v) for v in y.split(" "))
+                assert 0 <= r < prompts.POS_GRID and 0 <= c < prompts.POS_GRID
+            elif task == "timesteps":
+                ep = next(e for e in eps.values() if any(np.array_equal(f[0], x) for x in e.frames))
+                gap = _find(f[1], ep) - _find(f[0], ep)
+                assert p == prompts.timesteps_prompt() and y == str(gap)
+                assert 1 <= gap <= prompts.MAX_TIMESTEPS
+            else:
+                ep = eps[_instr(p)]
+                assert p == prompts.success_prompt(ep.instruction)
+                assert by_frame0[f[0].tobytes()] is ep
+                t = _find(f[1], ep)
+                assert t >= 1 and y == (prompts.YES if ep.success_flags[t] else prompts.NO)
+            assert not is_val(ep.index)
+    assert seen == set(prompts.TASKS)
+    loader.close()
+
+
+def test_success_task_is_balanced(ds):
+    loader = CotrainLoader(ds, {"success": 1.0}, batch_size=256, seed=0, prefetch=False)
+    ys = [y for _ in range(4) for y in next(loader)["target"]]
+    assert set(ys) == {prompts.YES, prompts.NO}
+    assert 0.4 < ys.count(prompts.YES) / len(ys) < 0.6
+
+
+def test_action_chunks_pad_with_zeros_at_the_episode_end(ds):
+    eps = _episodes()
+    loader = CotrainLoader(ds, {"action": 1.0}, batch_size=128, seed=0, chunk=4, prefetch=False)
+    padded = 0
+    b = next(loader)
+    for f, p, y in zip(b["frames"], b["prompt"], b["target"], strict=True):
+        ep = eps[_instr(p)]
+        t = _find(f[1], ep)
+        chunk = codec.parse(y, k=4)
+        want = np.zeros((4, 2), np.int64)
+        want[:min(4, ep.length - t)] = ep.action[t:t + 4]
+        np.testing.assert_array_equal(chunk, want)
+        padded += t + 4 > ep.length
+    assert padded > 0
+
+
+def test_effector_in_prompt(ds):
+    loader = CotrainLoader(ds, {"action": 1.0}, batch_size=16, seed=0, effector_in_prompt=True, prefetch=False)
+    assert all(p.startswith("Q: the arm is at ") for p in next(loader)["prompt"])
+
+
+def test_deterministic_given_seed_and_prefetch_invariant(ds):
+    def take(seed, prefetch, n=12):
+        loader = CotrainLoader(ds, ALL, batch_size=32, seed=seed, pool_shards=2, prefetch=prefetch)
+        out = [next(loader) for _ in range(n)]
+        loader.close()
+        return out
+
+    a, b, c = take(0, True), take(0, False), take(1, True)
+    for x, y in zip(a, b, strict=True):
+        assert x["prompt"] == y["prompt"] and x["target"] == y["target"]
+        np.testing.assert_array_equal(x["frames"], y["frames"])
+    assert [x["target"] for x in a] != [x["target"] for x in c]
+
+
+def test_resume_continues_the_same_stream(ds):
+    # pools of 2 shards (~170 frames x reuse 0.5 = ~85 examples per group, ~340 per epoch) and
+    # batches of 32: group and epoch boundaries are crossed, many batches span two groups.
+    kw = {"weights": ALL, "batch_size": 32, "seed": 3, "pool_shards": 2, "reuse": 0.5}
+    ref = CotrainLoader(ds, **kw)
+    stream = [next(ref) for _ in range(40)]
+    assert ref.state()["epoch"] >= 1
+    ref.close()
+    for cut in (0, 5, 17):
+        first = CotrainLoader(ds, **kw)
+        for _ in range(cut):
+            next(first)
+        state = json.loads(json.dumps(first.state()))
+        first.close()
+        resumed = CotrainLoader(ds, **kw).restore(state)
+        for want in stream[cut:cut + 8]:
+            got = next(resumed)
+            assert got["prompt"] == want["prompt"] and got["target"] == want["target"]
+            np.testing.assert_array_equal(got["frames"], want["frames"])
+        resumed.close()
+    other = CotrainLoader(ds, **{**kw, "batch_size": 16})
+    with pytest.raises(ValueError, match="batch_size"):
+        other.restore(state)
+
+
+def test_val_split_is_disjoint_and_hash_based(ds):
+    loader = CotrainLoader(ds, {"instruction": 1.0}, batch_size=64, seed=0, split="val", prefetch=False)
+    instrs = {y for _ in range(3) for y in next(loader)["target"]}
+    idx = {int(s.rsplit(" ", 1)[1]) for s in instrs}
+    assert idx and all(is_val(i) for i in idx)
+    assert 0.02 < np.mean([is_val(i) for i in range(20000)]) < 0.08
+
+
+def test_bad_arguments(ds):
+    with pytest.raises(ValueError, match="unknown tasks"):
+        CotrainLoader(ds, {"actions": 1.0}, 8, seed=0)
+    with pytest.raises(ValueError, match="split"):
+        CotrainLoader(ds, ALL, 8, seed=0, split="test")
+    with pytest.raises(ValueError, match="not all zero"):
+        CotrainLoader(ds, {"action": 0.0}, 8, seed=0)

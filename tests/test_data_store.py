@@ -1,0 +1,146 @@
+"""The episode store: round trips, checksums, corrupt shards, schema versions, no pickle.
+
+Uses synthetic episodes (no env needed); `make_dataset` is shared with test_data_loader.py.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from data import store
+from data.loader import CotrainLoader
+
+HW = (24, 32)
+NAMES = ["red_moon", "blue_cube", "green_star"]
+FAMILIES = ("block2block", "separate")
+
+
+def synthetic_episode(i: int, seed: int = 0, solved: bool | None = None) -> store.Episode:
+    """Episode i: T in 3..12 steps, frames with a moving square, unique instruction "task i"."""
+    rng = np.random.default_rng([seed, i])
+    T = int(rng.integers(3, 13))
+    solved = bool(rng.random() < 0.8) if solved is None else solved
+    frames = np.full((T + 1, *HW, 3), 230, np.uint8)
+    eff = (np.cumsum(rng.uniform(-0.01, 0.01, (T + 1, 2)), axis=0) + [0.37, 0.0]).astype(np.float32)
+    for t in range(T + 1):
+        r, c = int(3 + 15 * t / (T + 1)), int(rng.integers(0, HW[1] - 6))
+        cv2.rectangle(frames[t], (c, r), (c + 5, r + 5), (int(rng.integers(256)), 40, 200), -1)
+        frames[t, 0, 0] = (i % 256, t % 256, 7)  # make every frame unique
+    flags = np.zeros(T + 1, bool)
+    flags[-1] = solved
+    return store.Episode(
+        index=i, seed=1000 + i, family=FAMILIES[i % 2], instruction=f"push task {i}", success=solved,
+        frames=frames, action=rng.integers(-10, 11, (T, 2)).astype(np.int8), effector=eff,
+        effector_target=eff + np.float32(0.001), success_flags=flags, names=NAMES,
+        poses=rng.normal(size=(T + 1, 3, 3)).astype(np.float32), initial_state={"version": 1, "step": 0, "i": i},
+        task={"family": FAMILIES[i % 2]},
+    )
+
+
+def make_dataset(root: Path, episodes: int = 60, shard_size: int = 10, seed: int = 0) -> dict:
+    """A complete synthetic dataset in the store's format (manifest + shards)."""
+    args = {"episodes": episodes, "tasks": list(FAMILIES), "blocks": "block8", "seed": seed,
+            "keep_failed": True, "noise": 0.0, "obs_size": list(HW), "max_steps": 200,
+            "relabel_with": None, "shard_size": shard_size}
+    manifest = store.new_manifest(args, {"kwargs": {}}, {"langtable": "test", "git_commit": None})
+    store.write_manifest(root, manifest)
+    entries = {}
+    for k in range(store.num_shards(args)):
+        a, b = store.shard_range(args, k)
+        eps = [synthetic_episode(i, seed) for i in range(a, b)]
+        entries[k] = store.write_shard(root, k, (a, b), eps, manifest["fingerprint"])
+    return store.add_shards(root, entries)
+
+
+def test_shard_round_trip_is_lossless(tmp_path):
+    eps = [synthetic_episode(i) for i in range(5)]
+    entry = store.write_shard(tmp_path, 0, (0, 5), eps, "fp")
+    shard = store.read_shard(tmp_path, 0, entry)
+    assert entry["stored"] == 5 and entry["frames"] == sum(e.length + 1 for e in eps)
+    for e, ep in enumerate(eps):
+        back = shard.episode(e)
+        np.testing.assert_array_equal(back.frames, ep.frames)
+        np.testing.assert_array_equal(back.action, ep.action)
+        np.testing.assert_array_equal(back.effector, ep.effector)
+        np.testing.assert_array_equal(back.success_flags, ep.success_flags)
+        np.testing.assert_array_equal(back.poses, ep.poses)
+        assert (back.instruction, back.family, back.names, back.initial_state) == (
+            ep.instruction, ep.family, ep.names, ep.initial_state)
+        assert back.action.dtype == np.int8 and back.effector.dtype == np.float32
+
+
+def test_no_pickle_anywhere(tmp_path):
+    make_dataset(tmp_path, episodes=12, shard_size=6)
+    json.loads((tmp_path / store.MANIFEST).read_text())
+    for p in sorted((tmp_path / store.SHARD_DIR).glob("*.npz")):
+        with np.load(p, allow_pickle=False) as z:
+            for name in z.files:
+                assert z[name].dtype != object, (p, name)
+
+
+def test_truncated_shard_names_shard_and_command(tmp_path):
+    make_dataset(tmp_path, episodes=40, shard_size=10)
+    p = store.shard_path(tmp_path, 2)
+    p.write_bytes(p.read_bytes()[:-100])
+    with pytest.raises(store.CorruptShardError, match=r"shard-00002\.npz.*truncated.*langtable generate.*--shards 2:3"):
+        CotrainLoader(tmp_path, {"action": 1.0}, 4, seed=0)
+    with pytest.warns(UserWarning, match="skipping.*shard-00002"):
+        loader = CotrainLoader(tmp_path, {"action": 1.0}, 4, seed=0, skip_corrupt=True)
+    assert 2 not in loader.shards
+    next(loader)
+    loader.close()
+
+
+def test_checksum_failure_raises_or_skips(tmp_path):
+    make_dataset(tmp_path, episodes=20, shard_size=10)
+    p = store.shard_path(tmp_path, 1)
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, one flipped byte
+    p.write_bytes(bytes(data))
+    with pytest.raises(store.CorruptShardError, match=r"shard-00001\.npz fails its sha256.*--shards 1:2"):
+        store.read_shard(tmp_path, 1, json.loads((tmp_path / store.MANIFEST).read_text())["shards"]["1"],
+                         store.load_manifest(tmp_path))
+    kw = {"weights": {"position": 1.0}, "batch_size": 8, "seed": 0, "pool_shards": 1, "prefetch": False}
+    loader = CotrainLoader(tmp_path, **kw)
+    with pytest.raises(store.CorruptShardError, match="shard-00001"):
+        for _ in range(60):  # the stream reaches shard 1 within its first epoch
+            next(loader)
+    loader = CotrainLoader(tmp_path, **kw, skip_corrupt=True)
+    with pytest.warns(UserWarning, match="skipping.*shard-00001"):
+        for _ in range(60):
+            next(loader)
+
+
+def test_unreadable_shard_without_manifest_entry(tmp_path):
+    store.atomic_write(store.shard_path(tmp_path, 0), b"not a zip file")
+    with pytest.raises(store.CorruptShardError, match="shard-00000.npz cannot be read"):
+        store.read_shard(tmp_path, 0)
+    assert zipfile.is_zipfile(store.shard_path(tmp_path, 0)) is False
+
+
+def test_other_schema_version_is_refused(tmp_path):
+    make_dataset(tmp_path, episodes=10, shard_size=10)
+    m = json.loads((tmp_path / store.MANIFEST).read_text())
+    m["schema"] = store.SCHEMA_VERSION + 1
+    (tmp_path / store.MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(store.ManifestError, match=rf"schema version {store.SCHEMA_VERSION + 1}.*schema version {store.SCHEMA_VERSION}"):
+        CotrainLoader(tmp_path, {"action": 1.0}, 4, seed=0)
+
+
+def test_missing_manifest_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="langtable generate"):
+        store.load_manifest(tmp_path)
+
+
+def test_atomic_write_leaves_no_temp_files(tmp_path):
+    make_dataset(tmp_path, episodes=20, shard_size=10)
+    leftovers = [p.name for p in tmp_path.rglob("*") if p.name.endswith(".tmp")]
+    assert leftovers == []
+    c = store.load_manifest(tmp_path)["counts"]
+    assert c["shards_done"] == c["shards_total"] == 2 and c["episodes_stored"] == 20
