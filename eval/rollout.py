@@ -135,6 +135,9 @@ class EpisodeRecorder:
 
     def finish(self, frame: np.ndarray, result: EpisodeResult) -> None: ...
 
+    def abort(self) -> None:
+        """The episode will not finish (the run stopped): drop what was recorded."""
+
 
 @dataclass
 class _Slot:
@@ -162,12 +165,12 @@ def _batch_obs(slots: list[_Slot]) -> dict[str, Any]:
 class BatchRollout:
     """Runs episodes through `num_envs` env slots with one policy call per step for the batch.
 
-    `recorder(spec)` returns an EpisodeRecorder for the episodes to film, else None.
+    `recorder(spec, instruction)` returns an EpisodeRecorder for the episodes to film, else None.
     `stats` holds the throughput of the last `run`.
     """
 
     def __init__(self, policy: Any, env_cfg: EnvConfig, num_envs: int = 8,
-                 recorder: Callable[[EpisodeSpec], EpisodeRecorder | None] | None = None,
+                 recorder: Callable[[EpisodeSpec, str], EpisodeRecorder | None] | None = None,
                  progress: bool = True, desc: str = "eval"):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -183,7 +186,11 @@ class BatchRollout:
         self._slots: list[_Slot] = []
 
     def close(self) -> None:
+        """Close the envs; a video of an episode cut short is discarded."""
         for slot in self._slots:
+            if slot.recorder is not None:
+                slot.recorder.abort()
+                slot.recorder = None
             for env in slot.envs.values():
                 env.close()
         self._slots = []
@@ -196,7 +203,7 @@ class BatchRollout:
         slot.env, slot.spec, slot.obs, slot.steps = env, spec, obs, 0
         slot.instruction = str(obs["instruction"])
         slot.scene = state_sha(env.unwrapped.get_state())
-        slot.recorder = self.recorder(spec) if self.recorder is not None else None
+        slot.recorder = self.recorder(spec, slot.instruction) if self.recorder is not None else None
         slot.frame = env.unwrapped.render() if slot.recorder is not None else None
 
     def run(self, episodes: list[EpisodeSpec]) -> Iterator[EpisodeResult]:

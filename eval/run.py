@@ -21,16 +21,19 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue as queue_mod
 import shlex
 import subprocess
 import sys
 import time
-from dataclasses import asdict
+import traceback
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from eval import metrics
 from eval.policies import SPECS, check_checkpoint, make_policy, policy_config
-from eval.rollout import SPLITS, BatchRollout, EnvConfig, EpisodeSpec, episode_specs
+from eval.rollout import SPLITS, BatchRollout, EnvConfig, EpisodeSpec, RolloutStats, episode_specs
 
 SCHEMA = "langtable.eval/1"
 CONFIG_KEYS = ("policy", "split", "env", "policy_kw")  # must match on --resume
@@ -122,6 +125,104 @@ def video_path(out: Path, spec: EpisodeSpec) -> Path:
     return out / "videos" / f"{spec.family}_s{spec.seed}_e{spec.episode:03d}.mp4"
 
 
+@dataclass(frozen=True)
+class _Job:
+    """What a worker needs to rebuild the rollout in its own process (all picklable)."""
+
+    policy: str
+    policy_kw: dict
+    env_cfg: EnvConfig
+    num_envs: int
+    out: str
+    filmed: tuple  # keys of the episodes to film
+
+
+def _runner(job: _Job, policy, progress: bool = False, desc: str = "eval") -> BatchRollout:
+    filmed, out = set(job.filmed), Path(job.out)
+    recorder = None
+    if filmed:
+        from eval.video import EpisodeVideo
+
+        def recorder(spec: EpisodeSpec, instruction: str):
+            if spec.key not in filmed:
+                return None
+            return EpisodeVideo(video_path(out, spec), instruction, header=f"{spec.family}  ")
+
+    return BatchRollout(policy, job.env_cfg, num_envs=job.num_envs, recorder=recorder,
+                        progress=progress, desc=desc)
+
+
+def _worker(job: _Job, specs: list[EpisodeSpec], queue) -> None:
+    try:
+        runner = _runner(job, make_policy(job.policy, **job.policy_kw))
+        try:
+            for res in runner.run(specs):
+                queue.put(("episode", res.to_dict()))
+        finally:
+            runner.close()
+        queue.put(("done", runner.stats.to_dict()))
+    except BaseException:  # report it: the parent raises it
+        queue.put(("error", traceback.format_exc()))
+
+
+def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: RolloutStats,
+             progress: bool = True, desc: str = "eval") -> Iterator[dict]:
+    """Episode records of `todo` as they finish: in this process with `policy`, or spread over
+    `workers` spawned processes that each rebuild the policy from its spec. `stats` is filled
+    with the summed env steps and policy time and this call's wall time."""
+    t0 = time.perf_counter()
+    if workers == 1 or len(todo) <= 1:
+        runner = _runner(job, policy, progress, desc)
+        try:
+            for res in runner.run(todo):
+                yield res.to_dict()
+        finally:
+            runner.close()
+            stats.env_steps, stats.episodes = runner.stats.env_steps, runner.stats.episodes
+            stats.policy_calls, stats.policy_s = runner.stats.policy_calls, runner.stats.policy_s
+            stats.wall_s = time.perf_counter() - t0
+        return
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    ctx = mp.get_context("spawn")  # no fork: JAX and the env's state must not be shared
+    queue = ctx.Queue()
+    k = -(-len(todo) // workers)  # contiguous chunks keep a family together in a batch
+    chunks = [todo[i:i + k] for i in range(0, len(todo), k)]
+    procs = [ctx.Process(target=_worker, args=(job, c, queue), daemon=True) for c in chunks]
+    for p in procs:
+        p.start()
+    bar = tqdm(total=len(todo), desc=desc, disable=not progress, mininterval=1.0, leave=False)
+    running = len(procs)
+    try:
+        while running:
+            try:
+                kind, payload = queue.get(timeout=5)
+            except queue_mod.Empty:
+                if not any(p.is_alive() for p in procs):
+                    raise RuntimeError("eval workers exited without finishing their episodes") from None
+                continue
+            if kind == "episode":
+                bar.update(1)
+                yield payload
+            elif kind == "done":
+                running -= 1
+                stats.env_steps += payload["env_steps"]
+                stats.episodes += payload["episodes"]
+                stats.policy_calls += payload["policy_calls"]
+                stats.policy_s += payload["policy_s"]
+            else:
+                raise RuntimeError(f"an eval worker failed:\n{payload}")
+    finally:
+        bar.close()
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()
+        stats.wall_s = time.perf_counter() - t0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="langtable eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -136,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", type=int, default=0, metavar="K", help="film K episodes (+ grid video and GIF)")
     p.add_argument("--resume", action="store_true", help="keep the finished episodes in --out and run the rest")
     p.add_argument("--num-envs", type=int, default=16, help="envs stepped together per policy call")
+    p.add_argument("--workers", type=int, default=1, help="worker processes, each with --num-envs envs")
     p.add_argument("--policy-seed", type=int, default=0, help="seed of a stochastic policy (random, noisy oracle)")
     p.add_argument("--oracle-noise", type=float, default=0.0, help="oracle action noise std, metres")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -154,6 +256,8 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
         raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     if args.num_envs < 1:
         raise ValueError(f"--num-envs must be >= 1, got {args.num_envs}")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.video < 0:
         raise ValueError(f"--video must be >= 0, got {args.video}")
     if args.split not in SPLITS:
@@ -206,27 +310,17 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         log(f"resume: {sum(k in wanted for k in done)} finished episodes kept, {len(todo)} to run")
 
     filmed = {s.key: s for s in video_specs(families, args.episodes, args.video)}
-    recorder = None
-    if filmed:
-        from eval.video import EpisodeVideo
-
-        def recorder(spec: EpisodeSpec):
-            if spec.key not in filmed:
-                return None
-            return EpisodeVideo(video_path(out, spec), header=f"{spec.family}  ")
-
-    runner = BatchRollout(policy, env_cfg, num_envs=args.num_envs, recorder=recorder,
-                          progress=not args.no_progress, desc=f"eval {args.policy} {args.split}")
+    job = _Job(args.policy, kw, env_cfg, args.num_envs, str(out), tuple(filmed))
     episode_log = EpisodeLog(jsonl)
     t0 = time.perf_counter()
+    stats = RolloutStats()
     try:
-        for res in runner.run(todo):
-            rec = res.to_dict()
+        for rec in run_jobs(job, todo, args.workers, policy, stats, progress=not args.no_progress,
+                            desc=f"eval {args.policy} {args.split}"):
             episode_log.append(rec)
-            done[res.family, res.seed, res.episode] = rec
+            done[rec["family"], rec["seed"], rec["episode"]] = rec
     finally:
         episode_log.close()
-        runner.close()
     wall = time.perf_counter() - t0
 
     episodes = [done[s.key] for s in specs]
@@ -249,8 +343,8 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "summary": summary["families"],
         "overall": summary["overall"],
-        "throughput": {**runner.stats.to_dict(), "num_envs": args.num_envs, "episodes_run": len(todo),
-                       "total_s": wall},
+        "throughput": {**stats.to_dict(), "num_envs": args.num_envs, "workers": args.workers,
+                       "episodes_run": len(todo), "total_s": wall},
         "videos": videos,
         "episodes": episodes,
     }
@@ -263,10 +357,10 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
 
     plot_success([results], out / "success.png", labels=[f"{args.policy} ({args.split})"])
     log(table)
-    st = runner.stats
-    if st.env_steps:
-        log(f"\nthroughput: {st.env_steps} env steps in {st.wall_s:.1f} s = {st.steps_per_s:.0f} steps/s "
-            f"({args.num_envs} envs; policy {100 * st.policy_s / max(st.wall_s, 1e-9):.0f}% of the time)")
+    if stats.env_steps:
+        log(f"\nthroughput: {stats.env_steps} env steps in {stats.wall_s:.1f} s = {stats.steps_per_s:.0f} "
+            f"steps/s ({args.workers} worker(s) x {args.num_envs} envs; policy calls "
+            f"{100 * stats.policy_s / max(stats.wall_s * args.workers, 1e-9):.0f}% of the time)")
     log(f"wrote {out / 'results.json'}, {out / 'table.md'}, {out / 'success.png'}"
         + (f", {len(videos)} videos in {out / 'videos'}" if videos else ""))
     return results

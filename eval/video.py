@@ -19,6 +19,7 @@ from eval.rollout import EpisodeRecorder, EpisodeResult
 
 FPS = 10  # the env's control rate: one frame per step plays in real time
 MAX_WIDTH = 480  # pixels; larger render frames are scaled down
+BANNER_LINES = 2  # instruction lines under the frame (every frame of a video has the same size)
 GREEN, RED, WHITE, GREY = (60, 200, 90), (230, 70, 70), (255, 255, 255), (190, 190, 190)
 
 
@@ -162,11 +163,11 @@ def annotate(frame: np.ndarray, instruction: str, status: str, color=WHITE) -> n
         h, w = frame.shape[:2]
     scale = max(0.35, min(0.6, w / 800))
     line_h = int(28 * scale) + 6
-    lines = _wrap(instruction, w - 12, scale)[:2]
-    banner = np.full((line_h * (len(lines) + 1) + 6, w, 3), 24, dtype=np.uint8)
+    lines = _wrap(instruction, w - 12, scale)[:BANNER_LINES]
+    banner = np.full((line_h * (BANNER_LINES + 1) + 6, w, 3), 24, dtype=np.uint8)  # fixed height
     for k, line in enumerate(lines):
         cv2.putText(banner, line, (6, line_h * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, GREY, 1, cv2.LINE_AA)
-    cv2.putText(banner, status, (6, line_h * (len(lines) + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+    cv2.putText(banner, status, (6, line_h * (BANNER_LINES + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
     return np.concatenate([frame, banner], axis=0)
 
 
@@ -211,9 +212,8 @@ class EpisodeVideo(EpisodeRecorder):
 
     def finish(self, frame: np.ndarray, result: EpisodeResult) -> None:
         self.result = result
-        self.instruction = self.instruction or result.instruction
         text, color = outcome_text(result)
-        last = annotate(frame, self.instruction or result.instruction, self.header + text, color)
+        last = annotate(frame, self.instruction, self.header + text, color)
         for _ in range(self.hold):
             self._emit(last)
         self._writer.close()
