@@ -42,6 +42,7 @@ import json
 import os
 import shlex
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -186,8 +187,19 @@ def pack_shard(k: int, episode_range: tuple[int, int], episodes: list[Episode], 
     }
     if any(ep.executed is not None for ep in episodes):
         arrays["executed"] = cat("executed", (2,), np.float64)
+    return npz_bytes(arrays)
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """An .npz archive (np.load reads it) with fixed zip timestamps, so the same arrays give the
+    same bytes (and sha256) in any process on any machine. Stored, not deflated: the PNG payload
+    is already compressed."""
     buf = io.BytesIO()
-    np.savez(buf, **arrays)  # stored, not deflated: the PNG payload is already compressed
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, arr in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
     return buf.getvalue()
 
 

@@ -144,3 +144,10 @@ def test_atomic_write_leaves_no_temp_files(tmp_path):
     assert leftovers == []
     c = store.load_manifest(tmp_path)["counts"]
     assert c["shards_done"] == c["shards_total"] == 2 and c["episodes_stored"] == 20
+
+
+def test_same_episodes_give_the_same_shard_bytes():
+    eps = [synthetic_episode(i) for i in range(3)]
+    a = store.pack_shard(0, (0, 3), eps, "fp")
+    b = store.pack_shard(0, (0, 3), [synthetic_episode(i) for i in range(3)], "fp")
+    assert a == b  # fixed zip timestamps: identical sha256 across processes and machines

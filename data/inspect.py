@@ -1,0 +1,190 @@
+"""`langtable inspect DIR --out DIR2`: what a generated dataset holds, as numbers, plots and video.
+
+Writes to DIR2: summary.json (counts per family, success, episode-length percentiles, size),
+lengths.png (episode-length histogram per family), actions.png (the 21 x 21 histogram of stored
+action bins and each axis' marginal), contact_sheet.png (first and last frame of a few episodes
+with their instructions) and oracle.webm (a few episodes at 10 fps, VP8: browsers play it).
+Reads the shards' small arrays only (frames just for the sheet and the video).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from data import store
+from langtable import codec
+
+
+def scan(root: Path, manifest: dict) -> dict:
+    """Per-episode family, length, success and all action bins, from every listed shard."""
+    fams, lens, solved, actions = [], [], [], []
+    for k in sorted(int(k) for k in manifest["shards"]):
+        with np.load(store.shard_path(root, k), allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            actions.append(z["action"])
+        for m in meta["episodes_meta"]:
+            fams.append(m["family"])
+            lens.append(m["length"])
+            solved.append(m["success"])
+    return {"family": np.array(fams), "length": np.array(lens, np.int64), "success": np.array(solved, bool),
+            "action": np.concatenate(actions) if actions else np.zeros((0, 2), np.int8)}
+
+
+def summary(manifest: dict, s: dict) -> dict:
+    def pct(x: np.ndarray) -> dict:
+        if x.size == 0:
+            return {}
+        q = np.percentile(x, [0, 10, 50, 90, 100])
+        return {"min": int(q[0]), "p10": float(q[1]), "median": float(q[2]), "p90": float(q[3]),
+                "max": int(q[4]), "mean": float(x.mean())}
+
+    per = {}
+    for f in sorted(set(s["family"].tolist())):
+        m = s["family"] == f
+        per[f] = {"episodes": int(m.sum()), "success_rate": float(s["success"][m].mean()),
+                  "length": pct(s["length"][m])}
+    c = store.summarize(manifest)
+    return {"dir_counts": c, "episodes": int(s["length"].size), "per_family": per,
+            "length": pct(s["length"]), "bytes_per_episode": c["bytes"] / max(c["episodes_stored"], 1),
+            "bytes_per_frame": c["bytes"] / max(c["frames"], 1),
+            "zero_actions": float(np.mean(np.all(s["action"] == 0, axis=1))) if s["action"].size else 0.0}
+
+
+def plot_lengths(s: dict, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
+    bins = np.arange(0, max(int(s["length"].max(initial=1)), 1) + 6, 5)
+    fams = sorted(set(s["family"].tolist()))
+    ax.hist([s["length"][s["family"] == f] for f in fams], bins=bins, stacked=True, label=fams)
+    ax.set_xlabel("episode length (steps)")
+    ax.set_ylabel("episodes")
+    ax.legend(fontsize=7)
+    ax.set_title("episode lengths")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_actions(action: np.ndarray, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    edges = np.arange(-codec.N - 0.5, codec.N + 1)
+    h, _, _ = np.histogram2d(action[:, 0], action[:, 1], bins=[edges, edges])
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), dpi=110)
+    im = axes[0].imshow(np.log10(1 + h), origin="lower", extent=(edges[0], edges[-1], edges[0], edges[-1]))
+    axes[0].set_xlabel("Y bin")
+    axes[0].set_ylabel("X bin")
+    axes[0].set_title("log10(1 + count) of (X, Y)")
+    fig.colorbar(im, ax=axes[0])
+    for ax, j, name in ((axes[1], 0, "X"), (axes[2], 1, "Y")):
+        ax.bar(codec.VALUES, np.bincount(action[:, j].astype(np.int64) + codec.N, minlength=2 * codec.N + 1))
+        ax.set_yscale("log")
+        ax.set_xlabel(f"{name} bin ({codec.BIN * 1000:.0f} mm)")
+        ax.set_title(f"{name} marginal, {len(action)} steps")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def sample_episodes(root: Path, manifest: dict, n: int) -> list[store.Episode]:
+    """The first episode of up to n shards (spread over the dataset), frames decoded."""
+    ks = sorted(int(k) for k in manifest["shards"])
+    out = []
+    for k in ks[:: max(1, len(ks) // max(n, 1))]:
+        shard = store.read_shard(root, k, manifest["shards"][str(k)], manifest)
+        for e in range(len(shard.episodes_meta)):
+            if len(out) < n and (e == 0 or len(ks) < n):
+                out.append(shard.episode(e))
+    return out[:n]
+
+
+def contact_sheet(eps: list[store.Episode], path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    cols = 4
+    rows = -(-len(eps) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(cols * 3.6, rows * 1.75), dpi=110, squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, ep in zip(axes.flat, eps, strict=False):
+        gap = np.full((ep.frames.shape[1], 3, 3), 255, np.uint8)
+        ax.imshow(np.concatenate([ep.frames[0], gap, ep.frames[-1]], axis=1))
+        ax.set_title(f"#{ep.index} {ep.family} T={ep.length} {'ok' if ep.success else 'FAIL'}\n{ep.instruction}",
+                     fontsize=6)
+    fig.suptitle("first | last frame", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_video(eps: list[store.Episode], path: Path, scale: int = 4, fps: int = 10) -> None:
+    """Episodes one after another, upscaled, instruction overlaid; VP8 WebM."""
+    h, w = eps[0].frames.shape[1:3]
+    size = (w * scale, h * scale + 24)
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP80"), fps, size)
+    if not vw.isOpened():
+        raise RuntimeError("cv2.VideoWriter cannot write VP8 WebM here")
+    for ep in eps:
+        for t, f in enumerate(ep.frames):
+            img = np.full((size[1], size[0], 3), 255, np.uint8)
+            img[24:] = cv2.resize(f, (size[0], size[1] - 24), interpolation=cv2.INTER_NEAREST)
+            text = f"{ep.instruction}  t={t}" + ("  done" if ep.success_flags[t] else "")
+            cv2.putText(img, text, (4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+            vw.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    vw.release()
+
+
+def inspect(root: str | Path, out: str | Path, n_sheet: int = 12, n_video: int = 4) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    root, out = Path(root), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = store.load_manifest(root)
+    s = scan(root, manifest)
+    if s["length"].size == 0:
+        raise ValueError(f"{root} stores no episodes yet")
+    result = summary(manifest, s)
+    (out / "summary.json").write_text(json.dumps(result, indent=1) + "\n")
+    plot_lengths(s, out / "lengths.png")
+    plot_actions(s["action"], out / "actions.png")
+    eps = sample_episodes(root, manifest, max(n_sheet, n_video))
+    contact_sheet(eps[:n_sheet], out / "contact_sheet.png")
+    write_video(eps[:n_video], out / "oracle.webm")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="langtable inspect", description=__doc__.split("\n\n")[0])
+    p.add_argument("dir", help="dataset directory (made by langtable generate)")
+    p.add_argument("--out", default=None, help="where the plots go (default DIR/inspect)")
+    p.add_argument("--sheet", type=int, default=12, help="episodes on the contact sheet")
+    p.add_argument("--video", type=int, default=4, help="episodes in the video")
+    a = p.parse_args(argv)
+    out = a.out or str(Path(a.dir) / "inspect")
+    try:
+        r = inspect(a.dir, out, a.sheet, a.video)
+    except (ValueError, FileNotFoundError, store.ManifestError, store.CorruptShardError) as e:
+        print(f"langtable inspect: error: {e}", file=sys.stderr)
+        return 2
+    c = r["dir_counts"]
+    print(f"{a.dir}: {c['episodes_stored']} episodes ({c['shards_done']}/{c['shards_total']} shards), "
+          f"{c['frames']} frames, {c['bytes'] / 1e6:.1f} MB = {r['bytes_per_episode'] / 1e3:.1f} kB/episode, "
+          f"{r['bytes_per_frame'] / 1e3:.2f} kB/frame")
+    print(f"{'family':<30} {'episodes':>8} {'success':>8} {'median T':>8} {'p90 T':>6}")
+    for f, v in r["per_family"].items():
+        print(f"{f:<30} {v['episodes']:>8} {v['success_rate']:>8.1%} {v['length']['median']:>8.0f} "
+              f"{v['length']['p90']:>6.0f}")
+    print(f"wrote {out}/summary.json lengths.png actions.png contact_sheet.png oracle.webm")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""`langtable generate` end to end on tiny configs: resume after kill -9, replay, union of slices,
+args mismatch, failed episodes, DAgger relabelling, inspect."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import langtable
+from data import store
+from langtable import codec
+
+pytest.importorskip("langtable.env")  # the sim engineer's env; these tests need the real one
+from data import generate as gen  # noqa: E402
+from langtable.oracle import Oracle  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+CFG = gen.GenConfig(episodes=6, tasks=("block2block", "separate"), blocks="block4", seed=7,
+                    obs_size=(24, 32), shard_size=2, keep_failed=True, max_steps=60)
+CLI = ["--episodes", "6", "--tasks", "block2block,separate", "--blocks", "block4", "--seed", "7",
+       "--obs-size", "24x32", "--shard-size", "2", "--keep-failed", "--max-steps", "60", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("ref")
+    gen.generate(root, CFG, workers=1, progress=False)
+    return root
+
+
+def _shas(root: Path) -> dict:
+    return {k: e["sha256"] for k, e in store.load_manifest(root)["shards"].items()}
+
+
+def test_resume_after_kill_matches_uninterrupted_run(tmp_path, reference):
+    out = tmp_path / "ds"
+    proc = subprocess.Popen([sys.executable, "-m", "data.generate", "--out", str(out), "--workers", "2", *CLI],
+                            cwd=REPO, start_new_session=True, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while not list((out / store.SHARD_DIR).glob("shard-*.npz")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)  # the generator and its workers, mid-run
+    proc.wait()
+    proc.stderr.close()
+    done = sorted(p.name for p in (out / store.SHARD_DIR).glob("shard-*.npz"))
+    assert 1 <= len(done) < 3, done  # interrupted after the first shard landed
+    assert gen.main(["--out", str(out), "--workers", "1", *CLI]) == 0
+    assert _shas(out) == _shas(reference)
+    for k in range(3):
+        assert store.shard_path(out, k).read_bytes() == store.shard_path(reference, k).read_bytes()
+    c = store.load_manifest(out)["counts"]
+    assert c["episodes_stored"] == 6 and c["shards_done"] == 3
+    idx = [m["index"] for k in range(3) for m in store.read_shard(out, k).episodes_meta]
+    assert idx == list(range(6))  # none duplicated, none missing
+    assert not [p for p in out.rglob("*.tmp")]
+
+
+def test_replay_reproduces_stored_frames_and_states(reference):
+    shard = store.read_shard(reference, 0)
+    for e in range(len(shard.episodes_meta)):
+        ep = shard.episode(e)
+        env = gym.make(langtable.ENV_ID, **CFG.env_kwargs(ep.family))
+        obs, _ = env.reset(options={"state": ep.initial_state})
+        np.testing.assert_array_equal(obs["rgb"], ep.frames[0])
+        for t, bins in enumerate(ep.action):
+            obs, _, terminated, truncated, info = env.step(codec.from_bins(bins.astype(np.int64)))
+            np.testing.assert_array_equal(obs["rgb"], ep.frames[t + 1])
+            np.testing.assert_array_equal(obs["effector"].astype(np.float32), ep.effector[t + 1])
+            assert info["success"] == ep.success_flags[t + 1]
+        state = env.unwrapped.get_state()
+        got = np.array([[o["x"], o["y"], o["angle"]] for o in state["objects"]], np.float32)
+        on_table = ~np.isnan(ep.poses[-1, :, 0])
+        np.testing.assert_array_equal(got, ep.poses[-1][on_table])
+        assert terminated or truncated
+        env.close()
+
+
+def test_union_of_slices_is_the_same_dataset(tmp_path, reference):
+    a, b = tmp_path / "a", tmp_path / "b"
+    gen.generate(a, CFG, workers=1, shards="0:1", progress=False)
+    gen.generate(b, CFG, workers=1, shards="1:3", progress=False)
+    assert sorted(store.load_manifest(a)["shards"]) == ["0"]
+    for p in (b / store.SHARD_DIR).glob("shard-*.npz"):
+        shutil.copy(p, a / store.SHARD_DIR / p.name)
+    gen.generate(a, CFG, workers=1, progress=False)  # adopts the copied shards, generates nothing
+    assert _shas(a) == _shas(reference)
+
+
+def test_other_args_are_refused(reference, capsys):
+    argv = ["--out", str(reference), "--workers", "1", *CLI]
+    argv[argv.index("7")] = "8"  # --seed 8
+    assert gen.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "different args" in err and "seed: manifest 7 vs now 8" in err
+
+
+def test_failed_episodes_kept_only_when_asked(tmp_path):
+    short = gen.GenConfig(episodes=2, tasks=("block2block",), blocks="block4", obs_size=(24, 32), max_steps=2,
+                          shard_size=2)
+    m = gen.generate(tmp_path / "drop", short, progress=False)
+    assert m["counts"]["episodes_stored"] == 0
+    m = gen.generate(tmp_path / "keep", gen.GenConfig(**{**short.__dict__, "keep_failed": True}), progress=False)
+    assert m["counts"]["episodes_stored"] == 2 and m["counts"]["successes"] == 0
+    ep = store.read_shard(tmp_path / "keep", 0).episode(0)
+    assert ep.length == 2 and not ep.success_flags.any()
+
+
+def test_relabel_with_random_stores_oracle_labels(tmp_path):
+    cfg = gen.GenConfig(episodes=2, tasks=("block2block",), blocks="block4", obs_size=(24, 32), max_steps=8,
+                        shard_size=2, keep_failed=True, relabel_with="random")
+    gen.generate(tmp_path, cfg, progress=False)
+    ep = store.read_shard(tmp_path, 0).episode(0)
+    assert ep.executed is not None and ep.executed.shape == (ep.length, 2)
+    env = gym.make(langtable.ENV_ID, **cfg.env_kwargs(ep.family))
+    env.reset(options={"state": ep.initial_state})
+    oracle = Oracle(noise=0.0)
+    for t in range(ep.length):
+        np.testing.assert_array_equal(oracle.act(env.unwrapped.get_state()), ep.action[t])
+        obs, *_ = env.step(ep.executed[t])
+        np.testing.assert_array_equal(obs["rgb"], ep.frames[t + 1])
+    env.close()
+
+
+def test_inspect_writes_its_outputs(reference, tmp_path):
+    from data import inspect
+
+    assert inspect.main([str(reference), "--out", str(tmp_path), "--sheet", "4", "--video", "2"]) == 0
+    for name in ("summary.json", "lengths.png", "actions.png", "contact_sheet.png", "oracle.webm"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["episodes"] == 6 and set(s["per_family"]) <= {"block2block", "separate"}
