@@ -146,7 +146,7 @@ def _runner(job: _Job, policy, progress: bool = False, desc: str = "eval") -> Ba
         def recorder(spec: EpisodeSpec, instruction: str):
             if spec.key not in filmed:
                 return None
-            return EpisodeVideo(video_path(out, spec), instruction, header=f"{spec.family}  ")
+            return EpisodeVideo(video_path(out, spec), "", header=f"{spec.family}  ")  # render() shows the instruction
 
     return BatchRollout(policy, job.env_cfg, num_envs=job.num_envs, recorder=recorder,
                         progress=progress, desc=desc)

@@ -154,8 +154,8 @@ def _wrap(text: str, width_px: int, scale: float) -> list[str]:
 
 
 def annotate(frame: np.ndarray, instruction: str, status: str, color=WHITE) -> np.ndarray:
-    """The frame (scaled to at most MAX_WIDTH) above a dark banner with the instruction and a
-    status line (the step's action, or the outcome in `color`)."""
+    """The frame (scaled to at most MAX_WIDTH) above a dark banner with the instruction (if not
+    "") and a status line (the step's action, or the outcome in `color`)."""
     frame = np.asarray(frame, dtype=np.uint8)
     h, w = frame.shape[:2]
     if w > MAX_WIDTH:
@@ -164,10 +164,11 @@ def annotate(frame: np.ndarray, instruction: str, status: str, color=WHITE) -> n
     scale = max(0.35, min(0.6, w / 800))
     line_h = int(28 * scale) + 6
     lines = _wrap(instruction, w - 12, scale)[:BANNER_LINES]
-    banner = np.full((line_h * (BANNER_LINES + 1) + 6, w, 3), 24, dtype=np.uint8)  # fixed height
+    rows = BANNER_LINES if instruction else 0  # the height depends on nothing but `instruction` given
+    banner = np.full((line_h * (rows + 1) + 6, w, 3), 24, dtype=np.uint8)
     for k, line in enumerate(lines):
         cv2.putText(banner, line, (6, line_h * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, GREY, 1, cv2.LINE_AA)
-    cv2.putText(banner, status, (6, line_h * (BANNER_LINES + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+    cv2.putText(banner, status, (6, line_h * (rows + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
     return np.concatenate([frame, banner], axis=0)
 
 
@@ -187,7 +188,8 @@ class EpisodeVideo(EpisodeRecorder):
     """Films one episode: annotated frames streamed to `path`, thumbnails kept for a grid.
 
     Each frame shows the step index and the "X Y" action taken from it; the last frame shows
-    the outcome and is held for `hold_s` seconds.
+    the outcome and is held for `hold_s` seconds. `instruction` is drawn too unless "" (the
+    env's render() frames carry it already).
     """
 
     def __init__(self, path: str | Path, instruction: str = "", fps: float = FPS, hold_s: float = 1.0,

@@ -73,6 +73,21 @@ def test_vector_rollout_equals_single_env_rollouts(spec):
     single = [rollout(make_policy(spec), [s], CFG, num_envs=1, progress=False)[0] for s in specs]
     batched = rollout(make_policy(spec), specs, CFG, num_envs=4, progress=False)
     assert [r.to_dict() for r in batched] == [r.to_dict() for r in single]
+    if spec == "oracle":
+        assert len({r.steps for r in single}) > 1  # episodes ended at different steps
+
+
+def test_splits_set_the_env():
+    from eval.rollout import make_env
+
+    odd = make_env("block2block", EnvConfig.for_split("unseen_objects"))
+    odd.reset(seed=0)
+    names = {o["name"] for o in odd.unwrapped.get_state()["objects"]}
+    assert {"pen", "banana", "puck"} <= names
+    assert EnvConfig.for_split("unseen_instructions").instruction_split == "test"
+    assert EnvConfig.for_split("seen") == EnvConfig()
+    with pytest.raises(ValueError, match="unknown split"):
+        EnvConfig.for_split("train")
 
 
 def test_resume_keeps_finished_episodes(tmp_path):
