@@ -220,6 +220,8 @@ def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: Ro
             if p.is_alive():
                 p.terminate()
             p.join()
+        queue.close()
+        queue.join_thread()
         stats.wall_s = time.perf_counter() - t0
 
 

@@ -90,6 +90,13 @@ def test_splits_set_the_env():
         EnvConfig.for_split("train")
 
 
+def test_worker_processes_give_the_same_episodes(tmp_path):
+    _, one = _eval(tmp_path, name="one")
+    _, two = _eval(tmp_path, "--workers", "2", name="two")
+    assert two["throughput"]["workers"] == 2
+    assert two["episodes"] == one["episodes"]
+
+
 def test_resume_keeps_finished_episodes(tmp_path):
     out, first = _eval(tmp_path)
     lines = (out / "episodes.jsonl").read_bytes().splitlines(keepends=True)
