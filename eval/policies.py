@@ -7,6 +7,7 @@ list[str]) and `states` the scene states (env.unwrapped.get_state()) or None.
 
 Two optional extensions the rollout uses when a policy has them:
 - `needs_states = True`: the rollout collects the scene states (the oracle); otherwise None.
+  The state of a slot with no running episode is None (its action is dropped anyway).
 - `reset_slots(slots, seeds)`: reset only some batch slots, so a finished episode's slot takes
   the next episode at once (continuous batching). Without it the rollout runs in waves.
 `seeds` are the episodes' env seeds: a stochastic policy seeds each slot from its episode, so an
@@ -107,7 +108,8 @@ class OraclePolicy:
             raise ValueError("the oracle policy needs the scene states (states=None given)")
         if len(states) != len(self._oracles):
             raise ValueError(f"policy was reset for {len(self._oracles)} envs, got {len(states)} states")
-        bins = np.stack([o.act(s) for o, s in zip(self._oracles, states, strict=True)])
+        bins = np.stack([o.act(s) if s is not None else np.zeros(2, np.int64)  # None: an idle slot
+                         for o, s in zip(self._oracles, states, strict=True)])
         return codec.from_bins(bins)
 
 

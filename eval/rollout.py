@@ -6,8 +6,8 @@ env of the slot's current family. Each step it stacks the slots' observations, c
 once on the batch, and steps the slots whose episode is still running. Finished episodes are
 yielded as they end. A policy with `reset_slots` gets a new episode in a freed slot at once
 (continuous batching); any other policy runs in waves of `num_envs` episodes after `reset(n)`.
-Slots with no running episode show the policy their last observation and their action is
-dropped, so per-slot policy state never mixes two episodes.
+Slots with no running episode show the policy their last observation (and a None state) and
+their action is dropped, so per-slot policy state never mixes two episodes.
 """
 
 from __future__ import annotations
@@ -240,7 +240,9 @@ class BatchRollout:
                 if not active:
                     break
                 obs = _batch_obs(slots)
-                states = [s.env.unwrapped.get_state() for s in slots] if self._needs_states else None
+                states = None
+                if self._needs_states:  # an idle slot's state is None: a state policy need not act on it
+                    states = [s.env.unwrapped.get_state() if s.spec is not None else None for s in slots]
                 tp = time.perf_counter()
                 actions = np.asarray(self.policy(obs, states), dtype=np.float64)
                 self.stats.policy_s += time.perf_counter() - tp
