@@ -182,3 +182,19 @@ def test_gif_is_shrunk_under_the_limit(tmp_path):
     frames = [rng.integers(0, 255, (200, 300, 3), dtype=np.uint8) for _ in range(12)]
     path = write_gif(tmp_path / "noise.gif", frames, max_bytes=200_000)
     assert path.stat().st_size <= 200_000
+
+
+def test_plot_groups_several_results(tmp_path, capsys):
+    from eval import plot
+
+    a, _ = _eval(tmp_path, name="a")
+    b, _ = _eval(tmp_path, name="b", policy="random")
+    capsys.readouterr()
+    png = tmp_path / "both.png"
+    assert plot.main([str(a), str(b), "--out", str(png), "--labels", "oracle,random"]) == 0
+    text = capsys.readouterr().out
+    assert "| family | oracle | random |" in text and "| **mean** |" in text
+    assert png.stat().st_size > 1000
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path / "missing")])
+    assert "no eval results" in capsys.readouterr().err
