@@ -1,0 +1,283 @@
+"""`LanguageTableEnv`: the Language-Table tabletop as a Gymnasium environment.
+
+    env = gymnasium.make("langtable/LanguageTable-v0", task="block2block", blocks="block8")
+
+Observation (Dict): "rgb" uint8 (H, W, 3) top-down image (default 96 x 128, up to 180 x 320);
+"effector" float32 (2,) the pusher's centre, metres; "effector_target" float32 (2,) the
+commanded target, metres; "instruction" str.
+
+Action: Box(-0.05, 0.05, (2,), float32), metres: a delta added to the previous *target*
+(Language-Table semantics), then the target is clipped to the board. Each axis is first clipped
+to [-codec.ACTION_MAX, codec.ACTION_MAX]. float64 actions are used as given (no float32 cast),
+so `codec.decode(text)` replays bit for bit. A NaN/inf entry, a wrong shape or a non-numeric
+action raises ValueError naming the problem.
+
+Episode: terminated = success (Language-Table's rule for the family, tasks.is_success); reward
+1.0 on success else 0.0; truncated after `max_steps` control steps. An object whose centre leaves
+the board falls off: it is removed and listed in info["fallen"]; if it was the named (or the
+reference) object the task can no longer succeed. info: "success", "task" (family),
+"instruction", "fallen", "task_spec" (Task.to_dict()).
+
+Reset (Language-Table's placement): the effector starts uniformly inside the board shrunk by
+board.RESET_INSET; objects are placed uniformly in the same region with random yaw, each at
+least max(MIN_BLOCK_SPACING, r_i + r_j) from the others (r the bounding radius: footprints never
+overlap; Language-Table's 1.75 cm alone would let 4 cm blocks interpenetrate) and at least
+max(MIN_EFFECTOR_CLEARANCE, r + EFFECTOR_RADIUS) from the effector. Then tasks.sample_task poses
+the family; a layout that cannot pose it is resampled (up to MAX_LAYOUTS, then RuntimeError).
+odd_objects=True adds the pen, banana and puck; with probability ODD_NAMED_PROB the episode then
+insists that the named object be one of them (redrawing the task, then the layout), so most
+episodes test unseen object dynamics while some keep a block as the named object.
+
+State: `env.unwrapped.get_state()` is a JSON-serialisable dict (runs/CONTRACT.md) and
+`env.reset(options={"state": s})` restores it exactly: further steps are bit-identical (see
+physics.py for why that holds in pymunk).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from langtable import board, codec, objects, physics, render, tasks
+
+STATE_VERSION = 1
+MAX_LAYOUTS = 200  # layouts tried before reset gives up on posing the task
+MAX_PLACEMENT_TRIES = 200  # draws per object before the whole layout is redrawn
+ODD_NAMED_PROB = 0.8  # odd_objects=True: chance that the named object must be an odd object
+ODD_TASK_DRAWS = 8  # task draws per layout when an odd named object is required
+INSTRUCTION_MAX_LEN = 256
+INSTRUCTION_CHARSET = "".join(chr(i) for i in range(32, 127))  # printable ASCII
+RENDER_UPSCALE = 4  # render() draws at this multiple of the observation size
+EFFECTOR_MARGIN = 0.05  # m: the effector observation box extends this far past the board
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Constructor arguments of LanguageTableEnv (see the module docstring)."""
+
+    task: str = "all"  # one of tasks.FAMILIES or "all" (a family drawn uniformly per episode)
+    blocks: str = "block8"  # one of objects.MODES
+    obs_size: tuple[int, int] = render.DEFAULT_SIZE  # (H, W) pixels
+    max_steps: int = 200
+    odd_objects: bool = False
+    instruction_split: str = "train"  # "train" or "test" phrasings
+    block_split: str = "train"  # nchoosek: "train" or held-out "test" block subsets
+
+    def __post_init__(self):
+        if self.task != "all" and self.task not in tasks.FAMILIES:
+            raise ValueError(f"unknown task {self.task!r}: expected 'all' or one of {tasks.FAMILIES}")
+        if self.blocks not in objects.MODES:
+            raise ValueError(f"unknown block mode {self.blocks!r}: expected one of {objects.MODES}")
+        size = tuple(int(v) for v in self.obs_size)
+        if len(size) != 2 or not (16 <= size[0] <= render.MAX_SIZE[0] and 16 <= size[1] <= render.MAX_SIZE[1]):
+            raise ValueError(f"obs_size must be (H, W) with 16 <= H <= {render.MAX_SIZE[0]} and "
+                             f"16 <= W <= {render.MAX_SIZE[1]}, got {self.obs_size!r}")
+        object.__setattr__(self, "obs_size", size)
+        if int(self.max_steps) < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps!r}")
+        for name in ("instruction_split", "block_split"):
+            if getattr(self, name) not in ("train", "test"):
+                raise ValueError(f"{name} must be 'train' or 'test', got {getattr(self, name)!r}")
+
+
+def positions(state: dict) -> dict[str, np.ndarray]:
+    """On-table object centres of a scene state: {name: float64 (2,) metres}."""
+    return {o["name"]: np.array([o["x"], o["y"]], dtype=np.float64) for o in state["objects"]}
+
+
+def sample_layout(names: tuple[str, ...], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Language-Table placement: (effector (2,), poses (n, 3) x, y, yaw) for objects `names`."""
+    lo, hi = board.BOUNDS[0] + board.RESET_INSET, board.BOUNDS[1] - board.RESET_INSET
+    radii = [objects.ALL_OBJECTS[n].radius for n in names]
+    for _ in range(MAX_LAYOUTS):
+        effector = rng.uniform(lo, hi)
+        placed: list[np.ndarray] = []
+        for r in radii:
+            for _ in range(MAX_PLACEMENT_TRIES):
+                xy = rng.uniform(lo, hi)
+                if np.linalg.norm(xy - effector) < max(board.MIN_EFFECTOR_CLEARANCE, r + board.EFFECTOR_RADIUS):
+                    continue
+                if all(np.linalg.norm(xy - q) >= max(board.MIN_BLOCK_SPACING, r + radii[j])
+                       for j, q in enumerate(placed)):
+                    placed.append(xy)
+                    break
+            else:
+                break
+        if len(placed) == len(names):
+            yaw = rng.uniform(-math.pi, math.pi, size=len(names))
+            poses = np.concatenate([np.array(placed).reshape(-1, 2), yaw[:, None]], axis=1)
+            return effector, poses
+    raise RuntimeError(f"could not place {len(names)} objects without overlap in {MAX_LAYOUTS} layouts")
+
+
+def _check_action(action) -> np.ndarray:
+    a = np.asarray(action)
+    if a.shape != (2,):
+        raise ValueError(f"action must have shape (2,) (dx, dy in metres), got shape {a.shape}")
+    if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise ValueError(f"action must be numeric, got dtype {a.dtype}")
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action contains NaN or inf: {a.tolist()}")
+    return a
+
+
+class LanguageTableEnv(gym.Env):
+    """Language-Table in pymunk + OpenCV. Constructor kwargs: EnvConfig's fields + render_mode."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, task: str = "all", blocks: str = "block8",
+                 obs_size: tuple[int, int] = render.DEFAULT_SIZE, max_steps: int = 200,
+                 odd_objects: bool = False, instruction_split: str = "train",
+                 block_split: str = "train", render_mode: str | None = None):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"unsupported render_mode {render_mode!r}: expected one of "
+                             f"{self.metadata['render_modes']} or None")
+        self.config = EnvConfig(task, blocks, tuple(obs_size), int(max_steps), bool(odd_objects),
+                                instruction_split, block_split)
+        self.render_mode = render_mode
+        h, w = self.config.obs_size
+        # float32 bounds that still contain every float64 board point once cast
+        lo = np.nextafter(board.BOUNDS[0].astype(np.float32), np.float32(-np.inf))
+        hi = np.nextafter(board.BOUNDS[1].astype(np.float32), np.float32(np.inf))
+        self.observation_space = spaces.Dict({
+            "rgb": spaces.Box(0, 255, (h, w, 3), np.uint8),
+            "effector": spaces.Box(lo - EFFECTOR_MARGIN, hi + EFFECTOR_MARGIN, (2,), np.float32),
+            "effector_target": spaces.Box(lo, hi, (2,), np.float32),
+            "instruction": spaces.Text(INSTRUCTION_MAX_LEN, min_length=1, charset=INSTRUCTION_CHARSET),
+        })
+        self.action_space = spaces.Box(-codec.ACTION_MAX, codec.ACTION_MAX, (2,), np.float32)
+        self._renderer = render.Renderer((h, w))
+        self._big_renderer: render.Renderer | None = None
+        self._scene: physics.Scene | None = None
+        self.task: tasks.Task | None = None
+        self._step = 0
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options and options.get("state") is not None:
+            self._restore(options["state"])
+        else:
+            self._new_episode(self.np_random)
+        return self._obs(), self._info(self._success())
+
+    def _new_episode(self, rng: np.random.Generator) -> None:
+        cfg = self.config
+        family = cfg.task if cfg.task != "all" else tasks.FAMILIES[int(rng.integers(len(tasks.FAMILIES)))]
+        names = tuple(objects.sample_blocks(cfg.blocks, rng, cfg.block_split))
+        want_odd = False
+        if cfg.odd_objects:
+            names += tuple(objects.ODD_OBJECTS)
+            want_odd = bool(rng.random() < ODD_NAMED_PROB)
+        for attempt in range(MAX_LAYOUTS):
+            effector, poses = sample_layout(names, rng)
+            xy = {n: poses[i, :2].copy() for i, n in enumerate(names)}
+            # an odd named object is insisted on for the first half of the layouts only
+            insist = want_odd and attempt < MAX_LAYOUTS // 2
+            for _ in range(ODD_TASK_DRAWS if insist else 1):
+                task = tasks.sample_task(family, xy, rng, cfg.instruction_split)
+                if task is None or not insist or objects.ALL_OBJECTS[task.block].odd:
+                    break
+            if task is not None and (not insist or objects.ALL_OBJECTS[task.block].odd):
+                break
+        else:
+            raise RuntimeError(f"could not pose a {family!r} task with blocks {cfg.blocks!r} "
+                               f"({len(names)} objects) in {MAX_LAYOUTS} layouts")
+        zeros = np.zeros_like(poses)
+        self._scene = physics.Scene(physics.SceneState(names, poses, zeros, effector, np.zeros(2), effector))
+        self.task = task
+        self._step = 0
+
+    def step(self, action):
+        if self._scene is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.clip(_check_action(action), -codec.ACTION_MAX, codec.ACTION_MAX)
+        target = board.clip(self._scene.target + a)
+        fallen = self._scene.step(target)
+        if fallen:
+            self._scene = self._scene.without(fallen)
+        self._step += 1
+        success = self._success()
+        truncated = self._step >= self.config.max_steps
+        return self._obs(), float(success), success, truncated, self._info(success)
+
+    def _success(self) -> bool:
+        return bool(tasks.is_success(self.task, self.positions()))
+
+    def _obs(self) -> dict:
+        s = self._scene
+        return {
+            "rgb": self._renderer.draw(s.names, s.poses(), s.effector),
+            "effector": s.effector.astype(np.float32),
+            "effector_target": s.target.astype(np.float32),
+            "instruction": self.task.instruction,
+        }
+
+    def _info(self, success: bool) -> dict:
+        return {"success": success, "task": self.task.family, "instruction": self.task.instruction,
+                "fallen": list(self._scene.fallen), "task_spec": self.task.to_dict()}
+
+    # ------------------------------------------------------------------ state
+    def positions(self) -> dict[str, np.ndarray]:
+        """On-table object centres {name: float64 (2,) metres}, creation order."""
+        poses = self._scene.poses()
+        return {n: poses[i, :2].copy() for i, n in enumerate(self._scene.names)}
+
+    def get_state(self) -> dict:
+        """The scene as a JSON-serialisable dict (runs/CONTRACT.md); reset(options={"state": s})
+        restores it exactly."""
+        s = self._scene.state()
+        objs = [{"name": n, "x": float(p[0]), "y": float(p[1]), "angle": float(p[2]),
+                 "vx": float(v[0]), "vy": float(v[1]), "w": float(v[2])}
+                for n, p, v in zip(s.names, s.poses, s.velocities, strict=True)]
+        config = {**asdict(self.config), "obs_size": list(self.config.obs_size),
+                  "dt": physics.DT, "substeps": physics.SUBSTEPS}
+        return {
+            "version": STATE_VERSION, "objects": objs, "fallen": list(s.fallen),
+            "effector": [float(v) for v in s.effector], "effector_vel": [float(v) for v in s.effector_vel],
+            "effector_target": [float(v) for v in s.target], "task": self.task.to_dict(),
+            "step": int(self._step), "config": config,
+        }
+
+    def _restore(self, state: dict) -> None:
+        if not isinstance(state, dict):
+            raise ValueError(f"state must be a dict from get_state(), got {type(state).__name__}")
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(f"unsupported state version {state.get('version')!r}: expected {STATE_VERSION}")
+        required = ("objects", "fallen", "effector", "effector_vel", "effector_target", "task", "step")
+        if missing := [k for k in required if k not in state]:
+            raise ValueError(f"state is missing {missing}")
+        objs = state["objects"]
+        keys = ("x", "y", "angle", "vx", "vy", "w")
+        for o in objs:
+            if o.get("name") not in objects.ALL_OBJECTS:
+                raise ValueError(f"state names an unknown object {o.get('name')!r}")
+            if any(k not in o for k in keys):
+                raise ValueError(f"state object {o['name']!r} needs keys {keys}")
+        nums = np.array([[float(o[k]) for k in keys] for o in objs], dtype=np.float64).reshape(-1, 6)
+        vecs = [np.array(state[k], dtype=np.float64) for k in ("effector", "effector_vel", "effector_target")]
+        if not np.all(np.isfinite(nums)) or any(v.shape != (2,) or not np.all(np.isfinite(v)) for v in vecs):
+            raise ValueError("state holds non-finite or malformed numbers")
+        names = tuple(o["name"] for o in objs)
+        if len(set(names)) != len(names):
+            raise ValueError(f"state lists an object twice: {names}")
+        self._scene = physics.Scene(physics.SceneState(
+            names, nums[:, :3], nums[:, 3:], vecs[0], vecs[1], vecs[2], fallen=list(state["fallen"])))
+        self.task = tasks.Task.from_dict(state["task"])
+        self._step = int(state["step"])
+
+    # ------------------------------------------------------------------ rendering
+    def render(self) -> np.ndarray:
+        """A frame RENDER_UPSCALE times the observation size with the instruction below it."""
+        if self._big_renderer is None:
+            h, w = self.config.obs_size
+            self._big_renderer = render.Renderer((h * RENDER_UPSCALE, w * RENDER_UPSCALE))
+        s = self._scene
+        frame = self._big_renderer.draw(s.names, s.poses(), s.effector)
+        return render.annotate(frame, self.task.instruction)
