@@ -3,9 +3,9 @@
 Prints, measured in the same run on the same shards:
 - the loader's steady-state examples/s (batches from a decoded pool, the next group decoding in
   a background thread), and its cold start (first batch: manifest, checksum, first decode);
-- the reference: a naive loader that decodes both PNG frames of every example on demand (what a
-  per-frame video/PNG dataset does without a pool), and the ratio;
-- the PNG decode rate (frames/s), which bounds the pool's refill rate;
+- the reference: a naive loader that decodes both frames of every example on demand (what a
+  per-frame video/image dataset does without a pool), and the ratio;
+- the frame decode rate (frames/s, one core), which bounds the pool's refill rate;
 - the ratio to the training step's consumption (--train-rate, examples/s; ~1,000 for the small
   model per issue 4), the goal being >= 10x.
 """
@@ -40,7 +40,7 @@ def bench_loader(root: str, batch_size: int, seconds: float, **kw) -> dict:
 
 
 def bench_naive(root: str, batch_size: int, seconds: float) -> dict:
-    """Per example: pick an episode and step, decode its two PNG frames, build the action example."""
+    """Per example: pick an episode and step, decode its two frames, build the action example."""
     manifest = store.load_manifest(root)
     k = sorted(int(k) for k in manifest["shards"])[0]
     shard = store.read_shard(root, k, manifest["shards"][str(k)], manifest)
@@ -63,12 +63,12 @@ def bench_decode(root: str, frames: int = 3000) -> dict:
     manifest = store.load_manifest(root)
     k = sorted(int(k) for k in manifest["shards"])[0]
     shard = store.read_shard(root, k, manifest["shards"][str(k)], manifest)
-    idx = np.arange(min(frames, len(shard.arrays["png_offsets"]) - 1))
+    n_all = len(shard.arrays["frame_offsets"]) - 1
+    idx = np.arange(min(frames, n_all))
     t0 = time.perf_counter()
     shard.decode(idx)
     dt = time.perf_counter() - t0
-    return {"frames_per_s": len(idx) / dt, "png_bytes_per_frame": shard.arrays["png"].size / len(idx)
-            if len(idx) == len(shard.arrays["png_offsets"]) - 1 else None}
+    return {"frames_per_s": len(idx) / dt, "bytes_per_frame": shard.arrays["frames_z"].size / n_all}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, store.ManifestError, store.CorruptShardError) as e:
         print(f"langtable bench-data: error: {e}", file=sys.stderr)
         return 2
-    print(f"PNG decode: {dec['frames_per_s']:,.0f} frames/s (one core)")
+    print(f"frame decode: {dec['frames_per_s']:,.0f} frames/s (one core), {dec['bytes_per_frame']:,.0f} B/frame stored")
     print(f"naive loader (decode 2 frames per example): {naive['examples_per_s']:,.0f} examples/s")
     print(f"CotrainLoader (pool {a.pool_shards} shards = {fast['pool_mb']:.0f} MB decoded, reuse {a.reuse}, "
           f"batch {a.batch_size}): {fast['examples_per_s']:,.0f} examples/s "

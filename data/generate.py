@@ -30,11 +30,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from langtable.env import positions
 
 import langtable
 from data import store
 from langtable import codec, tasks
+from langtable.env import positions
 from langtable.oracle import Oracle
 
 DEFAULT_SHARD_SIZE = 100
@@ -230,6 +230,7 @@ def open_dataset(root: Path, cfg: GenConfig) -> dict:
     """Create DIR/manifest.json, or check that the existing one has the same args."""
     args = cfg.to_args()
     with store.manifest_lock(root):
+        store.remove_stale_temps(root)
         if store.manifest_path(root).exists():
             manifest = store.load_manifest(root)
             if manifest["args"] != args:

@@ -1,4 +1,4 @@
-"""The episode store: fixed-range shards of PNG frames and per-step arrays, plus a JSON manifest.
+"""The episode store: fixed-range shards of zlib-compressed frames and per-step arrays, plus a JSON manifest.
 
 Layout of a dataset directory DIR:
 
@@ -12,11 +12,12 @@ dropped), so slices generated on different machines (`--shards a:b`) union to on
 
 A shard is one `np.savez` archive (no pickle; strings are JSON in a 0-d unicode array):
 
-    meta          0-d str     JSON {"schema", "shard", "episodes": [start, stop], "fingerprint",
+    meta          0-d str     JSON {"schema", "shard", "episodes": [start, stop], "fingerprint", "frame_shape",
                               "episodes_meta": [{"index", "seed", "family", "instruction",
                               "success", "length", "names", "initial_state", "task"}, ...]}
-    png           uint8 (B,)  all frames, each a PNG (RGB, lossless) byte string, concatenated
-    png_offsets   int64 (F+1,) frame f is png[png_offsets[f]:png_offsets[f+1]]
+    frames_z      uint8 (B,)  all frames, each zlib.compress(rgb.tobytes(), 1) of an RGB uint8
+                              (H, W, 3) frame (lossless), concatenated
+    frame_offsets int64 (F+1,) frame f is frames_z[frame_offsets[f]:frame_offsets[f+1]]
     ep_offsets    int64 (E+1,) episode e owns frames [ep_offsets[e], ep_offsets[e+1]): T_e + 1
                               frames; its steps are [ep_offsets[e] - e, ep_offsets[e+1] - e - 1)
     action        int8 (N, 2)  label bins per step (oracle action; the DAgger label when relabelled)
@@ -28,8 +29,12 @@ A shard is one `np.savez` archive (no pickle; strings are JSON in a 0-d unicode 
     poses         float32 (F, K, 3) (x, y, angle) of each object in `names` order (metres,
                               radians), NaN once it fell off; K = most objects of any episode
 
-F = total frames, N = F - E steps. Frames are PNG because replay must be bit for bit (lossless)
-and the flat-shaded renders compress about 10x; see README for sizes and decode speeds.
+F = total frames, N = F - E steps. Frames are lossless because replay must be bit for bit.
+Measured on env frames at 96 x 128 (37 KB raw), one core: zlib level 1 of the raw pixels gives
+1.95 KB/frame, 73 us to encode, 45 us to decode; OpenCV PNG (level 1-3, default or RLE strategy)
+2.3-2.7 KB, 220-430 us to encode, 90-150 us to decode (PNG's per-row filters buy nothing on
+flat-shaded renders). Encoding is generation's largest single cost, decoding the loader's, so
+raw zlib it is; JPEG was never needed (the size goal holds losslessly).
 """
 
 from __future__ import annotations
@@ -43,17 +48,17 @@ import os
 import shlex
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 SCHEMA_VERSION = 1
 FORMAT = "langtable-episodes"
 MANIFEST = "manifest.json"
 SHARD_DIR = "shards"
-PNG_LEVEL = 3  # zlib level: 1 is ~10% larger and barely faster to write; decode speed is equal
+ZLIB_LEVEL = 1  # level 3: 2% smaller, same speed; level 6: 12% smaller, 2x slower to encode
 
 
 class CorruptShardError(RuntimeError):
@@ -101,21 +106,21 @@ class Episode:
 
 
 def encode_frame(rgb: np.ndarray) -> np.ndarray:
-    """RGB uint8 (H, W, 3) -> PNG bytes as uint8 (n,)."""
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
-    if not ok:
-        raise RuntimeError("cv2.imencode failed to write a PNG")
-    return buf.reshape(-1)
+    """RGB uint8 (H, W, 3) -> compressed bytes as uint8 (n,)."""
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    return np.frombuffer(zlib.compress(rgb.tobytes(), ZLIB_LEVEL), np.uint8)
 
 
-def decode_frame(buf: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """PNG bytes uint8 (n,) -> RGB uint8 (H, W, 3), written into `out` when given."""
-    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError("not a decodable PNG")
+def decode_frame(buf: np.ndarray, shape: tuple[int, int, int], out: np.ndarray | None = None) -> np.ndarray:
+    """Compressed bytes uint8 (n,) -> RGB uint8 `shape` (H, W, 3), written into `out` when given.
+    zlib releases the GIL, so a background thread decodes alongside the main one."""
+    raw = zlib.decompress(buf)
+    if len(raw) != int(np.prod(shape)):
+        raise ValueError(f"frame decodes to {len(raw)} bytes, expected {shape}")
+    img = np.frombuffer(raw, np.uint8).reshape(shape)
     if out is None:
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out)
+        return img.copy()
+    out[...] = img
     return out
 
 
@@ -133,7 +138,7 @@ def _fsync_dir(path: Path) -> None:
 def atomic_write(path: Path, data: bytes) -> None:
     """Write bytes to a temporary name in the same directory, fsync, rename, fsync the directory."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -147,21 +152,39 @@ def atomic_write(path: Path, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
+def remove_stale_temps(root: str | Path) -> list[Path]:
+    """Delete temporary files left by killed writers (their pid, in the name, is gone)."""
+    removed = []
+    for p in [*Path(root).glob(".*.tmp"), *(Path(root) / SHARD_DIR).glob(".*.tmp")]:
+        try:
+            pid = int(p.name.split(".")[-3])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            p.unlink(missing_ok=True)
+            removed.append(p)
+        except (ValueError, IndexError, PermissionError):
+            continue  # not ours, or a live process of another user
+    return removed
+
+
 def pack_shard(k: int, episode_range: tuple[int, int], episodes: list[Episode], fingerprint: str) -> bytes:
     """Episodes -> the bytes of one shard archive (see the module docstring)."""
-    pngs, meta = [], []
+    blobs, meta = [], []
     ep_offsets = [0]
     for ep in episodes:
         if ep.frames.shape[0] != ep.length + 1:
             raise ValueError(f"episode {ep.index}: {ep.frames.shape[0]} frames for {ep.length} steps")
-        pngs += [encode_frame(f) for f in ep.frames]
+        blobs += [encode_frame(f) for f in ep.frames]
         ep_offsets.append(ep_offsets[-1] + ep.length + 1)
         meta.append({
             "index": ep.index, "seed": ep.seed, "family": ep.family, "instruction": ep.instruction,
             "success": bool(ep.success), "length": ep.length, "names": list(ep.names),
             "initial_state": ep.initial_state, "task": ep.task,
         })
-    sizes = np.array([0] + [p.size for p in pngs], dtype=np.int64)
+    sizes = np.array([0] + [p.size for p in blobs], dtype=np.int64)
+    shapes = {tuple(ep.frames.shape[1:]) for ep in episodes}
+    if len(shapes) > 1:
+        raise ValueError(f"episodes of one shard must share a frame shape, got {sorted(shapes)}")
     n_obj = max([len(ep.names) for ep in episodes], default=0)
 
     def cat(key: str, shape: tuple, dtype) -> np.ndarray:
@@ -174,10 +197,11 @@ def pack_shard(k: int, episode_range: tuple[int, int], episodes: list[Episode], 
     arrays = {
         "meta": np.array(json.dumps({
             "schema": SCHEMA_VERSION, "shard": k, "episodes": list(episode_range),
-            "fingerprint": fingerprint, "episodes_meta": meta,
+            "fingerprint": fingerprint, "frame_shape": list(shapes.pop()) if shapes else None,
+            "episodes_meta": meta,
         })),
-        "png": np.concatenate(pngs) if pngs else np.zeros(0, np.uint8),
-        "png_offsets": np.cumsum(sizes),
+        "frames_z": np.concatenate(blobs) if blobs else np.zeros(0, np.uint8),
+        "frame_offsets": np.cumsum(sizes),
         "ep_offsets": np.array(ep_offsets, dtype=np.int64),
         "action": cat("action", (2,), np.int8),
         "effector": cat("effector", (2,), np.float32),
@@ -192,7 +216,7 @@ def pack_shard(k: int, episode_range: tuple[int, int], episodes: list[Episode], 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     """An .npz archive (np.load reads it) with fixed zip timestamps, so the same arrays give the
-    same bytes (and sha256) in any process on any machine. Stored, not deflated: the PNG payload
+    same bytes (and sha256) in any process on any machine. Stored, not deflated: the frame payload
     is already compressed."""
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
@@ -250,15 +274,17 @@ class Shard:
 
     def decode(self, frames: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Decode shard-local frame indices (n,) -> uint8 (n, H, W, 3) (into `out` if given)."""
-        png, off = self.arrays["png"], self.arrays["png_offsets"]
+        blob, off = self.arrays["frames_z"], self.arrays["frame_offsets"]
+        shape = tuple(self.meta["frame_shape"] or (0, 0, 3))
         frames = np.asarray(frames, dtype=np.int64)
-        for i, f in enumerate(frames):
-            img = decode_frame(png[off[f]:off[f + 1]], None if out is None else out[i])
-            if out is None:
-                if i == 0:
-                    out = np.empty((len(frames), *img.shape), np.uint8)
-                out[i] = img
-        return out if out is not None else np.zeros((0, 0, 0, 3), np.uint8)
+        if out is None:
+            out = np.empty((len(frames), *shape), np.uint8)
+        for i, f in enumerate(frames.tolist()):
+            try:
+                decode_frame(blob[off[f]:off[f + 1]], shape, out[i])
+            except (zlib.error, ValueError) as e:
+                raise CorruptShardError(f"shard {self.path}: frame {f} does not decode ({e})") from e
+        return out
 
     def episode(self, e: int) -> Episode:
         """Shard-local episode e, frames decoded."""
@@ -411,10 +437,12 @@ def manifest_lock(root: str | Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def write_manifest(root: str | Path, manifest: dict) -> None:
-    manifest = dict(manifest, counts=summarize(manifest))
+def write_manifest(root: str | Path, manifest: dict) -> dict:
+    """Refresh `counts`, sort the shard entries and write atomically; returns the manifest."""
     manifest["shards"] = dict(sorted(manifest["shards"].items(), key=lambda kv: int(kv[0])))
+    manifest["counts"] = summarize(manifest)
     atomic_write(manifest_path(root), (json.dumps(manifest, indent=1) + "\n").encode())
+    return manifest
 
 
 def add_shards(root: str | Path, entries: dict[int, dict]) -> dict:

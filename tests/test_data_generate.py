@@ -25,9 +25,9 @@ from data import generate as gen  # noqa: E402
 from langtable.oracle import Oracle  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-CFG = gen.GenConfig(episodes=6, tasks=("block2block", "separate"), blocks="block4", seed=7,
+CFG = gen.GenConfig(episodes=8, tasks=("block2block", "separate"), blocks="block4", seed=7,
                     obs_size=(24, 32), shard_size=2, keep_failed=True, max_steps=60)
-CLI = ["--episodes", "6", "--tasks", "block2block,separate", "--blocks", "block4", "--seed", "7",
+CLI = ["--episodes", "8", "--tasks", "block2block,separate", "--blocks", "block4", "--seed", "7",
        "--obs-size", "24x32", "--shard-size", "2", "--keep-failed", "--max-steps", "60", "--quiet"]
 
 
@@ -51,17 +51,18 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path, reference):
         time.sleep(0.02)
     os.killpg(proc.pid, signal.SIGKILL)  # the generator and its workers, mid-run
     proc.wait()
+    err = proc.stderr.read().decode()[-2000:]
     proc.stderr.close()
     done = sorted(p.name for p in (out / store.SHARD_DIR).glob("shard-*.npz"))
-    assert 1 <= len(done) < 3, done  # interrupted after the first shard landed
+    assert 1 <= len(done) < 4, (done, err)  # interrupted after the first shard landed
     assert gen.main(["--out", str(out), "--workers", "1", *CLI]) == 0
     assert _shas(out) == _shas(reference)
-    for k in range(3):
+    for k in range(4):
         assert store.shard_path(out, k).read_bytes() == store.shard_path(reference, k).read_bytes()
     c = store.load_manifest(out)["counts"]
-    assert c["episodes_stored"] == 6 and c["shards_done"] == 3
-    idx = [m["index"] for k in range(3) for m in store.read_shard(out, k).episodes_meta]
-    assert idx == list(range(6))  # none duplicated, none missing
+    assert c["episodes_stored"] == 8 and c["shards_done"] == 4
+    idx = [m["index"] for k in range(4) for m in store.read_shard(out, k).episodes_meta]
+    assert idx == list(range(8))  # none duplicated, none missing
     assert not [p for p in out.rglob("*.tmp")]
 
 
@@ -88,7 +89,7 @@ def test_replay_reproduces_stored_frames_and_states(reference):
 def test_union_of_slices_is_the_same_dataset(tmp_path, reference):
     a, b = tmp_path / "a", tmp_path / "b"
     gen.generate(a, CFG, workers=1, shards="0:1", progress=False)
-    gen.generate(b, CFG, workers=1, shards="1:3", progress=False)
+    gen.generate(b, CFG, workers=1, shards="1:4", progress=False)
     assert sorted(store.load_manifest(a)["shards"]) == ["0"]
     for p in (b / store.SHARD_DIR).glob("shard-*.npz"):
         shutil.copy(p, a / store.SHARD_DIR / p.name)
@@ -138,4 +139,4 @@ def test_inspect_writes_its_outputs(reference, tmp_path):
     for name in ("summary.json", "lengths.png", "actions.png", "contact_sheet.png", "oracle.webm"):
         assert (tmp_path / name).stat().st_size > 0, name
     s = json.loads((tmp_path / "summary.json").read_text())
-    assert s["episodes"] == 6 and set(s["per_family"]) <= {"block2block", "separate"}
+    assert s["episodes"] == 8 and set(s["per_family"]) <= {"block2block", "separate"}
