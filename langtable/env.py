@@ -14,9 +14,13 @@ action raises ValueError naming the problem.
 
 Episode: terminated = success (Language-Table's rule for the family, tasks.is_success); reward
 1.0 on success else 0.0; truncated after `max_steps` control steps. An object whose centre leaves
-the board falls off: it is removed and listed in info["fallen"]; if it was the named (or the
-reference) object the task can no longer succeed. info: "success", "task" (family),
-"instruction", "fallen", "task_spec" (Task.to_dict()).
+the board falls off: it is removed and listed in info["fallen"] (every object fallen so far this
+episode); if it was the named (or the reference) object the task can no longer succeed. info:
+"success", "task" (family), "instruction", "fallen", "task_spec" (Task.to_dict()).
+
+Vector envs: `gymnasium.make_vec(..., vectorization_mode="sync")` works as is; for "async" pass
+vector_kwargs={"shared_memory": False}: gymnasium 1.x reads Text observations out of shared
+memory only once, at construction, so the instructions would come back blank.
 
 Reset (Language-Table's placement): the effector starts uniformly inside the board shrunk by
 board.RESET_INSET; objects are placed uniformly in the same region with random yaw, each at

@@ -69,7 +69,12 @@ PUSHER_MAX_CORRECTION = 1.0  # m/s, fastest catch-up when the pusher lags its co
 PUSHER_ERROR_BIAS = (1.0 - 0.3) ** (1.0 / DT)  # 30% of the lag is corrected per substep
 PUSHER_FRICTION = 1.0  # contact friction factor (pymunk multiplies: pusher-block = block's)
 
+_POSE_COLUMNS = [1, 2, 0]  # x, y, angle out of a batch record (angle, x, y, vx, vy, w)
 _FIELDS = batch.BodyFields.ANGLE | batch.BodyFields.POSITION | batch.BodyFields.VELOCITY | batch.BodyFields.ANGULAR_VELOCITY
+_LAYOUT = batch.get_body_layout(_FIELDS)
+if [_LAYOUT[f][0] for f in (batch.BodyFields.ANGLE, batch.BodyFields.POSITION, batch.BodyFields.VELOCITY,
+                            batch.BodyFields.ANGULAR_VELOCITY)] != [0, 1, 3, 5]:
+    raise ImportError("pymunk.batch packs body records differently than physics.py expects")
 
 
 @dataclass(frozen=True)
@@ -285,7 +290,7 @@ class Scene:
         self.target = target.copy()
         self._read()
         xy = self._data[: len(self.names), 1:3]
-        out = ~board.inside(xy)
+        out = ((xy < board.BOUNDS[0]) | (xy > board.BOUNDS[1])).any(axis=1)
         return [n for n, o in zip(self.names, out, strict=True) if o] if out.any() else []
 
     def _read(self) -> None:
@@ -300,8 +305,7 @@ class Scene:
 
     def poses(self) -> np.ndarray:
         """(n, 3) float64: x, y (centre of mass, m) and angle (rad) of each on-table object."""
-        d = self._data[: len(self.names)]
-        return np.stack([d[:, 1], d[:, 2], d[:, 0]], axis=1)
+        return self._data[: len(self.names)][:, _POSE_COLUMNS]
 
     def velocities(self) -> np.ndarray:
         """(n, 3) float64: vx, vy (m/s) and w (rad/s) of each on-table object."""
