@@ -1,0 +1,100 @@
+"""`langtable bench-oracle`: the scripted oracle's success per task family, in parallel.
+
+    langtable bench-oracle --episodes 200 --blocks block8 --workers 2
+
+Episode i of family f uses env seed i (so runs are comparable); prints a markdown table with
+success rate, a Wilson 95% interval and the median episode length (steps), and the env
+steps/s with the oracle in the loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from langtable import codec
+from langtable.tasks import FAMILIES
+
+
+def run_episodes(family: str, blocks: str, seeds: list[int], max_steps: int) -> list[tuple[bool, int]]:
+    """Roll the oracle out on env seeds; returns (success, steps) per episode."""
+    import gymnasium as gym
+
+    import langtable
+    from langtable.oracle import Oracle
+
+    env = gym.make(langtable.ENV_ID, task=family, blocks=blocks, max_steps=max_steps)
+    oracle = Oracle()
+    out = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        info, steps, done = {"success": False}, 0, False
+        while not done and steps < max_steps:
+            action = codec.from_bins(oracle.act(env.unwrapped.get_state()))
+            _, _, terminated, truncated, info = env.step(action)
+            steps += 1
+            done = terminated or truncated
+        out.append((bool(info["success"]), steps))
+    env.close()
+    return out
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion k/n."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return centre - half, centre + half
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="langtable bench-oracle", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=200, help="episodes per family")
+    ap.add_argument("--blocks", default="block8")
+    ap.add_argument("--tasks", default="all", help="comma-separated families or 'all'")
+    ap.add_argument("--max-steps", type=int, default=200)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    families = FAMILIES if args.tasks == "all" else tuple(args.tasks.split(","))
+    for f in families:
+        if f not in FAMILIES:
+            ap.error(f"unknown task family {f!r}: expected one of {', '.join(FAMILIES)}")
+    if args.episodes < 1:
+        ap.error("--episodes must be at least 1")
+
+    chunk = max(1, math.ceil(args.episodes / (4 * args.workers)))
+    jobs = [(f, list(range(s, min(s + chunk, args.episodes)))) for f in families for s in range(0, args.episodes, chunk)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.workers) as pool:
+        futures = [(f, pool.submit(run_episodes, f, args.blocks, seeds, args.max_steps)) for f, seeds in jobs]
+        results: dict[str, list[tuple[bool, int]]] = {f: [] for f in families}
+        for f, fut in futures:
+            results[f] += fut.result()
+    elapsed = time.perf_counter() - t0
+
+    print(f"oracle, {args.blocks}, {args.episodes} episodes per family, at most {args.max_steps} steps\n")
+    print("| family | success | 95% CI | median steps |")
+    print("|---|---|---|---|")
+    total_steps = 0
+    for f in families:
+        ok = [s for s, _ in results[f]]
+        steps = [n for _, n in results[f]]
+        total_steps += sum(steps)
+        lo, hi = wilson(sum(ok), len(ok))
+        print(f"| {f} | {100 * np.mean(ok):.1f}% ({sum(ok)}/{len(ok)}) | {100 * lo:.1f}-{100 * hi:.1f}% | {np.median(steps):.0f} |")
+    all_ok = [s for f in families for s, _ in results[f]]
+    print(f"| **mean** | {100 * np.mean(all_ok):.1f}% | | |")
+    print(f"\n{total_steps} env steps in {elapsed:.1f} s with {args.workers} workers: {total_steps / elapsed:.0f} steps/s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
