@@ -8,8 +8,9 @@ list[str]) and `states` the scene states (env.unwrapped.get_state()) or None.
 Two optional extensions the rollout uses when a policy has them:
 - `needs_states = True`: the rollout collects the scene states (the oracle); otherwise None.
   The state of a slot with no running episode is None (its action is dropped anyway).
-- `reset_slots(slots, seeds)`: reset only some batch slots, so a finished episode's slot takes
-  the next episode at once (continuous batching). Without it the rollout runs in waves.
+- `reset_slots(slots, seeds)` (or model.policy's `reset_env(i)`): reset only some batch slots,
+  so a finished episode's slot takes the next episode at once (continuous batching). Without
+  either the rollout runs in waves.
 `seeds` are the episodes' env seeds: a stochastic policy seeds each slot from its episode, so an
 episode's actions do not depend on the batch it ran in.
 """
@@ -17,6 +18,7 @@ episode's actions do not depend on the batch it ran in.
 from __future__ import annotations
 
 import inspect
+import json
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -149,6 +151,8 @@ def policy_config(policy: Any, spec: str) -> dict:
     """The policy's config as JSON-able data, for the results file."""
     cfg = getattr(policy, "config", None)
     if cfg is None:
+        cfg = getattr(policy, "cfg", None)  # model.policy.VLAPolicy: its VLAConfig
+    if cfg is None:
         out: dict = {}
     elif isinstance(cfg, dict):
         out = dict(cfg)
@@ -156,8 +160,16 @@ def policy_config(policy: Any, spec: str) -> dict:
         out = {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}
     else:
         out = {"repr": repr(cfg)}
+    out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in out.items()}
     out = {k: (v if isinstance(v, (int, float, str, bool, type(None), list, dict)) else repr(v)) for k, v in out.items()}
-    return {"spec": spec, "class": type(policy).__name__, **out}
+    res = {"spec": spec, "class": type(policy).__name__, **out}
+    manifest = Path(spec) / "manifest.json"
+    if spec not in SPECS and manifest.is_file():  # an exported checkpoint names its params' hash
+        try:
+            res["manifest"] = json.loads(manifest.read_text())
+        except ValueError:
+            pass
+    return res
 
 
 def _accepts_seeds(fn) -> bool:
@@ -165,6 +177,15 @@ def _accepts_seeds(fn) -> bool:
         return "seeds" in inspect.signature(fn).parameters
     except (TypeError, ValueError):
         return False
+
+
+def reset_slots(policy: Any, slots: list[int], seeds: list[int]) -> None:
+    """Reset some batch slots: policy.reset_slots(slots, seeds), or reset_env(i) per slot."""
+    if callable(getattr(policy, "reset_slots", None)):
+        policy.reset_slots(list(slots), list(seeds))
+    else:
+        for i in slots:
+            policy.reset_env(i)
 
 
 def reset_policy(policy: Any, seeds: list[int]) -> None:

@@ -4,8 +4,9 @@ An episode is named by (family, seed, episode index); its env seed is a hash of 
 (`env_seed`), so every policy meets the same scenes. The rollout keeps `num_envs` slots, each an
 env of the slot's current family. Each step it stacks the slots' observations, calls the policy
 once on the batch, and steps the slots whose episode is still running. Finished episodes are
-yielded as they end. A policy with `reset_slots` gets a new episode in a freed slot at once
-(continuous batching); any other policy runs in waves of `num_envs` episodes after `reset(n)`.
+yielded as they end. A policy with `reset_slots` (or model.policy's `reset_env(i)`) gets a new
+episode in a freed slot at once (continuous batching); any other policy runs in waves of
+`num_envs` episodes after `reset(n)`.
 Slots with no running episode show the policy their last observation (and a None state) and
 their action is dropped, so per-slot policy state never mixes two episodes.
 """
@@ -21,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from eval.policies import reset_policy
+from eval.policies import reset_policy, reset_slots
 from langtable import codec
 
 SPLITS: dict[str, dict[str, Any]] = {
@@ -182,7 +183,7 @@ class BatchRollout:
         self.desc = desc
         self.stats = RolloutStats()
         self._needs_states = bool(getattr(policy, "needs_states", False))
-        self._continuous = callable(getattr(policy, "reset_slots", None))
+        self._continuous = callable(getattr(policy, "reset_slots", None)) or callable(getattr(policy, "reset_env", None))
         self._slots: list[_Slot] = []
 
     def close(self) -> None:
@@ -275,7 +276,7 @@ class BatchRollout:
                     refill = [(i, queue.pop()) for i in freed[: len(queue)]]
                     for i, spec in refill:
                         self._start(slots[i], spec)
-                    self.policy.reset_slots([i for i, _ in refill], [spec.env_seed for _, spec in refill])
+                    reset_slots(self.policy, [i for i, _ in refill], [spec.env_seed for _, spec in refill])
         finally:
             self.stats.wall_s = time.perf_counter() - t0
             bar.close()

@@ -28,7 +28,7 @@ import sys
 import time
 import traceback
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from eval import metrics
@@ -285,6 +285,13 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     families, env_cfg = validate(args)
     out: Path = args.out
     kw = policy_kwargs(args)
+    try:  # a bad checkpoint fails here, before any rollout
+        policy = make_policy(args.policy, **kw)
+    except ValueError as e:
+        raise UsageError(str(e)) from e
+    image_size = getattr(getattr(policy, "cfg", None), "image_size", None)
+    if image_size is not None:  # a model sees observations at the size it was trained on
+        env_cfg = replace(env_cfg, obs_size=tuple(int(v) for v in image_size))
     config = {"policy": args.policy, "split": args.split, "env": asdict(env_cfg), "policy_kw": kw}
     jsonl = out / "episodes.jsonl"
     if jsonl.exists() and not args.resume:
@@ -295,10 +302,6 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         if diff:
             raise UsageError(f"--resume: {out} was run with a different {', '.join(diff)}: "
                              f"{ {k: old.get(k) for k in diff} } vs { {k: config[k] for k in diff} }")
-    try:  # a bad checkpoint fails here, before any rollout
-        policy = make_policy(args.policy, **kw)
-    except ValueError as e:
-        raise UsageError(str(e)) from e
 
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "run.json", config)

@@ -198,3 +198,23 @@ def test_plot_groups_several_results(tmp_path, capsys):
     with pytest.raises(SystemExit):
         plot.main([str(tmp_path / "missing")])
     assert "no eval results" in capsys.readouterr().err
+
+
+def test_checkpoint_policy_end_to_end(tmp_path):
+    """A tiny randomly initialised exported model through `langtable eval --policy PATH`."""
+    from model.checkpoint import export
+    from model.tokenizer import Tokenizer
+    from model.vla import init_params, preset
+
+    tok = Tokenizer.build()
+    cfg = preset("tiny", vocab_size=len(tok))
+    ckpt = export(init_params(cfg), cfg, tok, tmp_path / "tiny")
+    out = tmp_path / "out"
+    assert run.main(["--policy", str(ckpt), "--tasks", "separate", "--episodes", "3", "--seeds", "1",
+                     "--max-steps", "4", "--num-envs", "2", "--video", "1", "--out", str(out),
+                     "--no-progress"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["policy"]["class"] == "VLAPolicy" and res["policy"]["width"] == cfg.width
+    assert len(res["policy"]["manifest"]["sha256"]) == 64
+    assert [e["steps"] for e in res["episodes"]] == [4, 4, 4]
+    assert len(read_video(out / "videos" / "separate_s0_e000.mp4")) == 4 + 10
