@@ -104,7 +104,7 @@ def footprint(name: str) -> Footprint:
     return Footprint(polys, spec.mass, moment, _mean_radius(polys))
 
 
-def _mean_radius(polys: tuple[np.ndarray, ...], n: int = 256) -> float:
+def _mean_radius(polys: tuple[np.ndarray, ...], n: int = 128) -> float:
     """Mean distance from the origin over the union of convex polygons (grid quadrature)."""
     pts = np.concatenate(polys)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
