@@ -198,9 +198,12 @@ class LanguageTableEnv(gym.Env):
         self.task = task
         self._step = 0
 
-    def step(self, action):
+    def _require_reset(self) -> None:
         if self._scene is None:
-            raise RuntimeError("call reset() before step()")
+            raise RuntimeError("call reset() first: the env has no scene yet")
+
+    def step(self, action):
+        self._require_reset()
         a = np.clip(_check_action(action), -codec.ACTION_MAX, codec.ACTION_MAX)
         target = board.clip(self._scene.target + a)
         fallen = self._scene.step(target)
@@ -230,12 +233,14 @@ class LanguageTableEnv(gym.Env):
     # ------------------------------------------------------------------ state
     def positions(self) -> dict[str, np.ndarray]:
         """On-table object centres {name: float64 (2,) metres}, creation order."""
+        self._require_reset()
         poses = self._scene.poses()
         return {n: poses[i, :2].copy() for i, n in enumerate(self._scene.names)}
 
     def get_state(self) -> dict:
         """The scene as a JSON-serialisable dict (runs/CONTRACT.md); reset(options={"state": s})
         restores it exactly."""
+        self._require_reset()
         s = self._scene.state()
         objs = [{"name": n, "x": float(p[0]), "y": float(p[1]), "angle": float(p[2]),
                  "vx": float(v[0]), "vy": float(v[1]), "w": float(v[2])}
@@ -279,6 +284,7 @@ class LanguageTableEnv(gym.Env):
     # ------------------------------------------------------------------ rendering
     def render(self) -> np.ndarray:
         """A frame RENDER_UPSCALE times the observation size with the instruction below it."""
+        self._require_reset()
         if self._big_renderer is None:
             h, w = self.config.obs_size
             self._big_renderer = render.Renderer((h * RENDER_UPSCALE, w * RENDER_UPSCALE))

@@ -199,6 +199,8 @@ def test_bad_config_raises(kwargs, match):
 
 def test_bad_state_raises():
     env = LanguageTableEnv()
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step([0.0, 0.0])
     env.reset(seed=0)
     s = env.get_state()
     with pytest.raises(ValueError, match="version"):
