@@ -6,9 +6,9 @@ m * G enters only through the planar friction below.
 Time: the policy acts at 10 Hz (CONTROL_DT = 0.1 s); each control step runs SUBSTEPS = 20 physics
 steps of DT = 0.005 s. At the fastest action (5 cm per axis, 7.1 cm diagonally, per step) the
 pusher moves at most 3.5 mm per substep: far less than the pusher radius plus the half width of
-the thinnest object (12.7 + 6 mm for the pen), so nothing tunnels, and a contact overlaps by at
-most about that much for one substep before it is pushed apart (gym-pusht's 10 substeps of 10 ms
-let a fast impact overlap twice as deep).
+the thinnest object (12.7 + 6 mm for the pen), so nothing tunnels, and a fast impact overlaps by
+about that much for one substep before it is pushed apart (measured in random pushing of 8
+blocks and the odd objects: under 4 mm at the end of any control step; with 10 substeps, 6 mm).
 
 Controller: an action sets a target (clipped to the board by the env). A kinematic control body
 travels in a straight line from the previous target to the new one over the control step
