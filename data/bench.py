@@ -76,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", required=True, help="dataset directory (langtable generate)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--seconds", type=float, default=5.0, help="measuring time per figure")
-    p.add_argument("--pool-shards", type=int, default=4)
-    p.add_argument("--reuse", type=float, default=2.0, help="examples drawn per decoded frame")
+    p.add_argument("--pool-shards", type=int, default=8)
+    p.add_argument("--reuse", type=float, default=4.0, help="examples drawn per decoded frame")
     p.add_argument("--train-rate", type=float, default=1000.0, help="examples/s the training step consumes")
     a = p.parse_args(argv)
     try:

@@ -27,7 +27,8 @@ decoding). The stream visits the split's shards in a seeded order per epoch, `po
 time: the group's frames are decoded once into one uint8 array (a background thread decodes the
 next group meanwhile), then `reuse` x (frames in the group) examples are drawn from it at random
 (task by weight, then episode/step uniformly). A default 1M-frame dataset (37 GB decoded) never
-sits in memory at once; a group of 4 shards is ~1 GB. Stream position = (epoch, group, example
+sits in memory at once; a group of 8 block8 shards (~13k frames) is ~0.5 GB, twice that with the
+prefetched next group. Stream position = (epoch, group, example
 index); the group's draws derive from SeedSequence(seed, split, epoch, group) alone, so restoring
 rebuilds the same group and skips to the same example.
 """
@@ -36,6 +37,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import hashlib
+import threading
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +50,15 @@ from langtable import codec
 VAL_EVERY = 20
 SPLITS = ("train", "val")
 STATE_VERSION = 1
+# "X Y" of every bin pair, made by codec.format_bins once: (x + N) * (2N + 1) + (y + N) -> text.
+# A chunk's text is its pairs' texts joined by spaces, which is format_bins of the chunk (tested).
+_PAIR_TEXT = tuple(codec.format_bins(np.array([x, y])) for x in codec.VALUES for y in codec.VALUES)
+
+
+def action_text(bins: np.ndarray) -> str:
+    """Bins (k, 2) int -> codec.format_bins(bins), from the precomputed pair table."""
+    w = 2 * codec.N + 1
+    return " ".join([_PAIR_TEXT[(int(x) + codec.N) * w + int(y) + codec.N] for x, y in bins.tolist()])
 
 
 def is_val(index: int) -> bool:
@@ -88,8 +99,9 @@ def _empty_pool(hw: tuple[int, int]) -> Pool:
                 np.zeros((0, 2), np.int8), z, z, z, z, np.zeros(0, bool), np.zeros(0, bool), [])
 
 
-def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int]) -> Pool:
-    """Decode the `split` episodes of these shards into one Pool."""
+def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc=None) -> Pool:
+    """Decode the `split` episodes of these shards into one Pool; alloc(n) -> uint8 (n, H, W, 3)
+    gives the frame buffer (a recycled one saves the page faults of fresh memory)."""
     sel = []  # (shard, local episode)
     for sh in shards:
         for e, m in enumerate(sh.episodes_meta):
@@ -100,7 +112,7 @@ def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int]) -> Po
     lens = np.array([sh.episodes_meta[e]["length"] for sh, e in sel], np.int64)
     n_frames = int((lens + 1).sum())
     pool = _empty_pool(hw)
-    pool.frames = np.empty((n_frames, *hw, 3), np.uint8)
+    pool.frames = alloc(n_frames) if alloc is not None else np.empty((n_frames, *hw, 3), np.uint8)
     ep_frame0 = np.concatenate([[0], np.cumsum(lens + 1)[:-1]]).astype(np.int64)
     ep_step0 = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
     eff, succ, act = [], [], []
@@ -203,7 +215,7 @@ class CotrainLoader:
 
     def __init__(self, data_dir: str | Path, weights: dict[str, float], batch_size: int, seed: int,
                  split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, *,
-                 pool_shards: int = 4, reuse: float = 2.0, skip_corrupt: bool = False, prefetch: bool = True):
+                 pool_shards: int = 8, reuse: float = 4.0, skip_corrupt: bool = False, prefetch: bool = True):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: expected one of {SPLITS}")
         bad = sorted(set(weights) - set(prompts.TASKS))
@@ -227,6 +239,8 @@ class CotrainLoader:
         self._pending: dict[tuple[int, int], cf.Future] = {}
         self._epoch, self._group, self._pos = 0, 0, 0
         self._pool: Pool | None = None
+        self._spare: list[np.ndarray] = []  # frame buffers of retired pools, for reuse
+        self._lock = threading.Lock()
         self._plan: Plan | None = None
         self._check_split_nonempty()
 
@@ -282,10 +296,23 @@ class CotrainLoader:
                 if not self.skip_corrupt:
                     raise
                 warnings.warn(f"skipping: {e}", stacklevel=2)
-        pool = build_pool(shards, self.split, self.hw)
+        pool = build_pool(shards, self.split, self.hw, self._alloc)
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, SPLITS.index(self.split), epoch, group, 1]))
         plan = draw_plan(pool, self.weights, int(round(self.reuse * pool.num_frames)), rng)
         return pool, plan
+
+    def _alloc(self, n: int) -> np.ndarray:
+        """A frame buffer of n frames: a recycled one when large enough (its first n frames)."""
+        with self._lock:
+            for i, buf in enumerate(self._spare):
+                if buf.shape[0] >= n:
+                    return self._spare.pop(i)[:n]
+        return np.empty((int(n * 1.2) + 1, *self.hw, 3), np.uint8)[:n]  # headroom for later groups
+
+    def _release(self, pool: Pool | None) -> None:
+        if pool is not None and pool.frames.base is not None:
+            with self._lock:
+                self._spare = [pool.frames.base, *self._spare][:2]
 
     def _next_key(self, epoch: int, group: int) -> tuple[int, int]:
         return (epoch, group + 1) if group + 1 < self._groups() else (epoch + 1, 0)
@@ -307,7 +334,9 @@ class CotrainLoader:
             if self._plan is not None:
                 self._epoch, self._group = self._next_key(self._epoch, self._group)
                 self._pos = 0
+            old = self._pool
             self._pool, self._plan = self._get((self._epoch, self._group))
+            self._release(old)
             if len(self._plan) == 0:
                 empty_groups += 1
                 if empty_groups > self._groups():
@@ -322,10 +351,11 @@ class CotrainLoader:
         if name == "action":
             eff = pool.effector[fb].astype(np.float64) if self.effector_in_prompt else None
             end = pool.ep_step0[ep] + pool.ep_len[ep]
-            bins = np.zeros((self.chunk, 2), np.int64)
             take = min(self.chunk, int(end - aux))
-            bins[:take] = pool.action[aux:aux + take]
-            return prompts.action_prompt(instr, eff), codec.format_bins(bins)
+            bins = pool.action[aux:aux + take]
+            if take < self.chunk:
+                bins = np.concatenate([bins, np.zeros((self.chunk - take, 2), bins.dtype)])
+            return prompts.action_prompt(instr, eff), action_text(bins)
         if name == "instruction":
             return prompts.instruction_prompt(), instr
         if name == "position":
@@ -344,8 +374,10 @@ class CotrainLoader:
             plan, pool = self._plan, self._pool
             n = min(B - filled, len(plan) - self._pos)
             sl = slice(self._pos, self._pos + n)
-            frames[filled:filled + n, 0] = pool.frames[plan.frame_a[sl]]
-            frames[filled:filled + n, 1] = pool.frames[plan.frame_b[sl]]
+            src = pool.frames
+            for j, (a, b) in enumerate(zip(plan.frame_a[sl].tolist(), plan.frame_b[sl].tolist(), strict=True)):
+                frames[filled + j, 0] = src[a]  # per-frame copies beat fancy indexing (no temporary)
+                frames[filled + j, 1] = src[b]
             for t, fb, aux in zip(plan.task[sl].tolist(), plan.frame_b[sl].tolist(), plan.aux[sl].tolist(), strict=True):
                 p, y = self._text(pool, t, fb, aux)
                 prompt.append(p)

@@ -115,7 +115,7 @@ def decode_frame(buf: np.ndarray, shape: tuple[int, int, int], out: np.ndarray |
     """Compressed bytes uint8 (n,) -> RGB uint8 `shape` (H, W, 3), written into `out` when given.
     zlib releases the GIL, so a background thread decodes alongside the main one."""
     raw = zlib.decompress(buf)
-    if len(raw) != int(np.prod(shape)):
+    if len(raw) != shape[0] * shape[1] * shape[2]:
         raise ValueError(f"frame decodes to {len(raw)} bytes, expected {shape}")
     img = np.frombuffer(raw, np.uint8).reshape(shape)
     if out is None:

@@ -165,3 +165,13 @@ def test_bad_arguments(ds):
         CotrainLoader(ds, ALL, 8, seed=0, split="test")
     with pytest.raises(ValueError, match="not all zero"):
         CotrainLoader(ds, {"action": 0.0}, 8, seed=0)
+
+
+def test_action_text_table_is_codec_format_bins():
+    from data.loader import action_text
+
+    rng = np.random.default_rng(0)
+    for k in (1, 2, 5):
+        for _ in range(50):
+            bins = rng.integers(-10, 11, (k, 2))
+            assert action_text(bins) == codec.format_bins(bins)
