@@ -26,7 +26,7 @@ def scan(root: Path, manifest: dict) -> dict:
     fams, lens, solved, actions = [], [], [], []
     for k in sorted(int(k) for k in manifest["shards"]):
         with np.load(store.shard_path(root, k), allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
+            meta = store.array_json(z["meta"])
             actions.append(z["action"])
         for m in meta["episodes_meta"]:
             fams.append(m["family"])

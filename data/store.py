@@ -10,9 +10,9 @@ Layout of a dataset directory DIR:
 Shard k always holds the episode indices [k*S, (k+1)*S) (fewer stored when failed episodes are
 dropped), so slices generated on different machines (`--shards a:b`) union to one dataset.
 
-A shard is one `np.savez` archive (no pickle; strings are JSON in a 0-d unicode array):
+A shard is one .npz archive (no pickle; strings are UTF-8 JSON in a uint8 array):
 
-    meta          0-d str     JSON {"schema", "shard", "episodes": [start, stop], "fingerprint", "frame_shape",
+    meta          uint8 (n,)  UTF-8 JSON (not a numpy str array: those are UTF-32, 4x larger) {"schema", "shard", "episodes": [start, stop], "fingerprint", "frame_shape",
                               "episodes_meta": [{"index", "seed", "family", "instruction",
                               "success", "length", "names", "initial_state", "task"}, ...]}
     frames_z      uint8 (B,)  all frames, each zlib.compress(rgb.tobytes(), 1) of an RGB uint8
@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: meta as UTF-8 bytes (1 stored it as a UTF-32 numpy str)
 FORMAT = "langtable-episodes"
 MANIFEST = "manifest.json"
 SHARD_DIR = "shards"
@@ -167,6 +167,16 @@ def remove_stale_temps(root: str | Path) -> list[Path]:
     return removed
 
 
+def json_array(obj) -> np.ndarray:
+    """JSON-able object -> UTF-8 bytes as uint8 (n,)."""
+    return np.frombuffer(json.dumps(obj, separators=(",", ":")).encode(), np.uint8)
+
+
+def array_json(a: np.ndarray):
+    """The inverse of json_array."""
+    return json.loads(a.tobytes().decode())
+
+
 def pack_shard(k: int, episode_range: tuple[int, int], episodes: list[Episode], fingerprint: str) -> bytes:
     """Episodes -> the bytes of one shard archive (see the module docstring)."""
     blobs, meta = [], []
@@ -195,11 +205,11 @@ def pack_shard(k: int, episode_range: tuple[int, int], episodes: list[Episode], 
     for ep, start in zip(episodes, ep_offsets, strict=False):
         poses[start:start + ep.length + 1, :len(ep.names)] = ep.poses
     arrays = {
-        "meta": np.array(json.dumps({
+        "meta": json_array({
             "schema": SCHEMA_VERSION, "shard": k, "episodes": list(episode_range),
             "fingerprint": fingerprint, "frame_shape": list(shapes.pop()) if shapes else None,
             "episodes_meta": meta,
-        })),
+        }),
         "frames_z": np.concatenate(blobs) if blobs else np.zeros(0, np.uint8),
         "frame_offsets": np.cumsum(sizes),
         "ep_offsets": np.array(ep_offsets, dtype=np.int64),
@@ -346,7 +356,7 @@ def read_shard(root: str | Path, k: int, entry: dict | None = None, manifest: di
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             arrays = {name: z[name] for name in z.files}
-        meta = json.loads(str(arrays.pop("meta")))
+        meta = array_json(arrays.pop("meta"))
     except Exception as e:  # zipfile/npy/JSON errors of a damaged file
         raise CorruptShardError(f"shard {path} cannot be read ({type(e).__name__}: {e}); {hint}") from e
     if meta.get("schema") != SCHEMA_VERSION:
