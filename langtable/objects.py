@@ -13,6 +13,7 @@ nearly free while sliding along it is not.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import math
@@ -48,7 +49,7 @@ class ObjectSpec:
     table_friction: tuple[float, float] = (BLOCK_TABLE_FRICTION, BLOCK_TABLE_FRICTION)
     odd: bool = False  # unseen-object-dynamics objects, never in default training scenes
 
-    @property
+    @functools.cached_property
     def radius(self) -> float:
         """Bounding radius about the origin, metres."""
         return max(math.hypot(x, y) for poly in self.polygons for x, y in poly)

@@ -23,6 +23,7 @@ The plan, re-derived every step:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +54,7 @@ def positions(state: dict) -> dict[str, np.ndarray]:
     return {o["name"]: np.array([o["x"], o["y"]], dtype=np.float64) for o in state["objects"]}
 
 
+@functools.cache
 def _inner_radius(name: str) -> float:
     """A push contact size: mean of the footprint's inscribed and bounding radius."""
     spec = ALL_OBJECTS[name]
@@ -62,18 +64,21 @@ def _inner_radius(name: str) -> float:
 
 _RING = 8  # waypoints per obstacle in the visibility graph
 _REACHED = 1.2 * codec.BIN  # a waypoint this close counts as reached
+_CORRIDOR = 0.08  # m: discs farther than this from the straight segment are left out
 _RING_DIRS = np.stack([np.cos(np.arange(_RING) * 2 * np.pi / _RING), np.sin(np.arange(_RING) * 2 * np.pi / _RING)], 1)
 
 
-def _blocked(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Whether segments a[i]->b[j] cross discs: a (n, 2), b (k, 2), discs (m,) -> bool (n, k)."""
+def _blocked(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray, per_disc: bool = False) -> np.ndarray:
+    """Whether segments a[i]->b[j] cross discs: a (n, 2), b (k, 2), discs (m,) -> bool (n, k),
+    or (n, k, m) with per_disc."""
     ab = b[None, :, :] - a[:, None, :]  # (n, k, 2)
     length2 = np.maximum((ab**2).sum(-1), 1e-12)
     rel = centres[None, None, :, :] - a[:, None, None, :]  # (n, 1, m, 2)
     s = np.clip((rel * ab[:, :, None, :]).sum(-1) / length2[:, :, None], 0.0, 1.0)  # (n, k, m)
     closest = a[:, None, None, :] + s[..., None] * ab[:, :, None, :]
     d2 = ((closest - centres[None, None]) ** 2).sum(-1)
-    return (d2 < radii[None, None] ** 2).any(-1)
+    hit = d2 < radii[None, None] ** 2
+    return hit if per_disc else hit.any(-1)
 
 
 def plan_next(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -90,7 +95,8 @@ def plan_next(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: n
     # else the chords from the start to the neighbouring ring points clip the disc
     near = np.minimum(np.hypot(*(centres - start).T), np.hypot(*(centres - goal).T))
     radii = np.minimum(radii, (near - 2e-3) * np.cos(np.pi / _RING) - 1e-3)
-    keep = radii > 0.005
+    # only discs near the straight segment can lie on a shortest path worth taking
+    keep = (radii > 0.005) & (_blocked(start[None], goal[None], centres, radii + _CORRIDOR, per_disc=True)[0, 0])
     centres, radii = centres[keep], radii[keep]
     if len(centres) == 0 or not _blocked(start[None], goal[None], centres, radii)[0, 0]:
         return goal
