@@ -65,9 +65,12 @@ def bench_decode(root: str, frames: int = 3000) -> dict:
     shard = store.read_shard(root, k, manifest["shards"][str(k)], manifest)
     n_all = len(shard.arrays["frame_offsets"]) - 1
     idx = np.arange(min(frames, n_all))
-    t0 = time.perf_counter()
-    shard.decode(idx)
-    dt = time.perf_counter() - t0
+    out = np.ones((len(idx), *shard.meta["frame_shape"]), np.uint8)  # touched: no page faults timed
+    dt = float("inf")
+    for _ in range(3):  # best of 3: the machine is shared
+        t0 = time.perf_counter()
+        shard.decode(idx, out=out)
+        dt = min(dt, time.perf_counter() - t0)
     return {"frames_per_s": len(idx) / dt, "bytes_per_frame": shard.arrays["frames_z"].size / n_all}
 
 
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, store.ManifestError, store.CorruptShardError) as e:
         print(f"langtable bench-data: error: {e}", file=sys.stderr)
         return 2
-    print(f"frame decode: {dec['frames_per_s']:,.0f} frames/s (one core), {dec['bytes_per_frame']:,.0f} B/frame stored")
+    print(f"frame decode: {dec['frames_per_s']:,.0f} frames/s (one core, best of 3), {dec['bytes_per_frame']:,.0f} B/frame stored")
     print(f"naive loader (decode 2 frames per example): {naive['examples_per_s']:,.0f} examples/s")
     print(f"CotrainLoader (pool {a.pool_shards} shards = {fast['pool_mb']:.0f} MB decoded, reuse {a.reuse}, "
           f"batch {a.batch_size}): {fast['examples_per_s']:,.0f} examples/s "

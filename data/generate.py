@@ -180,7 +180,11 @@ _WORKER: dict = {}  # per worker process: its Roller, progress queue and parent 
 
 
 def _init_worker(args: dict, progress) -> None:
-    _WORKER.update(roller=Roller(GenConfig.from_args(args)), progress=progress, parent=os.getppid())
+    _WORKER.update(progress=progress, parent=os.getppid())
+    try:
+        _WORKER["roller"] = Roller(GenConfig.from_args(args))
+    except Exception as e:  # an initializer that raises makes Pool respawn workers forever
+        _WORKER["error"] = e
 
 
 def _tick() -> None:
@@ -191,6 +195,8 @@ def _tick() -> None:
 
 def _work(job: tuple[str, int]) -> tuple[int, dict]:
     root, k = job
+    if "error" in _WORKER:
+        raise _WORKER["error"]
     return k, _WORKER["roller"].shard(root, k, _tick)
 
 
@@ -322,6 +328,8 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
     from tqdm import tqdm
 
     root = Path(root)
+    if cfg.relabel_with:  # fail fast on a bad policy spec, before any manifest or worker
+        importlib.import_module("eval.policies").make_policy(cfg.relabel_with)
     manifest = open_dataset(root, cfg)
     ks = parse_range(shards, manifest["num_shards"])
     adopted = adopt_unlisted(root, manifest, ks)

@@ -140,3 +140,10 @@ def test_inspect_writes_its_outputs(reference, tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["episodes"] == 8 and set(s["per_family"]) <= {"block2block", "separate"}
+
+
+def test_bad_relabel_policy_fails_fast(tmp_path, capsys):
+    argv = ["--out", str(tmp_path / "d"), "--workers", "2", *CLI, "--relabel-with", str(tmp_path / "no_such_ckpt")]
+    assert gen.main(argv) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
