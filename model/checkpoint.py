@@ -1,0 +1,171 @@
+"""Checkpoints: Orbax training checkpoints in a run folder, and a compact export for shipping.
+
+Run folder (written by `langtable train`):
+    config.json        {"model": VLAConfig, "train": TrainConfig}   (written once, temp + rename)
+    tokenizer.json     the vocabulary the model was trained with
+    ckpt/<step>/       Orbax: items "params", "opt" (StandardSave) and "meta" (JSON: step,
+                       loader state). Orbax writes each step to a temporary folder and renames
+                       it when complete, so a killed run never leaves a half checkpoint that
+                       reads as valid.
+Export folder (`export`): params.msgpack (float16 or float32 leaves, flax msgpack: no pickle),
+config.json, tokenizer.json and manifest.json with the sha256 of params.msgpack.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from flax import serialization
+
+from model.tokenizer import Tokenizer
+from model.vla import VLAConfig
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing or unreadable; the message names the path and the problem."""
+
+
+def write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
+
+
+class Checkpointer:
+    """Orbax CheckpointManager over run_dir/ckpt, synchronous (a save is complete on return)."""
+
+    def __init__(self, run_dir: str | Path, max_to_keep: int = 3):
+        self.dir = Path(run_dir).absolute() / "ckpt"
+        opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                            enable_async_checkpointing=False)
+        self.mgr = ocp.CheckpointManager(self.dir, options=opts,
+                                         item_names=("params", "opt", "meta"))
+
+    def latest_step(self) -> int | None:
+        return self.mgr.latest_step()
+
+    def save(self, step: int, params, opt_state, meta: dict) -> None:
+        self.mgr.save(step, args=ocp.args.Composite(
+            params=ocp.args.StandardSave(params), opt=ocp.args.StandardSave(opt_state),
+            meta=ocp.args.JsonSave(meta)), force=True)
+        self.mgr.wait_until_finished()
+
+    def restore(self, step: int, params_like, opt_like):
+        """-> (params, opt_state, meta) with the structure of the given (abstract) trees."""
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, (params_like, opt_like))
+        try:
+            r = self.mgr.restore(step, args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(abstract[0]), opt=ocp.args.StandardRestore(abstract[1]),
+                meta=ocp.args.JsonRestore()))
+        except Exception as e:  # orbax raises many types; name the path whatever it was
+            raise CheckpointError(f"cannot restore checkpoint {self.dir / str(step)}: "
+                                  f"{type(e).__name__}: {e}") from e
+        return r["params"], r["opt"], r["meta"]
+
+    def restore_params(self, step: int, params_like):
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, params_like)
+        try:
+            r = self.mgr.restore(step, args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(abstract)))
+        except Exception as e:
+            raise CheckpointError(f"cannot restore checkpoint {self.dir / str(step)}: "
+                                  f"{type(e).__name__}: {e}") from e
+        return r["params"]
+
+    def close(self) -> None:
+        self.mgr.close()
+
+
+def read_run_files(path: Path) -> tuple[VLAConfig, Tokenizer, dict]:
+    """config.json and tokenizer.json of a run or export folder, with errors naming the file."""
+    cfg_path, tok_path = path / "config.json", path / "tokenizer.json"
+    for p in (cfg_path, tok_path):
+        if not p.is_file():
+            raise CheckpointError(f"checkpoint {path}: missing {p.name}")
+    try:
+        conf = json.loads(cfg_path.read_text())
+        cfg = VLAConfig.from_dict(conf["model"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {path}: corrupt config.json ({e})") from e
+    try:
+        tok = Tokenizer.load(tok_path)
+    except (ValueError, KeyError) as e:
+        raise CheckpointError(f"checkpoint {path}: corrupt tokenizer.json ({e})") from e
+    if len(tok) != cfg.vocab_size:
+        raise CheckpointError(f"checkpoint {path}: tokenizer has {len(tok)} tokens but the "
+                              f"config says vocab_size={cfg.vocab_size}")
+    return cfg, tok, conf
+
+
+def load(path: str | Path, step: int | None = None):
+    """A run folder (latest Orbax step, or `step`) or an export folder -> (params, cfg, tok).
+
+    Params come back as float32 numpy/jax arrays whatever precision they were stored in.
+    """
+    from model.vla import init_params  # local: keeps import of this module light
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path}: no such file or directory")
+    if not path.is_dir():
+        raise CheckpointError(f"checkpoint {path}: not a directory (expected a run or export folder)")
+    cfg, tok, _ = read_run_files(path)
+    like = jax.eval_shape(lambda: init_params(cfg))
+    if (path / "params.msgpack").is_file():
+        params = _read_export(path, like)
+    elif (path / "ckpt").is_dir():
+        ck = Checkpointer(path)
+        step = ck.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"checkpoint {path}: ckpt/ holds no completed step")
+        params = ck.restore_params(step, like)
+        ck.close()
+    else:
+        raise CheckpointError(f"checkpoint {path}: neither params.msgpack nor ckpt/ found")
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params), cfg, tok
+
+
+def _read_export(path: Path, like):
+    blob_path = path / "params.msgpack"
+    blob = blob_path.read_bytes()
+    try:
+        manifest = json.loads((path / "manifest.json").read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path}: missing or corrupt manifest.json ({e})") from e
+    if hashlib.sha256(blob).hexdigest() != manifest.get("sha256"):
+        raise CheckpointError(f"checkpoint {blob_path}: sha256 mismatch (corrupt or truncated file)")
+    try:
+        tree = serialization.msgpack_restore(blob)
+        target = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, np.float32), like)
+        params = serialization.from_state_dict(target, tree)
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {blob_path}: unreadable parameters ({e})") from e
+    for a, s in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(like), strict=True):
+        if tuple(a.shape) != tuple(s.shape):
+            raise CheckpointError(f"checkpoint {blob_path}: parameter shape {a.shape} does not "
+                                  f"match the config's {s.shape}")
+    return params
+
+
+def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str = "float16",
+           extra: dict | None = None) -> Path:
+    """Write a compact, self-contained policy folder (float16 halves the size)."""
+    if dtype not in ("float16", "float32"):
+        raise ValueError(f"export dtype must be float16 or float32, got {dtype!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    host = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), params)
+    blob = serialization.msgpack_serialize(serialization.to_state_dict(host))
+    tmp = out / "params.msgpack.tmp"
+    tmp.write_bytes(blob)
+    tmp.replace(out / "params.msgpack")
+    write_json(out / "config.json", {"model": cfg.to_dict(), **(extra or {})})
+    tok.save(out / "tokenizer.json")
+    write_json(out / "manifest.json", {"sha256": hashlib.sha256(blob).hexdigest(), "dtype": dtype,
+                                       "bytes": len(blob)})
+    return out

@@ -1,0 +1,159 @@
+"""Batched greedy decoding with a KV cache, and the action-grammar output constraint.
+
+Layout of a decode: [image tokens; prompt padded to P; <bos>; generated...]. The prefix is run
+once (`VLA.prefill`), then one token per step (`VLA.step`) against the cache; pads are
+masked as keys and text positions count valid tokens only, so the result equals the
+uncached forward pass (`greedy_uncached`, the reference the tests compare against).
+
+Constraint (RT-2's): for an action prompt (data.prompts.is_action_prompt) the first 2k steps
+may only emit the integer tokens -10..10 and step 2k only <eos>, so every action output
+parses with langtable.codec.parse, trained or not. Masking the other logits to -inf is the
+whole mechanism. Other prompts decode the full vocabulary (never <pad>, <bos> or <unk>).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from data import prompts as prompts_lib
+from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, UNK_ID, Tokenizer
+from model.vla import VLA, VLAConfig
+
+
+def encode_prompts(tok: Tokenizer, texts: list[str], length: int | None = None):
+    """Prompts -> ids int32 (B, P) right-padded, lengths int32 (B,), is_action bool (B,).
+
+    P = `length`, or the next multiple of 8 when a prompt is longer (unseen words spelled out).
+    """
+    ids = [tok.encode(t) for t in texts]
+    longest = max(len(i) for i in ids)
+    p = longest if length is None else max(length, 8 * -(-longest // 8))  # longer: next multiple of 8
+    out = np.full((len(ids), p), PAD_ID, np.int32)
+    for r, i in enumerate(ids):
+        out[r, : len(i)] = i
+    lens = np.array([len(i) for i in ids], np.int32)
+    is_action = np.array([prompts_lib.is_action_prompt(t) for t in texts], bool)
+    return out, lens, is_action
+
+
+def allowed_tokens(tok: Tokenizer, chunk: int, steps: int) -> np.ndarray:
+    """(2, steps, V) bool: row 0 free text, row 1 the action grammar (2k integers, then eos)."""
+    v = len(tok)
+    free = np.ones(v, bool)
+    free[[PAD_ID, BOS_ID, UNK_ID]] = False
+    table = np.zeros((2, steps, v), bool)
+    table[0] = free
+    for t in range(steps):
+        if t < 2 * chunk:
+            table[1, t, tok.action_ids] = True
+        elif t == 2 * chunk:
+            table[1, t, EOS_ID] = True
+        else:
+            table[1, t, PAD_ID] = True
+    return table
+
+
+def _pick(logits, allowed_t, is_action, done):
+    """Greedy token under the per-example constraint; <pad> once a row has emitted <eos>."""
+    allow = jnp.where(is_action[:, None], allowed_t[1], allowed_t[0])
+    tok = jnp.argmax(jnp.where(allow, logits, -jnp.inf), axis=-1).astype(jnp.int32)
+    tok = jnp.where(done, PAD_ID, tok)
+    return tok, done | (tok == EOS_ID)
+
+
+def _prefix(prompt, lens):
+    """Prefix text [prompt padded; <bos>]: tokens, positions, mask_ar, valid, each (B, P+1)."""
+    b, p = prompt.shape
+    tokens = jnp.concatenate([prompt, jnp.full((b, 1), BOS_ID, jnp.int32)], axis=1)
+    valid = jnp.concatenate([jnp.arange(p)[None] < lens[:, None], jnp.ones((b, 1), bool)], axis=1)
+    pos = jnp.where(valid, jnp.cumsum(valid, axis=1) - 1, 0)
+    mask_ar = jnp.zeros((b, p + 1), jnp.int32).at[:, p].set(1)
+    return tokens, pos, mask_ar, valid
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "steps"))
+def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int):
+    """KV-cached greedy decode -> int32 (B, steps) tokens (<pad> after <eos>).
+
+    frames uint8 (B, F, H, W, 3); prompt int32 (B, P); lens (B,); is_action bool (B,);
+    allowed (2, >=steps, V) from `allowed_tokens`.
+    """
+    model = VLA(cfg)
+    b = prompt.shape[0]
+    tokens, pos, mask_ar, valid = _prefix(prompt, lens)
+    s0 = cfg.image_tokens + tokens.shape[1]
+    logits, caches = model.apply({"params": params}, frames, tokens, pos, mask_ar, valid,
+                                 s0 + steps, method=VLA.prefill)
+    key_valid = jnp.concatenate([jnp.ones((b, cfg.image_tokens), bool), valid,
+                                 jnp.zeros((b, steps), bool)], axis=1)
+    tok, done = _pick(logits, allowed[:, 0], is_action, jnp.zeros(b, bool))
+    out = jnp.zeros((b, steps), jnp.int32).at[:, 0].set(tok)
+
+    def body(t, carry):  # feed token t-1, pick token t
+        out, caches, key_valid, done = carry
+        key_valid = key_valid.at[:, s0 + t - 1].set(True)
+        logits, caches = model.apply({"params": params}, out[:, t - 1], lens + t, caches,
+                                     key_valid, s0 + t - 1, method=VLA.step)
+        tok, done = _pick(logits, allowed[:, t], is_action, done)
+        return out.at[:, t].set(tok), caches, key_valid, done
+
+    out, *_ = jax.lax.fori_loop(1, steps, body, (out, caches, key_valid, done))
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, t):
+    logits = VLA(cfg).apply({"params": params}, frames, tokens, pos, mask_ar, valid)
+    return jax.lax.dynamic_index_in_dim(logits, t, axis=1, keepdims=False)
+
+
+def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int):
+    """Reference decode without a cache: the full forward pass at every step, over the
+    sequence [prompt padded; <bos>; generated so far; not-yet-valid slots]."""
+    b, p = prompt.shape
+    tokens, pos, mask_ar, valid = _prefix(jnp.asarray(prompt), jnp.asarray(lens))
+    grow = jnp.zeros((b, steps), jnp.int32)
+    tokens = jnp.concatenate([tokens, grow], axis=1)
+    pos = jnp.concatenate([pos, jnp.asarray(lens)[:, None] + 1 + jnp.arange(steps)[None]], axis=1)
+    mask_ar = jnp.concatenate([mask_ar, jnp.ones_like(grow)], axis=1)
+    valid = jnp.concatenate([valid, jnp.zeros((b, steps), bool)], axis=1)
+    done = jnp.zeros(b, bool)
+    out = []
+    for t in range(steps):
+        logits = _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, p + t)
+        tok, done = _pick(logits, allowed[:, t], jnp.asarray(is_action), done)
+        out.append(tok)
+        if t + 1 < steps:
+            tokens = tokens.at[:, p + 1 + t].set(tok)
+            valid = valid.at[:, p + 1 + t].set(True)
+    return jnp.stack(out, axis=1)
+
+
+class Decoder:
+    """Text in, text out: prompts (list[str]) + frames -> decoded answers (list[str])."""
+
+    def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, max_new: int = 24,
+                 prompt_len: int | None = None):
+        self.params, self.cfg, self.tok = params, cfg, tok
+        self.max_new = max_new
+        self.prompt_len = prompt_len  # fixed padding avoids recompiling per batch
+        self.allowed = jnp.asarray(allowed_tokens(tok, cfg.chunk, max(max_new, 2 * cfg.chunk + 1)))
+
+    def ids(self, frames, texts: list[str]) -> np.ndarray:
+        prompt, lens, is_action = encode_prompts(self.tok, texts, self.prompt_len)
+        # The grammar fixes an action answer's length: 2k integers, the forced eos left implied.
+        steps = 2 * self.cfg.chunk if is_action.all() else self.max_new
+        if lens.max() + 1 + steps > self.cfg.max_text_len:
+            i = int(lens.argmax())
+            raise ValueError(f"prompt of {lens[i]} tokens plus {steps} answer tokens exceeds "
+                             f"max_text_len={self.cfg.max_text_len}: {texts[i]!r}")
+        return np.asarray(greedy(self.params, self.cfg, self.allowed, jnp.asarray(frames),
+                                 jnp.asarray(prompt), jnp.asarray(lens), jnp.asarray(is_action),
+                                 steps))
+
+    def __call__(self, frames, texts: list[str]) -> list[str]:
+        return [self.tok.decode(row) for row in self.ids(frames, texts)]

@@ -1,0 +1,77 @@
+"""The learned policy: a checkpoint behind the Policy protocol of runs/CONTRACT.md.
+
+    policy = load_policy("runs/NAME")         # a run folder (latest step) or an export folder
+    policy.reset(n)                           # n parallel envs
+    actions = policy(obs, states=None)        # (n, 2) float64 metres
+
+Each call takes the batched env observation (rgb (n, H, W, 3) uint8, effector (n, 2) m,
+instruction list[str]), pairs each env's current frame with the frame it saw on the previous
+call (the first call of an episode uses the current frame twice, so the two-frame input is
+defined from step 0), prompts with data.prompts.action_prompt, decodes under the action
+grammar and converts "X Y" to metres with langtable.codec.decode. With chunks (cfg.chunk = k)
+the policy executes the first cfg.execute actions of each decoded chunk before asking again.
+Vector envs that autoreset one member: call `policy.reset_env(i)` for it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from data import prompts
+from langtable import codec
+from model import checkpoint as ckpt_lib
+from model.decode import Decoder
+from model.tokenizer import Tokenizer
+from model.vla import VLAConfig
+
+PROMPT_LEN = 40  # fixed prompt padding: one compiled decoder for every instruction
+
+
+class VLAPolicy:
+    def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, prompt_len: int = PROMPT_LEN):
+        self.cfg, self.tok = cfg, tok
+        self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len)
+        self.reset(1)
+
+    def reset(self, n: int) -> None:
+        self.n = n
+        self.prev: list[np.ndarray | None] = [None] * n
+        self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
+
+    def reset_env(self, i: int) -> None:
+        """Forget env i's previous frame and pending actions (its episode restarted)."""
+        self.prev[i], self.queue[i] = None, []
+
+    def __call__(self, obs: dict, states: list[dict] | None = None) -> np.ndarray:
+        rgb = np.asarray(obs["rgb"], np.uint8)
+        n = rgb.shape[0]
+        if n != self.n:
+            raise ValueError(f"policy was reset for {self.n} envs but got {n} observations")
+        if rgb.shape[1:3] != tuple(self.cfg.image_size):
+            raise ValueError(f"observation rgb {rgb.shape[1:3]} differs from the model's "
+                             f"image_size {self.cfg.image_size}")
+        instr = list(obs["instruction"])
+        eff = np.asarray(obs["effector"], np.float64)
+        need = [i for i in range(n) if not self.queue[i]]
+        if need:
+            frames = np.stack([np.stack([rgb[i] if self.prev[i] is None else self.prev[i], rgb[i]])
+                               for i in range(n)])
+            texts = [prompts.action_prompt(instr[i], eff[i] if self.cfg.effector_in_prompt else None)
+                     for i in range(n)]
+            # Decode every env (one compiled batch shape); keep the answers of those that asked.
+            answers = self.decoder(frames, texts)
+            for i in need:
+                chunk = codec.decode(answers[i], self.cfg.chunk).reshape(-1, 2)
+                self.queue[i] = list(chunk[: self.cfg.execute])
+        for i in range(n):
+            self.prev[i] = rgb[i].copy()
+        return np.stack([self.queue[i].pop(0) for i in range(n)]).astype(np.float64)
+
+
+def load_policy(path: str | Path, step: int | None = None) -> VLAPolicy:
+    """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem."""
+    params, cfg, tok = ckpt_lib.load(path, step)
+    return VLAPolicy(params, cfg, tok)

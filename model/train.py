@@ -1,0 +1,422 @@
+"""`langtable train`: co-train the VLA on the five-task mixture.
+
+    langtable train --data DIR --config small --out runs/NAME [--steps N --batch B
+        --weights action=0.5,instruction=0.125,... --eval-every N --ckpt-every N
+        --set chunk=4 --set effector_in_prompt=true]
+
+Loss: cross-entropy on the target tokens only (the answer and its <eos>), averaged over each
+example's targets and then over the batch (big_vision's per-example normalisation), so a long
+instruction answer does not outweigh a 3-token action. AdamW, linear warm-up then cosine decay,
+global-norm clipping. Metrics (metrics.jsonl, curves.png in the run folder): per task, training
+loss and token accuracy; on held-out batches loss, token accuracy and exact match of the greedy
+(constrained) answer, and for the action task the L1 error in bins.
+
+Resuming: rerunning the same command continues from the newest checkpoint at the same step and
+data position (the loader's state is saved in each checkpoint). A non-finite loss stops the run
+with an error before anything is saved, so the last checkpoint stays the last good one.
+
+Parallelism: data parallel over every local device with a `jax.sharding.Mesh` over axis "data":
+the batch is sharded along its first axis, parameters and optimizer state are replicated, and
+XLA inserts the gradient all-reduce. Multi-host: start the same command on every host after
+`jax.distributed.initialize(coordinator_address="host0:1234", num_processes=N, process_id=i)`
+(or with no arguments on Cloud TPU / SLURM, where JAX reads them from the environment); then
+`jax.devices()` spans all hosts, the mesh below covers them, each process feeds its own shard of
+the global batch (give each loader seed + process_id and build the global array with
+`jax.make_array_from_process_local_data`), and Orbax checkpoints collectively. JAX is the
+distributed engine; nothing here is written for it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from data import prompts
+from langtable import codec
+from model import checkpoint as ckpt_lib
+from model.decode import Decoder
+from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, Tokenizer
+from model.vla import VLA, VLAConfig, init_params, param_count, preset, train_mflop
+
+EVAL_MAX_NEW = 20  # decode budget for held-out answers (the longest instruction is ~15 tokens)
+DEFAULT_WEIGHTS = {"action": 0.5, "instruction": 0.125, "position": 0.125, "timesteps": 0.125,
+                   "success": 0.125}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 20000
+    batch: int = 128
+    lr: float = 1e-3
+    warmup: int = 500
+    weight_decay: float = 0.01
+    clip: float = 1.0
+    seed: int = 0
+    log_every: int = 50
+    eval_every: int = 1000
+    eval_batches: int = 4
+    ckpt_every: int = 1000
+    weights: tuple[tuple[str, float], ...] = tuple(DEFAULT_WEIGHTS.items())
+
+
+LoaderFactory = Callable[[str, int], Iterator[dict]]  # (split, seed) -> batch iterator
+
+
+def encode_examples(tok: Tokenizer, cfg: VLAConfig, prompts_: list[str], targets: list[str]):
+    """Text examples -> int arrays (B, L), L a multiple of 8 <= cfg.max_text_len.
+
+    Layout per row: [prompt; <bos>; target; <eos>; pad]. Returns tokens, pos (positions over
+    valid tokens), mask_ar (0 prompt, 1 from <bos>), valid, targets (next token) and
+    loss_mask (1 where the next token belongs to the answer or is its <eos>).
+    """
+    rows = []
+    for p, t in zip(prompts_, targets, strict=True):
+        pi, ti = tok.encode(p), tok.encode(t)
+        rows.append((pi, ti))
+    n = max(len(pi) + len(ti) + 2 for pi, ti in rows)
+    length = min(cfg.max_text_len, 8 * math.ceil(n / 8))
+    if n > cfg.max_text_len:
+        pi, ti = max(rows, key=lambda r: len(r[0]) + len(r[1]))
+        raise ValueError(f"example of {len(pi) + len(ti) + 2} tokens exceeds max_text_len="
+                         f"{cfg.max_text_len}: {tok.decode(pi)!r} -> {tok.decode(ti)!r}")
+    b = len(rows)
+    out = {k: np.zeros((b, length), np.int32) for k in ("tokens", "pos", "mask_ar", "targets")}
+    out["valid"] = np.zeros((b, length), bool)
+    out["loss_mask"] = np.zeros((b, length), np.float32)
+    for r, (pi, ti) in enumerate(rows):
+        seq = pi + [BOS_ID] + ti + [EOS_ID]
+        m = len(seq)
+        out["tokens"][r, :m] = seq
+        out["tokens"][r, m:] = PAD_ID
+        out["pos"][r, :m] = np.arange(m)
+        out["mask_ar"][r, len(pi):] = 1
+        out["valid"][r, :m] = True
+        out["targets"][r, : m - 1] = seq[1:]
+        out["loss_mask"][r, len(pi) : m - 1] = 1.0
+    return out
+
+
+def loss_fn(params, cfg: VLAConfig, batch):
+    """-> (mean per-example loss, (per-example loss (B,), correct tokens (B,), targets (B,)))."""
+    logits = VLA(cfg).apply({"params": params}, batch["frames"], batch["tokens"], batch["pos"],
+                            batch["mask_ar"], batch["valid"])
+    nll = optax.softmax_cross_entropy_with_integer_labels(logits, batch["targets"])
+    m = batch["loss_mask"]
+    count = m.sum(axis=1)
+    per_ex = (nll * m).sum(axis=1) / jnp.maximum(count, 1.0)
+    correct = ((logits.argmax(-1) == batch["targets"]) * m).sum(axis=1)
+    return per_ex.mean(), (per_ex, correct, count)
+
+
+def make_optimizer(tcfg: TrainConfig) -> optax.GradientTransformation:
+    sched = optax.warmup_cosine_decay_schedule(0.0, tcfg.lr, max(tcfg.warmup, 1),
+                                               max(tcfg.steps, tcfg.warmup + 1), tcfg.lr * 0.02)
+    decay_mask = lambda p: jax.tree_util.tree_map(lambda x: x.ndim >= 2, p)  # noqa: E731
+    return optax.chain(optax.clip_by_global_norm(tcfg.clip),
+                       optax.adamw(sched, weight_decay=tcfg.weight_decay, mask=decay_mask))
+
+
+@functools.lru_cache(maxsize=8)  # one compiled step per (config, schedule, mesh) per process
+def make_step(cfg: VLAConfig, tcfg: TrainConfig, mesh: Mesh):
+    """-> (jitted step (params, opt_state, batch) -> (params, opt_state, aux), optimizer)."""
+    rep = NamedSharding(mesh, PartitionSpec())
+    opt = make_optimizer(tcfg)
+
+    def step(params, opt_state, batch):
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, cfg, batch)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, (loss, *aux)
+
+    return jax.jit(step, out_shardings=(rep, rep, None), donate_argnums=(0, 1)), opt
+
+
+@functools.lru_cache(maxsize=8)
+def make_eval_step(cfg: VLAConfig):
+    return jax.jit(lambda params, batch: loss_fn(params, cfg, batch)[1])
+
+
+def make_mesh() -> Mesh:
+    return Mesh(np.array(jax.devices()), ("data",))
+
+
+def to_device(tok: Tokenizer, cfg: VLAConfig, raw: dict, mesh: Mesh) -> dict:
+    """A loader batch -> the model's arrays, sharded along the batch over the mesh."""
+    arrays = encode_examples(tok, cfg, raw["prompt"], raw["target"])
+    arrays["frames"] = np.asarray(raw["frames"], np.uint8)
+    n = arrays["frames"].shape[0]
+    if n % mesh.size:
+        raise ValueError(f"batch size {n} is not divisible by the {mesh.size} devices")
+    shard = NamedSharding(mesh, PartitionSpec("data"))
+    return {k: jax.device_put(v, shard) for k, v in arrays.items()}
+
+
+def _action_scores(answers: list[str], targets: list[str], chunk: int) -> tuple[list, list]:
+    exact, l1 = [], []
+    for a, t in zip(answers, targets, strict=True):
+        want = codec.parse(t, chunk)
+        got = codec.parse(a, chunk)  # the constraint guarantees this parses
+        exact.append(float(np.array_equal(got, want)))
+        l1.append(float(np.abs(got - want).mean()))
+    return exact, l1
+
+
+def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str, dict]:
+    """Held-out metrics per task: loss, token_acc, exact (greedy answer == target), l1_bins.
+
+    Each batch is decoded at once (the constraint applies per example), at a fixed prompt
+    padding so that the decoder compiles once.
+    """
+    acc: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    for raw in batches:
+        arrays = to_device(tok, cfg, raw, mesh)
+        per_ex, correct, count = (np.asarray(x) for x in eval_step(params, arrays))
+        longest = max(len(tok.encode(p)) for p in raw["prompt"])
+        dec = Decoder(params, cfg, tok, max_new=EVAL_MAX_NEW, prompt_len=max(32, 8 * math.ceil(longest / 8)))
+        answers = dec(np.asarray(raw["frames"]), list(raw["prompt"]))
+        for i, task in enumerate(raw["task"]):
+            a = acc[task]
+            a["loss"].append(per_ex[i])
+            a["correct"].append(correct[i])
+            a["count"].append(count[i])
+            if task == "action":
+                exact, l1 = _action_scores([answers[i]], [raw["target"][i]], cfg.chunk)
+                a["exact"] += exact
+                a["l1_bins"] += l1
+            else:
+                a["exact"].append(float(answers[i] == raw["target"][i]))
+    out = {}
+    for task, a in acc.items():
+        m = {"loss": float(np.mean(a["loss"])),
+             "token_acc": float(np.sum(a["correct"]) / max(np.sum(a["count"]), 1)),
+             "exact": float(np.mean(a["exact"])), "n": len(a["loss"])}
+        if a["l1_bins"]:
+            m["l1_bins"] = float(np.mean(a["l1_bins"]))
+        out[task] = m
+    return out
+
+
+def plot_curves(metrics_path: Path, out_png: Path) -> None:
+    """Loss per task (train and held-out) and held-out action exact match / L1 against step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    series: dict[tuple, list] = defaultdict(list)
+    for r in rows:
+        series[(r["split"], r["task"])].append(r)
+    for (split, task), rs in sorted(series.items()):
+        steps = [r["step"] for r in rs]
+        axes[0].plot(steps, [r["loss"] for r in rs], ("-" if split == "train" else "o--"),
+                     label=f"{task} ({split})")
+        if split == "val":
+            axes[1].plot(steps, [r["exact"] for r in rs], "o-", label=task)
+            if task == "action":
+                axes[2].plot(steps, [r["l1_bins"] for r in rs], "o-", label="action L1 (bins)")
+    axes[0].set(xlabel="step", ylabel="loss", yscale="log", title="loss per task")
+    axes[1].set(xlabel="step", ylabel="exact match", ylim=(0, 1), title="held-out exact match")
+    axes[2].set(xlabel="step", ylabel="bins", title="held-out action L1")
+    for ax in axes:
+        if ax.lines:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = out_png.with_name(out_png.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(out_png)
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
+          tok: Tokenizer | None = None, progress: bool = True) -> dict:
+    """Train (or resume) into `out`. make_loader(split, seed) -> iterator of loader batches with
+    .state()/.restore() for resumption. Returns a summary dict (final step, last metrics)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    conf_path = out / "config.json"
+    if conf_path.exists():  # resuming: the run's own config and tokenizer win, and must agree
+        cfg_saved, tok, conf = ckpt_lib.read_run_files(out)
+        if cfg_saved.replace(vocab_size=0) != cfg.replace(vocab_size=0):
+            raise ValueError(f"{out} holds a run with a different model config; use a new --out")
+        cfg = cfg_saved
+    else:
+        tok = tok or Tokenizer.build()
+        cfg = cfg.replace(vocab_size=len(tok))
+        tok.save(out / "tokenizer.json")
+        ckpt_lib.write_json(conf_path, {"model": cfg.to_dict(), "train": dataclasses.asdict(tcfg)})
+
+    mesh = make_mesh()
+    rep = NamedSharding(mesh, PartitionSpec())
+    step_fn, opt = make_step(cfg, tcfg, mesh)
+    eval_step = make_eval_step(cfg)
+    params = jax.device_put(init_params(cfg, tcfg.seed), rep)
+    opt_state = jax.device_put(opt.init(params), rep)
+    ck = ckpt_lib.Checkpointer(out)
+    loader = make_loader("train", tcfg.seed)
+    start = ck.latest_step() or 0
+    if start:
+        params, opt_state, meta = ck.restore(start, params, opt_state)
+        params, opt_state = jax.device_put((params, opt_state), rep)
+        if meta.get("loader") is not None and hasattr(loader, "restore"):
+            loader.restore(meta["loader"])
+        print(f"resuming {out} from step {start}", file=sys.stderr)
+    metrics_path = out / "metrics.jsonl"
+
+    def log(rows: list[dict]) -> None:
+        with metrics_path.open("a") as f:
+            for r in rows:
+                f.write(json.dumps(r) + "\n")
+
+    def run_eval(step: int) -> dict:
+        batches = [b for _, b in zip(range(tcfg.eval_batches), make_loader("val", 12345),
+                                     strict=False)]
+        res = evaluate(params, cfg, tok, eval_step, batches, mesh)
+        log([{"step": step, "split": "val", "task": t, **m} for t, m in sorted(res.items())])
+        return res
+
+    def save(step: int) -> None:
+        state = loader.state() if hasattr(loader, "state") else None
+        ck.save(step, params, opt_state, {"step": step, "loader": state})
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=tcfg.steps, initial=start, disable=not progress, desc="train", unit="step")
+    sums: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(4))  # loss, correct, count, n
+    t0, seen, last_val = time.perf_counter(), 0, {}
+    it = iter(loader)
+    step = start
+    try:
+        while step < tcfg.steps:
+            raw = next(it)
+            batch = to_device(tok, cfg, raw, mesh)
+            params, opt_state, (loss, per_ex, correct, count) = step_fn(params, opt_state, batch)
+            loss = float(loss)
+            if not math.isfinite(loss):
+                last = ck.latest_step()
+                raise NonFiniteLoss(
+                    f"loss is {loss} at step {step + 1}; stopping without saving. The last good "
+                    f"checkpoint is {'step ' + str(last) + ' in ' + str(ck.dir) if last else 'none'}"
+                    "; lower --lr or raise warm-up and rerun to resume from it.")
+            step += 1
+            seen += len(raw["task"])
+            per_ex, correct, count = np.asarray(per_ex), np.asarray(correct), np.asarray(count)
+            for i, task in enumerate(raw["task"]):
+                sums[task] += (per_ex[i], correct[i], count[i], 1)
+            bar.update(1)
+            if step % tcfg.log_every == 0 or step == tcfg.steps:
+                dt = time.perf_counter() - t0
+                rows = [{"step": step, "split": "train", "task": t, "loss": s[0] / s[3],
+                         "token_acc": s[1] / max(s[2], 1), "examples_per_s": seen / dt}
+                        for t, s in sorted(sums.items())]
+                log(rows)
+                bar.set_postfix(loss=f"{loss:.3f}", ex_s=f"{seen / dt:.0f}")
+                sums.clear()
+                t0, seen = time.perf_counter(), 0
+            if tcfg.eval_batches and (step % tcfg.eval_every == 0 or step == tcfg.steps):
+                last_val = run_eval(step)
+            if step % tcfg.ckpt_every == 0 or step == tcfg.steps:
+                save(step)
+            if step % tcfg.log_every == 0 or step == tcfg.steps:
+                plot_curves(metrics_path, out / "curves.png")
+    finally:
+        bar.close()
+        ck.close()
+    return {"step": step, "val": last_val, "params": params, "cfg": cfg, "tok": tok}
+
+
+def parse_weights(s: str) -> dict[str, float]:
+    out = {}
+    for part in s.split(","):
+        name, _, val = part.partition("=")
+        if name not in prompts.TASKS or not val:
+            raise ValueError(f"bad --weights entry {part!r}: expected TASK=W with TASK in {prompts.TASKS}")
+        out[name] = float(val)
+    return out
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """--set key=value pairs -> VLAConfig overrides (ints, floats, bools, tuples as 1,2,3)."""
+    fields = {f.name: f for f in dataclasses.fields(VLAConfig)}
+    out = {}
+    for item in items:
+        key, _, val = item.partition("=")
+        if key not in fields or not val:
+            raise ValueError(f"bad --set {item!r}: expected FIELD=VALUE, FIELD one of {sorted(fields)}")
+        default = getattr(VLAConfig(), key)
+        if isinstance(default, bool):
+            out[key] = val.lower() in ("1", "true", "yes")
+        elif isinstance(default, tuple):
+            out[key] = tuple(int(v) for v in val.split(","))
+        else:
+            out[key] = type(default)(val)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="langtable train", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True, help="dataset folder (langtable generate)")
+    ap.add_argument("--config", default="small", help="model preset: tiny, small, base")
+    ap.add_argument("--out", required=True, help="run folder (rerun to resume)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a model config field, e.g. chunk=4 or effector_in_prompt=true")
+    ap.add_argument("--steps", type=int, default=TrainConfig.steps)
+    ap.add_argument("--batch", type=int, default=TrainConfig.batch)
+    ap.add_argument("--lr", type=float, default=TrainConfig.lr)
+    ap.add_argument("--warmup", type=int, default=TrainConfig.warmup)
+    ap.add_argument("--weights", default=",".join(f"{k}={v}" for k, v in DEFAULT_WEIGHTS.items()))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--log-every", type=int, default=TrainConfig.log_every)
+    ap.add_argument("--eval-every", type=int, default=TrainConfig.eval_every)
+    ap.add_argument("--eval-batches", type=int, default=TrainConfig.eval_batches)
+    ap.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
+    args = ap.parse_args(argv)
+    try:
+        weights = parse_weights(args.weights)
+        cfg = preset(args.config, **parse_overrides(args.set))
+    except ValueError as e:
+        ap.error(str(e))
+    tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
+                       seed=args.seed, log_every=args.log_every, eval_every=args.eval_every,
+                       eval_batches=args.eval_batches, ckpt_every=args.ckpt_every,
+                       weights=tuple(weights.items()))
+    from data.loader import CotrainLoader
+
+    def make_loader(split: str, seed: int):
+        return CotrainLoader(args.data, weights, batch_size=tcfg.batch, seed=seed, split=split,
+                             chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt)
+
+    tok = Tokenizer.build()
+    print(f"model {args.config}: {param_count(init_params(cfg.replace(vocab_size=len(tok)))):,} "
+          f"params, {train_mflop(cfg, 24, len(tok)):.1f} train MFLOP/example, "
+          f"{len(jax.devices())} device(s)", file=sys.stderr)
+    try:
+        res = train(cfg, tcfg, args.out, make_loader, tok=tok)
+    except NonFiniteLoss as e:
+        print(f"langtable train: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps({"step": res["step"], "val": res["val"]}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,330 @@
+"""The VLA network: a ViT over each of two frames feeding a prefix-LM that writes text.
+
+Architecture (PaliGemma's layout, at CPU scale):
+
+    frames uint8 (B, 2, H, W, 3) -> per-frame image encoder (shared weights):
+        stem (ViT patch embedding, or a light hierarchical "hMLP" conv stem of non-overlapping
+        s x s convolutions), learned 2-D position embedding, `img_layers` ViT blocks,
+        optional m x m token merge, projection to the text width, + a learned frame embedding
+    -> [image tokens (2 N); prompt tokens; <bos> answer tokens] -> `layers` transformer blocks
+    -> tied-embedding logits over the word vocabulary (model/tokenizer.py).
+
+Why a prefix-LM and not PaLI's encoder-decoder: on a 2-core CPU the budget is FLOPs per
+example, and the answer is 3 tokens ("X Y" + eos) against ~50 prefix tokens. A single stack
+spends every layer on fusing pixels with words (the grounding problem, which is what fails in
+the first probe), while an encoder-decoder would split depth between an encoder and a decoder
+that mostly idles; one stack also means one attention mask, one KV cache and one code path for
+training and decoding. The mask follows big_vision: a `mask_ar` vector (0 = prefix token with
+full attention, 1 = autoregressive token) and `attention_mask` is the only place it becomes a
+matrix.
+
+Text positions are counted over valid (non-pad) tokens, so a padded prompt puts <bos> at the
+same position as an unpadded one: training packs [prompt, <bos>, answer, <eos>, pad...] while
+decoding uses [prompt, pad..., <bos>, generated...], and both compute the same function.
+
+FLOPs: `flops(cfg, text_len)` counts matmul FLOPs (a multiply-add = 2) of one forward pass for
+one example; training costs ~3x that (forward + backward), which is the MFLOP/example figure
+we report (`train_mflop`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclass(frozen=True)
+class VLAConfig:
+    """Network and prompt/target options. Image size in pixels (H, W)."""
+
+    vocab_size: int = 0  # set from the tokenizer (model.train.build)
+    image_size: tuple[int, int] = (96, 128)
+    frames: int = 2
+    stem: str = "conv"  # "patch" (one linear patch embedding) or "conv" (hMLP stem)
+    patch: int = 16  # pixels per image token side
+    conv_channels: tuple[int, ...] = (16, 32)  # conv stem: widths before the last stage
+    img_width: int = 64
+    img_layers: int = 0  # ViT blocks per frame before the projection (0: stem tokens only)
+    img_heads: int = 2
+    token_merge: int = 1  # merge m x m neighbouring image tokens (concatenate) before projecting
+    width: int = 64
+    layers: int = 4
+    heads: int = 2
+    mlp_ratio: int = 4
+    max_text_len: int = 64  # prompt + <bos> + answer + <eos>
+    chunk: int = 1  # actions per action target ("X1 Y1 ... Xk Yk")
+    execute: int = 1  # actions of a chunk the policy executes before asking again
+    effector_in_prompt: bool = False  # action prompt carries the arm's grid cell
+
+    def __post_init__(self):
+        h, w = self.image_size
+        if self.stem not in ("patch", "conv"):
+            raise ValueError(f"stem must be 'patch' or 'conv', got {self.stem!r}")
+        if h % self.patch or w % self.patch:
+            raise ValueError(f"image size {self.image_size} is not a multiple of patch {self.patch}")
+        if self.stem == "conv" and self.patch % 2 ** len(self.conv_channels):
+            raise ValueError(f"patch {self.patch} must be divisible by 2**{len(self.conv_channels)}")
+        g = self.grid
+        if g[0] % self.token_merge or g[1] % self.token_merge:
+            raise ValueError(f"token grid {g} is not a multiple of token_merge {self.token_merge}")
+        if self.width % self.heads or self.img_width % self.img_heads:
+            raise ValueError("widths must be divisible by their head counts")
+        if not 1 <= self.execute <= self.chunk:
+            raise ValueError(f"execute must lie in [1, chunk={self.chunk}], got {self.execute}")
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.image_size[0] // self.patch, self.image_size[1] // self.patch
+
+    @property
+    def tokens_per_frame(self) -> int:
+        g = self.grid
+        return g[0] * g[1] // self.token_merge**2
+
+    @property
+    def image_tokens(self) -> int:
+        return self.frames * self.tokens_per_frame
+
+    @property
+    def stem_strides(self) -> tuple[int, ...]:
+        if self.stem == "patch":
+            return (self.patch,)
+        n = len(self.conv_channels)
+        return (self.patch // 2**n,) + (2,) * n
+
+    def replace(self, **kw) -> VLAConfig:
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> VLAConfig:
+        names = {f.name for f in dataclasses.fields(VLAConfig)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown VLAConfig fields {sorted(unknown)}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return VLAConfig(**kw)
+
+
+PRESETS: dict[str, VLAConfig] = {
+    # Tests: a few training steps take seconds.
+    "tiny": VLAConfig(patch=32, conv_channels=(8,), img_width=16, width=32, layers=1, heads=1,
+                      img_heads=1, mlp_ratio=2, max_text_len=48),
+    # The CPU default: 12 image tokens per frame of 32 x 32 px (the hMLP stem resolves 4, 8, 16
+    # px on the way), width 64, 4 layers: about 70 MFLOP per training example.
+    "small": VLAConfig(patch=16, conv_channels=(16, 32), img_width=64, token_merge=2,
+                       width=64, layers=4, heads=2),
+    # GPU: 48 tokens per frame, a 4-layer ViT per frame, 8 layers of width 384.
+    "base": VLAConfig(patch=16, conv_channels=(32, 64), img_width=256, img_layers=4, img_heads=4,
+                      width=384, layers=8, heads=6),
+}
+
+
+def preset(name: str, **overrides) -> VLAConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown config preset {name!r}: expected one of {sorted(PRESETS)}")
+    return PRESETS[name].replace(**overrides)
+
+
+def attention_mask(mask_ar: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
+    """The prefix-LM mask (big_vision): (B, S) int mask_ar, (B, S) bool valid -> (B, S, S) bool.
+
+    Token i may attend to token j iff j is valid and cumsum(mask_ar)[j] <= cumsum(mask_ar)[i]:
+    prefix tokens (mask_ar 0) see the whole prefix; each autoregressive token (mask_ar 1) sees the
+    prefix, the tokens before it and itself. A decode step's row is the last row of this matrix.
+    """
+    cum = jnp.cumsum(mask_ar, axis=-1)
+    return (cum[:, None, :] <= cum[:, :, None]) & valid[:, None, :].astype(bool)
+
+
+class Dense(nn.Dense):
+    """nn.Dense applied to rows flattened to 2-D: XLA:CPU's backward pass of a dense over a
+    (B, T, D) input runs ~6x slower than over (B*T, D) (measured), and this is most of a step."""
+
+    @nn.compact
+    def __call__(self, x):
+        y = super().__call__(x.reshape(-1, x.shape[-1]))
+        return y.reshape(*x.shape[:-1], y.shape[-1])
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block. x (B, T, D); mask (B, T, S) bool over keys; optional KV cache."""
+
+    width: int
+    heads: int
+    mlp_ratio: int
+
+    @nn.compact
+    def __call__(self, x, mask, cache=None, index=None):
+        b, t, d = x.shape
+        hd = d // self.heads
+        h = nn.LayerNorm(name="ln1")(x)
+        qkv = Dense(3 * d, name="qkv")(h).reshape(b, t, 3, self.heads, hd)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        if cache is not None:  # write this step's keys/values at `index`, attend over the cache
+            ck, cv = cache
+            k = jax.lax.dynamic_update_slice(ck, k, (0, index, 0, 0))
+            v = jax.lax.dynamic_update_slice(cv, v, (0, index, 0, 0))
+        logits = jnp.einsum("bthd,bshd->bhts", q, k) / math.sqrt(hd)
+        logits = jnp.where(mask[:, None], logits, jnp.finfo(logits.dtype).min)
+        att = jnp.einsum("bhts,bshd->bthd", jax.nn.softmax(logits, axis=-1), v)
+        x = x + Dense(d, name="out")(att.reshape(b, t, d))
+        h = nn.LayerNorm(name="ln2")(x)
+        h = Dense(self.mlp_ratio * d, name="fc1")(h)
+        x = x + Dense(d, name="fc2")(nn.gelu(h))
+        return x, (k, v)
+
+
+def _space_to_depth(x, s):
+    """(N, H, W, C) -> (N, H/s, W/s, s*s*C): a non-overlapping s x s conv is then one matmul."""
+    n, h, w, c = x.shape
+    x = x.reshape(n, h // s, s, w // s, s, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(n, h // s, w // s, s * s * c)
+
+
+class ImageEncoder(nn.Module):
+    """uint8 frames (B, F, H, W, 3) -> image tokens (B, F * tokens_per_frame, width)."""
+
+    cfg: VLAConfig
+
+    @nn.compact
+    def __call__(self, frames):
+        cfg = self.cfg
+        b, f, hh, ww, _ = frames.shape
+        if (hh, ww) != tuple(cfg.image_size) or f != cfg.frames:
+            raise ValueError(f"frames {frames.shape} do not match config image_size "
+                             f"{cfg.image_size} x {cfg.frames} frames")
+        x = frames.reshape(b * f, hh, ww, 3).astype(jnp.float32) / 127.5 - 1.0
+        widths = (cfg.img_width,) if cfg.stem == "patch" else (*cfg.conv_channels, cfg.img_width)
+        for i, (s, c) in enumerate(zip(cfg.stem_strides, widths, strict=True)):
+            x = Dense(c, name=f"stem{i}")(_space_to_depth(x, s))
+            if i < len(widths) - 1:
+                x = nn.gelu(x)
+        gh, gw = cfg.grid
+        x = x.reshape(b * f, gh * gw, cfg.img_width)
+        x = x + self.param("pos", nn.initializers.normal(0.02), (gh * gw, cfg.img_width))
+        full = jnp.ones((b * f, gh * gw, gh * gw), bool)
+        for i in range(cfg.img_layers):
+            x, _ = Block(cfg.img_width, cfg.img_heads, cfg.mlp_ratio, name=f"vit{i}")(x, full)
+        m = cfg.token_merge
+        if m > 1:
+            x = _space_to_depth(x.reshape(b * f, gh, gw, cfg.img_width), m)
+        x = nn.LayerNorm(name="ln")(x.reshape(b, f, cfg.tokens_per_frame, -1))
+        x = Dense(cfg.width, name="proj")(x)
+        x = x + self.param("frame", nn.initializers.normal(0.02), (f, 1, cfg.width))
+        return x.reshape(b, f * cfg.tokens_per_frame, cfg.width)
+
+
+class VLA(nn.Module):
+    """The model. Methods: __call__ (training / uncached forward), prefill and step (decoding)."""
+
+    cfg: VLAConfig
+
+    def setup(self):
+        cfg = self.cfg
+        if cfg.vocab_size <= 0:
+            raise ValueError("VLAConfig.vocab_size must be set from the tokenizer")
+        self.image = ImageEncoder(cfg)
+        self.embed = nn.Embed(cfg.vocab_size, cfg.width, embedding_init=nn.initializers.normal(0.02))
+        self.text_pos = self.param("text_pos", nn.initializers.normal(0.02),
+                                   (cfg.max_text_len, cfg.width))
+        self.blocks = [Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)]
+        self.ln_f = nn.LayerNorm()
+
+    def _text(self, tokens, pos):
+        return self.embed(tokens) + jnp.take(self.text_pos, pos, axis=0)
+
+    def _run(self, frames, tokens, pos, mask_ar, valid):
+        img = self.image(frames)
+        b, n = img.shape[:2]
+        x = jnp.concatenate([img, self._text(tokens, pos)], axis=1)
+        mask = attention_mask(
+            jnp.concatenate([jnp.zeros((b, n), jnp.int32), mask_ar.astype(jnp.int32)], axis=1),
+            jnp.concatenate([jnp.ones((b, n), bool), valid.astype(bool)], axis=1))
+        kvs = []
+        for blk in self.blocks:
+            x, kv = blk(x, mask)
+            kvs.append(kv)
+        return x[:, n:], kvs
+
+    def __call__(self, frames, tokens, pos, mask_ar, valid):
+        """frames uint8 (B, F, H, W, 3); tokens, pos, mask_ar, valid (B, L) -> logits (B, L, V)."""
+        h, _ = self._run(frames, tokens, pos, mask_ar, valid)
+        return self.embed.attend(self.ln_f(h))
+
+    def prefill(self, frames, tokens, pos, mask_ar, valid, cache_len: int):
+        """Run the prefix; -> last-position logits (B, V) and per-layer (k, v) caches of
+        length cache_len (B, cache_len, heads, head_dim), the prefix written at [0, S0)."""
+        h, kvs = self._run(frames, tokens, pos, mask_ar, valid)
+        s0 = kvs[0][0].shape[1]
+        pad = [(0, 0), (0, cache_len - s0), (0, 0), (0, 0)]
+        caches = [(jnp.pad(k, pad), jnp.pad(v, pad)) for k, v in kvs]
+        return self.embed.attend(self.ln_f(h[:, -1])), caches
+
+    def step(self, token, pos, caches, key_valid, index):
+        """One autoregressive token: token, pos (B,) int; key_valid (B, cache_len) bool with
+        this step's slot set; index scalar cache slot -> logits (B, V), updated caches."""
+        x = self._text(token[:, None], pos[:, None])
+        mask = key_valid[:, None, :]
+        new = []
+        for blk, cache in zip(self.blocks, caches, strict=True):
+            x, kv = blk(x, mask, cache=cache, index=index)
+            new.append(kv)
+        return self.embed.attend(self.ln_f(x[:, 0])), new
+
+
+def init_params(cfg: VLAConfig, seed: int = 0) -> dict:
+    """Random parameters for cfg (float32)."""
+    return _init(cfg, seed)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))  # eager flax init is ~10x slower on CPU
+def _init(cfg: VLAConfig, seed: int) -> dict:
+    h, w = cfg.image_size
+    frames = jnp.zeros((1, cfg.frames, h, w, 3), jnp.uint8)
+    toks = jnp.zeros((1, 4), jnp.int32)
+    return VLA(cfg).init(jax.random.PRNGKey(seed), frames, toks, toks, toks, toks.astype(bool))["params"]
+
+
+def param_count(params) -> int:
+    return int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))
+
+
+def _block_flops(tokens: int, keys: int, width: int, mlp_ratio: int) -> float:
+    dense = 2 * tokens * (4 + 2 * mlp_ratio) * width * width
+    attention = 2 * 2 * tokens * keys * width  # q.k and att.v
+    return dense + attention
+
+
+def flops(cfg: VLAConfig, text_len: int, vocab_size: int | None = None) -> float:
+    """Matmul FLOPs of one forward pass for one example with text_len text tokens."""
+    v = vocab_size or cfg.vocab_size
+    h, w = cfg.image_size
+    total, cin, pix = 0.0, 3, h * w
+    widths = (cfg.img_width,) if cfg.stem == "patch" else (*cfg.conv_channels, cfg.img_width)
+    for s, c in zip(cfg.stem_strides, widths, strict=True):
+        pix //= s * s
+        total += 2 * pix * s * s * cin * c
+        cin = c
+    n0 = cfg.grid[0] * cfg.grid[1]
+    total += cfg.img_layers * _block_flops(n0, n0, cfg.img_width, cfg.mlp_ratio)
+    total += 2 * cfg.tokens_per_frame * cfg.token_merge**2 * cfg.img_width * cfg.width
+    total *= cfg.frames
+    s = cfg.image_tokens + text_len
+    total += cfg.layers * _block_flops(s, s, cfg.width, cfg.mlp_ratio)
+    total += 2 * text_len * cfg.width * v
+    return total
+
+
+def train_mflop(cfg: VLAConfig, text_len: int, vocab_size: int | None = None) -> float:
+    """Reported compute: MFLOP per training example = 3 x forward (forward + backward)."""
+    return 3 * flops(cfg, text_len, vocab_size) / 1e6

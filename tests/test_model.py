@@ -1,0 +1,156 @@
+"""Model units: tokenizer, mask, example layout, cached vs uncached decode, the action grammar."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from data import prompts
+from langtable import codec
+from model.decode import Decoder, allowed_tokens, encode_prompts, greedy, greedy_uncached
+from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, UNK_ID, Tokenizer
+from model.train import encode_examples
+from model.vla import VLAConfig, attention_mask, flops, init_params, preset, train_mflop
+
+
+@pytest.fixture(scope="module")
+def tok():
+    return Tokenizer.build()
+
+
+def _noisy_params(cfg, seed=0):
+    """Random parameters far from init (std 0.5): logits are varied, so greedy has real choices."""
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(lambda: init_params(cfg))
+    return jax.tree_util.tree_map(lambda s: (0.5 * rng.standard_normal(s.shape)).astype(np.float32),
+                                  shapes)
+
+
+def test_tokenizer_round_trips(tok):
+    texts = [prompts.action_prompt("push the red moon to the blue cube", np.array([0.3, 0.1])),
+             prompts.instruction_prompt(), prompts.success_prompt("slide the star up"),
+             "push the green star to the top left corner", "3 -4", "-10 10 0 0", "yes", "",
+             "  two  spaces", "Weird, CASE: word?!"]
+    for t in texts:
+        assert tok.decode(tok.encode(t)) == t
+        assert UNK_ID not in tok.encode(t)
+    assert tok.decode(tok.encode("3 4", bos=True, eos=True) + [PAD_ID, 7]) == "3 4"
+
+
+def test_every_answer_integer_is_one_token(tok):
+    for v in prompts.answer_integers():
+        ids = tok.encode(str(v))
+        assert len(ids) == 1 and tok.decode(ids) == str(v)
+    assert [tok.decode([i]) for i in tok.action_ids] == [str(v) for v in codec.VALUES]
+    assert len(tok.encode(prompts.action_prompt("push the red moon to the blue cube"))) <= 20
+
+
+def test_unseen_words_spell_out_and_stay_distinct(tok):
+    a, b = tok.encode("scoot the purple banana"), tok.encode("scoot the violet banana")
+    assert a != b and UNK_ID not in a + b
+    assert tok.decode(a) == "scoot the purple banana"
+    assert len(tok.encode("zebra")) == 1 + len("zebra")  # space marker + one token per letter
+    assert tok.decode(tok.encode("héllo")) == "h\ufffdllo"  # non-ASCII: <unk>, never a crash
+
+
+def test_tokenizer_json_round_trip(tok, tmp_path):
+    tok.save(tmp_path / "tokenizer.json")
+    again = Tokenizer.load(tmp_path / "tokenizer.json")
+    assert again.pieces == tok.pieces
+    (tmp_path / "bad.json").write_text('{"pieces": ["a"]}')
+    with pytest.raises(ValueError, match="tokenizer"):
+        Tokenizer.load(tmp_path / "bad.json")
+    with pytest.raises(ValueError, match="str"):
+        tok.encode(3)
+
+
+def test_attention_mask_prefix_lm():
+    mask_ar = jnp.array([[0, 0, 0, 1, 1, 1]])
+    valid = jnp.array([[1, 1, 0, 1, 1, 0]], bool)  # a padded prompt slot and a trailing pad
+    m = np.asarray(attention_mask(mask_ar, valid))[0]
+    assert m.shape == (6, 6)
+    want = np.array([[1, 1, 0, 0, 0, 0],   # prefix: full attention over the valid prefix
+                     [1, 1, 0, 0, 0, 0],
+                     [1, 1, 0, 0, 0, 0],
+                     [1, 1, 0, 1, 0, 0],   # <bos>: prefix and itself
+                     [1, 1, 0, 1, 1, 0],   # answer: causal
+                     [1, 1, 0, 1, 1, 0]], bool)
+    np.testing.assert_array_equal(m, want)
+
+
+def test_encode_examples_layout(tok):
+    cfg = preset("tiny", vocab_size=len(tok))
+    ex = encode_examples(tok, cfg, ["Q: where is the arm? A:", "Q: did the robot x? A:"],
+                         ["12 30", "yes"])
+    p0 = len(tok.encode("Q: where is the arm? A:"))
+    assert ex["tokens"].shape[1] % 8 == 0
+    assert ex["tokens"][0, p0] == BOS_ID and ex["mask_ar"][0, : p0].sum() == 0
+    assert ex["mask_ar"][0, p0] == 1
+    got = ex["targets"][0][ex["loss_mask"][0] > 0]
+    np.testing.assert_array_equal(got, tok.encode("12 30") + [EOS_ID])
+    assert ex["loss_mask"][1].sum() == 2  # "yes" + <eos>
+    np.testing.assert_array_equal(ex["pos"][0, : p0 + 4], np.arange(p0 + 4))
+    with pytest.raises(ValueError, match="max_text_len"):
+        encode_examples(tok, cfg, ["word " * 60], ["1 2"])
+
+
+def test_presets_and_flops(tok):
+    v = len(tok)
+    mf = {n: train_mflop(preset(n), 24, v) for n in ("tiny", "small", "base")}
+    assert mf["tiny"] < mf["small"] < mf["base"]
+    assert train_mflop(preset("small"), 24, v) == pytest.approx(3 * flops(preset("small"), 24, v) / 1e6)
+    cfg = preset("small", chunk=4, execute=2, effector_in_prompt=True, vocab_size=v)
+    assert VLAConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="execute"):
+        preset("small", chunk=2, execute=3)
+    with pytest.raises(ValueError, match="preset"):
+        preset("huge")
+
+
+def test_cached_decode_equals_uncached(tok):
+    cfg = preset("tiny", vocab_size=len(tok), chunk=2)
+    params = _noisy_params(cfg)
+    rng = np.random.default_rng(0)
+    texts = [prompts.action_prompt("push the red moon to the blue cube"),
+             prompts.instruction_prompt(), prompts.position_prompt(),
+             prompts.action_prompt("slide the star up", np.array([0.4, 0.1]))]
+    frames = jnp.asarray(rng.integers(0, 256, (4, 2, 96, 128, 3), dtype=np.uint8))
+    prompt, lens, is_action = encode_prompts(tok, texts, 28)
+    steps = 7
+    allowed = jnp.asarray(allowed_tokens(tok, cfg.chunk, steps))
+    args = (params, cfg, allowed, frames, jnp.asarray(prompt), jnp.asarray(lens),
+            jnp.asarray(is_action), steps)
+    cached = np.asarray(greedy(*args))
+    ref = np.asarray(greedy_uncached(*args))
+    np.testing.assert_array_equal(cached, ref)
+    assert len(set(cached[1].tolist())) > 1  # the free-text rows made real choices
+    assert cached[0, 4] == EOS_ID and cached[0, 5] == PAD_ID  # 2k integers, <eos>, then pads
+
+
+@pytest.mark.parametrize("chunk", [1, 4])
+def test_constrained_decoding_always_parses(tok, chunk):
+    """Untrained (random) weights: every action answer still parses; other tasks are free."""
+    rng = np.random.default_rng(chunk)
+    cfg = preset("tiny", vocab_size=len(tok), chunk=chunk, execute=1)
+    texts = [prompts.action_prompt(s) for s in
+             ("push the red moon to the blue cube", "scoot the zebra leftwards", "move it")]
+    texts.append(prompts.instruction_prompt())
+    frames = rng.integers(0, 256, (4, 2, 96, 128, 3), dtype=np.uint8)
+    free = set()
+    for seed in range(3):
+        dec = Decoder(_noisy_params(cfg, seed), cfg, tok, max_new=10, prompt_len=40)
+        answers = dec(frames, texts)
+        for answer in answers[:3]:
+            assert codec.parse(answer, chunk).size == 2 * chunk
+        free.add(answers[3])
+    assert not all(_parses(a, chunk) for a in free)  # the constraint, not luck, made them parse
+
+
+def _parses(text, chunk):
+    try:
+        codec.parse(text, chunk)
+        return True
+    except ValueError:
+        return False
