@@ -147,3 +147,24 @@ def test_bad_relabel_policy_fails_fast(tmp_path, capsys):
     assert gen.main(argv) == 2
     assert "checkpoint not found" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_loader_on_generated_data_is_well_formed(reference):
+    from data import prompts
+    from data.loader import CotrainLoader
+
+    loader = CotrainLoader(reference, {t: 1.0 for t in prompts.TASKS}, batch_size=32, seed=0, chunk=2, prefetch=False)
+    for _ in range(4):
+        b = next(loader)
+        assert b["frames"].shape == (32, 2, 24, 32, 3)
+        for p, y, task in zip(b["prompt"], b["target"], b["task"], strict=True):
+            if task == "action":
+                assert prompts.is_action_prompt(p) and codec.parse(y, k=2).shape == (2, 2)
+            elif task == "position":
+                assert all(0 <= int(v) < prompts.POS_GRID for v in y.split(" "))
+            elif task == "timesteps":
+                assert 1 <= int(y) <= prompts.MAX_TIMESTEPS
+            elif task == "success":
+                assert y in (prompts.YES, prompts.NO) and p.startswith("Q: did the robot ")
+            else:
+                assert y and p == prompts.instruction_prompt()

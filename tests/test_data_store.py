@@ -151,3 +151,13 @@ def test_same_episodes_give_the_same_shard_bytes():
     a = store.pack_shard(0, (0, 3), eps, "fp")
     b = store.pack_shard(0, (0, 3), [synthetic_episode(i) for i in range(3)], "fp")
     assert a == b  # fixed zip timestamps: identical sha256 across processes and machines
+
+
+def test_incomplete_dataset_warns_with_the_command(tmp_path):
+    make_dataset(tmp_path, episodes=30, shard_size=10)
+    m = json.loads((tmp_path / store.MANIFEST).read_text())
+    del m["shards"]["2"]
+    (tmp_path / store.MANIFEST).write_text(json.dumps(m))
+    with pytest.warns(UserWarning, match=r"only 2 of 3 shards.*langtable generate --out"):
+        loader = CotrainLoader(tmp_path, {"action": 1.0}, 4, seed=0, prefetch=False)
+    assert loader.shards == [0, 1]
