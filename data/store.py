@@ -54,6 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
+from langtable.tasks import FAMILIES
+
 SCHEMA_VERSION = 2  # 2: meta as UTF-8 bytes (1 stored it as a UTF-32 numpy str)
 FORMAT = "langtable-episodes"
 MANIFEST = "manifest.json"
@@ -325,7 +327,7 @@ def regenerate_hint(root: str | Path, k: int, manifest: dict | None) -> str:
 def generate_command(args: dict, root: str | Path, shards: tuple[int, int] | None = None) -> str:
     """The `langtable generate` command line of a manifest's args (`--workers` left out)."""
     parts = ["langtable", "generate", "--out", str(root), "--episodes", str(args["episodes"]),
-             "--tasks", ",".join(args["tasks"]), "--blocks", args["blocks"], "--seed", str(args["seed"]),
+             "--tasks", "all" if tuple(args["tasks"]) == FAMILIES else ",".join(args["tasks"]), "--blocks", args["blocks"], "--seed", str(args["seed"]),
              "--obs-size", "x".join(map(str, args["obs_size"])), "--noise", repr(args["noise"]),
              "--max-steps", str(args["max_steps"]), "--shard-size", str(args["shard_size"])]
     if args.get("keep_failed"):
