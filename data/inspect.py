@@ -25,9 +25,13 @@ def scan(root: Path, manifest: dict) -> dict:
     """Per-episode family, length, success and all action bins, from every listed shard."""
     fams, lens, solved, actions = [], [], [], []
     for k in sorted(int(k) for k in manifest["shards"]):
-        with np.load(store.shard_path(root, k), allow_pickle=False) as z:
-            meta = store.array_json(z["meta"])
-            actions.append(z["action"])
+        try:  # the small arrays only; the loader verifies checksums when it reads frames
+            with np.load(store.shard_path(root, k), allow_pickle=False) as z:
+                meta = store.array_json(z["meta"])
+                actions.append(z["action"])
+        except Exception as e:  # zip/npy/JSON errors of a damaged or missing file
+            raise store.CorruptShardError(f"shard {store.shard_path(root, k)} cannot be read ({type(e).__name__}: "
+                                          f"{e}); {store.regenerate_hint(root, k, manifest)}") from e
         for m in meta["episodes_meta"]:
             fams.append(m["family"])
             lens.append(m["length"])

@@ -168,3 +168,25 @@ def test_loader_on_generated_data_is_well_formed(reference):
                 assert y in (prompts.YES, prompts.NO) and p.startswith("Q: did the robot ")
             else:
                 assert y and p == prompts.instruction_prompt()
+
+
+def test_regenerate_hint_restores_a_corrupt_shard(tmp_path, reference):
+    import shlex
+
+    root = tmp_path / "ds"
+    shutil.copytree(reference, root)
+    p = store.shard_path(root, 1)
+    p.write_bytes(p.read_bytes()[:500])
+    from data.loader import CotrainLoader
+
+    with pytest.raises(store.CorruptShardError) as err:
+        CotrainLoader(root, {"action": 1.0}, 4, seed=0)
+    cmd = str(err.value).split("regenerate it with: ")[1]
+    rm, gen_cmd = cmd.split(" && ")
+    assert shlex.split(rm) == ["rm", "-f", str(p)]
+    p.unlink()
+    argv = shlex.split(gen_cmd)
+    assert argv[:2] == ["langtable", "generate"]
+    assert gen.main([*argv[2:], "--workers", "1", "--quiet"]) == 0
+    assert _shas(root) == _shas(reference)
+    assert p.read_bytes() == store.shard_path(reference, 1).read_bytes()
