@@ -204,12 +204,17 @@ def _work(job: tuple[str, int]) -> tuple[int, dict]:
 
 
 def code_version() -> dict:
-    out = {"langtable": langtable.__version__, "git_commit": None}
+    """langtable.__version__, the git commit, and whether langtable/ or data/ had uncommitted
+    changes (then the commit alone does not pin the code that made the data)."""
+    out = {"langtable": langtable.__version__, "git_commit": None, "git_dirty": None}
+    repo = Path(__file__).resolve().parents[1]
     try:
-        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                           capture_output=True, text=True, timeout=10)
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
         if r.returncode == 0:
             out["git_commit"] = r.stdout.strip()
+            r = subprocess.run(["git", "status", "--porcelain", "--", "langtable", "data"], cwd=repo,
+                               capture_output=True, text=True, timeout=10)
+            out["git_dirty"] = bool(r.stdout.strip()) if r.returncode == 0 else None
     except (OSError, subprocess.SubprocessError):
         pass
     return out
@@ -244,7 +249,7 @@ def open_dataset(root: Path, cfg: GenConfig) -> dict:
                     f"{store.manifest_path(root)} was generated with different args ({_describe_diff(manifest['args'], args)}); "
                     f"rerun with the same args to resume (`{store.generate_command(manifest['args'], root)}`) "
                     "or choose another --out")
-            if manifest["code_version"].get("git_commit") != code_version().get("git_commit"):
+            if manifest["code_version"].get("git_commit") != code_version()["git_commit"]:
                 print(f"warning: {root} was started at commit {manifest['code_version'].get('git_commit')}, "
                       f"resuming at {code_version().get('git_commit')}", file=sys.stderr)
             return manifest
@@ -337,13 +342,14 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
         manifest = store.add_shards(root, adopted)
     todo = missing_shards(root, manifest, ks)
     args = cfg.to_args()
+    code = code_version()  # recorded per shard: a resumed run may span commits
     total = sum(b - a for a, b in (store.shard_range(args, k) for k in todo))
     bar = tqdm(total=total, unit="ep", desc=f"generate {root.name}", disable=not progress, smoothing=0.1)
     t0 = time.perf_counter()
     if todo and workers <= 1:
         roller = Roller(cfg)
         for k in todo:
-            manifest = store.add_shards(root, {k: roller.shard(str(root), k, lambda: bar.update(1))})
+            manifest = store.add_shards(root, {k: {**roller.shard(str(root), k, lambda: bar.update(1)), "code": code}})
     elif todo:
         ctx = mp.get_context("spawn")  # clean workers: no inherited JAX/threads state
         ticks = ctx.Queue()
@@ -353,7 +359,7 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
             while pending:
                 try:
                     k, entry = results.next(timeout=0.2)
-                    manifest = store.add_shards(root, {k: entry})
+                    manifest = store.add_shards(root, {k: {**entry, "code": code}})
                     pending -= 1
                 except mp.TimeoutError:
                     pass
