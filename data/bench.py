@@ -29,14 +29,14 @@ def bench_loader(root: str, batch_size: int, seconds: float, **kw) -> dict:
     loader = CotrainLoader(root, DEFAULT_WEIGHTS, batch_size=batch_size, seed=0, **kw)
     next(loader)
     cold = time.perf_counter() - t0
-    n, t0 = 0, time.perf_counter()
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - t0 < seconds:
         n += len(next(loader)["prompt"])
-    dt = time.perf_counter() - t0
-    pool = loader._pool
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0  # cpu: all threads (prefetch too)
+    pool, spare = loader._pool, list(loader._spare)  # the largest decoded group held
     loader.close()
-    return {"examples_per_s": n / dt, "cold_start_s": cold, "examples": n,
-            "pool_mb": pool.frames.nbytes / 1e6 if pool is not None else 0.0}
+    return {"examples_per_s": n / dt, "cpu_us_per_example": cpu / n * 1e6, "cold_start_s": cold, "examples": n,
+            "pool_mb": max([pool.frames.nbytes if pool is not None else 0] + [b.nbytes for b in spare]) / 1e6}
 
 
 def bench_naive(root: str, batch_size: int, seconds: float) -> dict:
@@ -92,9 +92,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"frame decode: {dec['frames_per_s']:,.0f} frames/s (one core, best of 3), {dec['bytes_per_frame']:,.0f} B/frame stored")
     print(f"naive loader (decode 2 frames per example): {naive['examples_per_s']:,.0f} examples/s")
-    print(f"CotrainLoader (pool {a.pool_shards} shards = {fast['pool_mb']:.0f} MB decoded, reuse {a.reuse}, "
+    print(f"CotrainLoader (pool {a.pool_shards} shards, up to {fast['pool_mb']:.0f} MB decoded, reuse {a.reuse}, "
           f"batch {a.batch_size}): {fast['examples_per_s']:,.0f} examples/s "
-          f"= {fast['examples_per_s'] / naive['examples_per_s']:.1f}x naive; cold start {fast['cold_start_s']:.2f} s")
+          f"= {fast['examples_per_s'] / naive['examples_per_s']:.1f}x naive; {fast['cpu_us_per_example']:.0f} CPU-us/example "
+          f"(all threads); cold start {fast['cold_start_s']:.2f} s")
     print(f"vs training consumption {a.train_rate:,.0f} examples/s: {fast['examples_per_s'] / a.train_rate:.1f}x "
           f"(goal >= 10x)")
     return 0
