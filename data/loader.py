@@ -207,13 +207,15 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator)
 class CotrainLoader:
     """Batches of the five co-training tasks from a generated dataset (see module docstring).
 
+    data_dir: one dataset directory, or a list of them streamed as one (DAgger aggregation: the
+    oracle dataset plus relabelled rollouts; their frame sizes must match).
     weights: {task: weight} over data.prompts.TASKS (missing tasks weigh 0). chunk: actions per
     action target. effector_in_prompt: the action prompt carries the arm's grid cell.
     pool_shards: shards decoded at a time; reuse: examples drawn per decoded frame;
     skip_corrupt: warn and skip a damaged shard instead of raising CorruptShardError.
     """
 
-    def __init__(self, data_dir: str | Path, weights: dict[str, float], batch_size: int, seed: int,
+    def __init__(self, data_dir: str | Path | list[str | Path], weights: dict[str, float], batch_size: int, seed: int,
                  split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, *,
                  pool_shards: int = 8, reuse: float = 4.0, skip_corrupt: bool = False, prefetch: bool = True):
         if split not in SPLITS:
@@ -226,15 +228,21 @@ class CotrainLoader:
             raise ValueError(f"task weights must be finite, non-negative and not all zero: {weights}")
         if batch_size < 1 or chunk < 1 or pool_shards < 1 or reuse <= 0:
             raise ValueError("batch_size, chunk, pool_shards and reuse must be positive")
-        self.root = Path(data_dir)
-        self.manifest = store.load_manifest(self.root)
+        dirs = list(data_dir) if isinstance(data_dir, (list, tuple)) else [data_dir]
+        if not dirs:
+            raise ValueError("no dataset directory given")
+        self.roots = [Path(d) for d in dirs]
+        self.manifests = [store.load_manifest(r) for r in self.roots]
+        sizes = {tuple(m["args"]["obs_size"]) for m in self.manifests}
+        if len(sizes) > 1:
+            raise ValueError(f"datasets {[str(r) for r in self.roots]} have different frame sizes {sorted(sizes)}")
         self.weights, self.batch_size, self.seed, self.split = w, int(batch_size), int(seed), split
         self.chunk, self.effector_in_prompt = int(chunk), bool(effector_in_prompt)
         self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
-        self.hw = tuple(self.manifest["args"]["obs_size"])
-        self.shards = self._check_shards()
+        self.hw = sizes.pop()
+        self.shards = [(d, k) for d in range(len(self.roots)) for k in self._check_shards(d)]
         if not self.shards:
-            raise ValueError(f"{self.root} has no usable shards")
+            raise ValueError(f"{', '.join(map(str, self.roots))}: no usable shards")
         self._executor = cf.ThreadPoolExecutor(1) if prefetch else None
         self._pending: dict[tuple[int, int], cf.Future] = {}
         self._epoch, self._group, self._pos = 0, 0, 0
@@ -246,19 +254,21 @@ class CotrainLoader:
 
     # ------------------------------------------------------------------ shards and groups
 
-    def _check_shards(self) -> list[int]:
-        m = self.manifest
+    def _check_shards(self, d: int) -> list[int]:
+        """Listed shards of dataset d whose files have the recorded size (cheap; sha256 is
+        checked when a shard is read)."""
+        root, m = self.roots[d], self.manifests[d]
         listed = sorted(int(k) for k in m["shards"])
         if len(listed) < m["num_shards"]:
-            warnings.warn(f"{self.root}: only {len(listed)} of {m['num_shards']} shards are complete; "
-                          f"finish it with `{store.generate_command(m['args'], self.root)}`", stacklevel=3)
+            warnings.warn(f"{root}: only {len(listed)} of {m['num_shards']} shards are complete; "
+                          f"finish it with `{store.generate_command(m['args'], root)}`", stacklevel=3)
         ok = []
         for k in listed:
-            p, e = store.shard_path(self.root, k), m["shards"][str(k)]
+            p, e = store.shard_path(root, k), m["shards"][str(k)]
             size = p.stat().st_size if p.exists() else None
             if size != e["bytes"]:
                 why = "missing" if size is None else f"truncated or altered ({size} bytes, manifest says {e['bytes']})"
-                msg = f"shard {p} is {why}; {store.regenerate_hint(self.root, k, m)}"
+                msg = f"shard {p} is {why}; {store.regenerate_hint(root, k, m)}"
                 if not self.skip_corrupt:
                     raise store.CorruptShardError(msg)
                 warnings.warn(f"skipping: {msg}", stacklevel=3)
@@ -267,31 +277,31 @@ class CotrainLoader:
         return ok
 
     def _check_split_nonempty(self) -> None:
-        n = sum(e["stored"] for e in self.manifest["shards"].values())
-        if n == 0:
-            raise ValueError(f"{self.root} stores no episodes")
-        args = self.manifest["args"]
-        any_in = any(is_val(i) == (self.split == "val") for k in self.shards
-                     for i in range(*store.shard_range(args, k)))
+        names = ", ".join(map(str, self.roots))
+        if sum(self.manifests[d]["shards"][str(k)]["stored"] for d, k in self.shards) == 0:
+            raise ValueError(f"{names}: no episodes stored")
+        any_in = any(is_val(i) == (self.split == "val") for d, k in self.shards
+                     for i in range(*store.shard_range(self.manifests[d]["args"], k)))
         if not any_in:
-            raise ValueError(f"{self.root} has no {self.split!r} episodes (1 in {VAL_EVERY} episode "
+            raise ValueError(f"{names}: no {self.split!r} episodes (1 in {VAL_EVERY} episode "
                              "indices go to val): generate more episodes")
 
-    def _order(self, epoch: int) -> list[int]:
+    def _order(self, epoch: int) -> list[tuple[int, int]]:
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, SPLITS.index(self.split), epoch]))
         return [self.shards[i] for i in rng.permutation(len(self.shards))]
 
     def _groups(self) -> int:
         return -(-len(self.shards) // self.pool_shards)
 
-    def _group_shards(self, epoch: int, group: int) -> list[int]:
+    def _group_shards(self, epoch: int, group: int) -> list[tuple[int, int]]:
         return self._order(epoch)[group * self.pool_shards:(group + 1) * self.pool_shards]
 
     def _load(self, epoch: int, group: int) -> tuple[Pool, Plan]:
         shards = []
-        for k in self._group_shards(epoch, group):
+        for d, k in self._group_shards(epoch, group):
+            m = self.manifests[d]
             try:
-                shards.append(store.read_shard(self.root, k, self.manifest["shards"][str(k)], self.manifest))
+                shards.append(store.read_shard(self.roots[d], k, m["shards"][str(k)], m))
             except store.CorruptShardError as e:
                 if not self.skip_corrupt:
                     raise
@@ -340,7 +350,8 @@ class CotrainLoader:
             if len(self._plan) == 0:
                 empty_groups += 1
                 if empty_groups > self._groups():
-                    raise ValueError(f"{self.root}: no {self.split!r} examples for the weighted tasks")
+                    raise ValueError(f"{', '.join(map(str, self.roots))}: no {self.split!r} examples "
+                                     "for the weighted tasks")
 
     # ------------------------------------------------------------------ examples
 
@@ -396,10 +407,10 @@ class CotrainLoader:
     # ------------------------------------------------------------------ resume
 
     def _config(self) -> dict:
-        return {"data": self.manifest["fingerprint"], "weights": self.weights.tolist(), "batch_size": self.batch_size,
+        return {"data": [m["fingerprint"] for m in self.manifests], "weights": self.weights.tolist(), "batch_size": self.batch_size,
                 "seed": self.seed, "split": self.split, "chunk": self.chunk,
                 "effector_in_prompt": self.effector_in_prompt, "pool_shards": self.pool_shards,
-                "reuse": self.reuse, "shards": self.shards}
+                "reuse": self.reuse, "shards": [list(s) for s in self.shards]}
 
     def state(self) -> dict:
         """The stream position as JSON-able data (taken between batches)."""

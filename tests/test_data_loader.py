@@ -175,3 +175,17 @@ def test_action_text_table_is_codec_format_bins():
         for _ in range(50):
             bins = rng.integers(-10, 11, (k, 2))
             assert action_text(bins) == codec.format_bins(bins)
+
+
+def test_several_directories_stream_as_one(ds, tmp_path):
+    other = tmp_path / "other"
+    make_dataset(other, episodes=30, shard_size=10, seed=5)
+    kw = {"batch_size": 64, "seed": 0, "pool_shards": 3, "reuse": 0.5, "prefetch": False}
+    loader = CotrainLoader([ds, other], {"instruction": 1.0}, **kw)  # ~470 examples per epoch
+    assert len(loader.shards) == 8 + 3
+    seen = {y.endswith(" s5") for _ in range(12) for y in next(loader)["target"]}
+    assert seen == {True, False}
+    state = json.loads(json.dumps(loader.state()))
+    want = next(loader)["target"]
+    again = CotrainLoader([ds, other], {"instruction": 1.0}, **kw)
+    assert next(again.restore(state))["target"] == want

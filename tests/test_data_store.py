@@ -35,7 +35,7 @@ def synthetic_episode(i: int, seed: int = 0, solved: bool | None = None) -> stor
     flags = np.zeros(T + 1, bool)
     flags[-1] = solved
     return store.Episode(
-        index=i, seed=1000 + i, family=FAMILIES[i % 2], instruction=f"push task {i}", success=solved,
+        index=i, seed=1000 + i, family=FAMILIES[i % 2], instruction=f"push task {i}" + (f" s{seed}" if seed else ""), success=solved,
         frames=frames, action=rng.integers(-10, 11, (T, 2)).astype(np.int8), effector=eff,
         effector_target=eff + np.float32(0.001), success_flags=flags, names=NAMES,
         poses=rng.normal(size=(T + 1, 3, 3)).astype(np.float32), initial_state={"version": 1, "step": 0, "i": i},
@@ -92,7 +92,7 @@ def test_truncated_shard_names_shard_and_command(tmp_path):
         CotrainLoader(tmp_path, {"action": 1.0}, 4, seed=0)
     with pytest.warns(UserWarning, match="skipping.*shard-00002"):
         loader = CotrainLoader(tmp_path, {"action": 1.0}, 4, seed=0, skip_corrupt=True)
-    assert 2 not in loader.shards
+    assert (0, 2) not in loader.shards
     next(loader)
     loader.close()
 
@@ -160,4 +160,4 @@ def test_incomplete_dataset_warns_with_the_command(tmp_path):
     (tmp_path / store.MANIFEST).write_text(json.dumps(m))
     with pytest.warns(UserWarning, match=r"only 2 of 3 shards.*langtable generate --out"):
         loader = CotrainLoader(tmp_path, {"action": 1.0}, 4, seed=0, prefetch=False)
-    assert loader.shards == [0, 1]
+    assert loader.shards == [(0, 0), (0, 1)]
