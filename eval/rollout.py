@@ -118,14 +118,21 @@ class RolloutStats:
     episodes: int = 0
     policy_calls: int = 0
     policy_s: float = 0.0  # seconds inside policy calls
+    first_call_s: float = 0.0  # the first policy call (a model compiles there)
     wall_s: float = 0.0  # seconds in the rollout loop, envs and policy together
 
     @property
     def steps_per_s(self) -> float:
         return self.env_steps / self.wall_s if self.wall_s > 0 else 0.0
 
+    @property
+    def warm_steps_per_s(self) -> float:
+        """Throughput without the first policy call (JIT compilation)."""
+        warm = self.wall_s - self.first_call_s
+        return self.env_steps / warm if warm > 0 else 0.0
+
     def to_dict(self) -> dict:
-        return {**asdict(self), "steps_per_s": self.steps_per_s}
+        return {**asdict(self), "steps_per_s": self.steps_per_s, "warm_steps_per_s": self.warm_steps_per_s}
 
 
 class EpisodeRecorder:
@@ -246,7 +253,9 @@ class BatchRollout:
                     states = [s.env.unwrapped.get_state() if s.spec is not None else None for s in slots]
                 tp = time.perf_counter()
                 actions = np.asarray(self.policy(obs, states), dtype=np.float64)
-                self.stats.policy_s += time.perf_counter() - tp
+                dt = time.perf_counter() - tp
+                self.stats.policy_s += dt
+                self.stats.first_call_s = dt if self.stats.policy_calls == 0 else self.stats.first_call_s
                 self.stats.policy_calls += 1
                 if actions.shape != (len(slots), 2):
                     raise ValueError(f"policy returned actions of shape {actions.shape}, expected ({len(slots)}, 2)")

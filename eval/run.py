@@ -180,6 +180,7 @@ def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: Ro
             runner.close()
             stats.env_steps, stats.episodes = runner.stats.env_steps, runner.stats.episodes
             stats.policy_calls, stats.policy_s = runner.stats.policy_calls, runner.stats.policy_s
+            stats.first_call_s = runner.stats.first_call_s
             stats.wall_s = time.perf_counter() - t0
         return
     import multiprocessing as mp
@@ -212,6 +213,7 @@ def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: Ro
                 stats.episodes += payload["episodes"]
                 stats.policy_calls += payload["policy_calls"]
                 stats.policy_s += payload["policy_s"]
+                stats.first_call_s = max(stats.first_call_s, payload["first_call_s"])
             else:
                 raise RuntimeError(f"an eval worker failed:\n{payload}")
     finally:
@@ -364,7 +366,8 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     log(table)
     if stats.env_steps:
         log(f"\nthroughput: {stats.env_steps} env steps in {stats.wall_s:.1f} s = {stats.steps_per_s:.0f} "
-            f"steps/s ({args.workers} worker(s) x {args.num_envs} envs; policy calls "
+            f"steps/s, {stats.warm_steps_per_s:.0f} after the first policy call "
+            f"({stats.first_call_s:.1f} s) ({args.workers} worker(s) x {args.num_envs} envs; policy calls "
             f"{100 * stats.policy_s / max(stats.wall_s * args.workers, 1e-9):.0f}% of the time)")
     log(f"wrote {out / 'results.json'}, {out / 'table.md'}, {out / 'success.png'}"
         + (f", {len(videos)} videos in {out / 'videos'}" if videos else ""))
