@@ -218,3 +218,34 @@ def test_checkpoint_policy_end_to_end(tmp_path):
     assert len(res["policy"]["manifest"]["sha256"]) == 64
     assert [e["steps"] for e in res["episodes"]] == [4, 4, 4]
     assert len(read_video(out / "videos" / "separate_s0_e000.mp4")) == 4 + 10
+
+
+def test_killed_run_resumes_to_the_same_results(tmp_path):
+    """SIGKILL a real `langtable eval` midway, rerun with --resume: the same episodes result."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = ["--policy", "random", "--tasks", ",".join(FAMS), "--episodes", "3", "--seeds", "1",
+            "--max-steps", "120", "--num-envs", "1", "--no-progress"]
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "eval.run", *argv, "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = out / "episodes.jsonl"
+    deadline = time.time() + 60
+    while time.time() < deadline and proc.poll() is None:
+        if log.exists() and log.read_bytes().count(b"\n") >= 2:
+            os.kill(proc.pid, signal.SIGKILL)
+            break
+        time.sleep(0.01)
+    proc.wait()
+    finished = log.read_bytes().count(b"\n")
+    assert proc.returncode == -signal.SIGKILL and 2 <= finished < 6, "run was not killed midway"
+    assert run.main([*argv, "--out", str(out), "--resume"]) == 0
+    resumed = json.loads((out / "results.json").read_text())
+    assert resumed["throughput"]["episodes_run"] == 6 - finished
+    assert run.main([*argv, "--out", str(tmp_path / "clean")]) == 0
+    clean = json.loads((tmp_path / "clean" / "results.json").read_text())
+    assert resumed["episodes"] == clean["episodes"]
