@@ -248,3 +248,13 @@ def test_make_vec_runs_and_matches_single_envs(mode):
     for i in range(2):
         assert np.array_equal(obs["rgb"][i], ref[i]["rgb"])
         assert obs["instruction"][i] == ref[i]["instruction"]
+
+
+@pytest.mark.parametrize("split", ["train", "test"])
+def test_nchoosek_scenes_come_from_their_split(split):
+    env = LanguageTableEnv(task="block2absolutelocation", blocks="nchoosek", block_split=split)
+    for seed in range(3):
+        env.reset(seed=seed)
+        names = tuple(sorted(env.positions()))
+        assert objects.NCHOOSEK_RANGE[0] <= len(names) <= objects.NCHOOSEK_RANGE[1]
+        assert objects.nchoosek_split(names) == split
