@@ -200,6 +200,7 @@ def test_plot_groups_several_results(tmp_path, capsys):
     assert "no eval results" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # 10-20 s: JAX compiles the decoder
 def test_checkpoint_policy_end_to_end(tmp_path):
     """A tiny randomly initialised exported model through `langtable eval --policy PATH`."""
     from model.checkpoint import export
