@@ -287,6 +287,9 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     families, env_cfg = validate(args)
     out: Path = args.out
     kw = policy_kwargs(args)
+    jsonl = out / "episodes.jsonl"
+    if jsonl.exists() and not args.resume:
+        raise UsageError(f"{out} already holds episodes: pass --resume to continue that run, or choose another --out")
     try:  # a bad checkpoint fails here, before any rollout
         policy = make_policy(args.policy, **kw)
     except ValueError as e:
@@ -295,9 +298,6 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     if image_size is not None:  # a model sees observations at the size it was trained on
         env_cfg = replace(env_cfg, obs_size=tuple(int(v) for v in image_size))
     config = {"policy": args.policy, "split": args.split, "env": asdict(env_cfg), "policy_kw": kw}
-    jsonl = out / "episodes.jsonl"
-    if jsonl.exists() and not args.resume:
-        raise UsageError(f"{out} already holds episodes: pass --resume to continue that run, or choose another --out")
     if args.resume and (out / "run.json").exists():
         old = json.loads((out / "run.json").read_text())
         diff = [k for k in CONFIG_KEYS if json.dumps(old.get(k)) != json.dumps(config[k])]
@@ -345,6 +345,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         "episodes_per_family": args.episodes,
         "seeds": args.seeds,
         "std": "sample std (ddof=1) over seed repeats of the success rate",
+        "env_seed_rule": "first 4 bytes (little-endian) of sha256('langtable-eval/{family}/{seed}/{episode}')",
         "version": code_version(),
         "command": "langtable eval " + shlex.join(argv if argv is not None else sys.argv[1:]),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
