@@ -1,4 +1,4 @@
-"""`langtable eval`: the closed-loop benchmark, with error bars, videos and resumable output.
+r"""`langtable eval`: the closed-loop benchmark, with error bars, videos and resumable output.
 
     langtable eval --policy oracle --tasks all --blocks block8 --episodes 50 --seeds 3 \
         --split seen --out runs/eval/oracle_seen --video 4
