@@ -185,7 +185,7 @@ def thumbnail(frame: np.ndarray, width: int) -> np.ndarray:
 
 
 class EpisodeVideo(EpisodeRecorder):
-    """Films one episode: annotated frames streamed to `path`, thumbnails kept for a grid.
+    """Films one episode: annotated frames streamed to `path` as the episode runs.
 
     Each frame shows the step index and the "X Y" action taken from it; the last frame shows
     the outcome and is held for `hold_s` seconds. `instruction` is drawn too unless "" (the
@@ -193,31 +193,21 @@ class EpisodeVideo(EpisodeRecorder):
     """
 
     def __init__(self, path: str | Path, instruction: str = "", fps: float = FPS, hold_s: float = 1.0,
-                 thumb_width: int = 0, header: str = ""):
+                 header: str = ""):
         self.path = Path(path)
         self.instruction = instruction
         self.header = header
-        self.fps = fps
         self.hold = max(1, round(hold_s * fps))
-        self.thumb_width = thumb_width
-        self.thumbs: list[np.ndarray] = []
-        self.result: EpisodeResult | None = None
         self._writer = VideoWriter(self.path, fps)
 
-    def _emit(self, frame: np.ndarray) -> None:
-        self._writer.write(frame)
-        if self.thumb_width:
-            self.thumbs.append(thumbnail(frame, self.thumb_width))
-
     def step(self, frame: np.ndarray, action_text: str, t: int) -> None:
-        self._emit(annotate(frame, self.instruction, f"{self.header}step {t}  action \"{action_text}\""))
+        self._writer.write(annotate(frame, self.instruction, f"{self.header}step {t}  action \"{action_text}\""))
 
     def finish(self, frame: np.ndarray, result: EpisodeResult) -> None:
-        self.result = result
         text, color = outcome_text(result)
         last = annotate(frame, self.instruction, self.header + text, color)
         for _ in range(self.hold):
-            self._emit(last)
+            self._writer.write(last)
         self._writer.close()
 
     def abort(self) -> None:
@@ -225,8 +215,8 @@ class EpisodeVideo(EpisodeRecorder):
 
 
 def grid_frames(clips: list[list[np.ndarray]], cols: int | None = None) -> list[np.ndarray]:
-    """Tile equally sized clips (lists of (h, w, 3) frames) into one clip; shorter clips hold
-    their last frame. Tiles may differ in height (banners wrap): each is padded to the tallest."""
+    """Tile clips (lists of (h, w, 3) frames) into one clip, row-major; shorter clips hold their
+    last frame. Tiles of different sizes are padded to the largest."""
     clips = [c for c in clips if c]
     if not clips:
         raise ValueError("no clips to tile")
