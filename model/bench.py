@@ -26,7 +26,7 @@ from data import prompts
 from langtable import codec
 from model.decode import Decoder
 from model.tokenizer import Tokenizer
-from model.train import TrainConfig, make_mesh, make_step, to_device
+from model.train import make_mesh, make_step, to_device
 from model.vla import init_params, param_count, preset, train_mflop
 
 INSTRUCTIONS = ("push the red moon to the blue cube", "move the green star to the top left corner",
@@ -60,27 +60,27 @@ def synthetic_batch(batch: int, cfg, rng: np.random.Generator) -> dict:
 
 def bench_train(cfg, tok, batch: int, steps: int) -> dict:
     mesh = make_mesh()
-    tcfg = TrainConfig(steps=10_000, batch=batch)
-    step, opt = make_step(cfg, tcfg, mesh)
+    step, opt = make_step(cfg, mesh)
+    lr = jnp.float32(1e-4)
     rng = np.random.default_rng(0)
     raws = [synthetic_batch(batch, cfg, rng) for _ in range(4)]
     batches = [to_device(tok, cfg, r, mesh) for r in raws]
     params = init_params(cfg)
-    opt_state = opt.init(params)
+    opt_state = jax.jit(opt.init)(params)
     rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     params, opt_state = jax.device_put((params, opt_state), rep)
-    compiled = step.lower(params, opt_state, batches[0]).compile()
+    compiled = step.lower(params, opt_state, batches[0], lr).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
     for i in range(3):  # warm-up
-        params, opt_state, aux = step(params, opt_state, batches[i % 4])
+        params, opt_state, aux = step(params, opt_state, batches[i % 4], lr)
     jax.block_until_ready(aux)
     t = time.perf_counter()
     for i in range(steps):
         # host-side encoding is part of a training step's cost, so it is inside the timing
         b = to_device(tok, cfg, raws[i % 4], mesh)
-        params, opt_state, aux = step(params, opt_state, b)
+        params, opt_state, aux = step(params, opt_state, b, lr)
     jax.block_until_ready(aux)
     dt = time.perf_counter() - t
     text_len = batches[0]["tokens"].shape[1]

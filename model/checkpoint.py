@@ -23,7 +23,7 @@ import orbax.checkpoint as ocp
 from flax import serialization
 
 from model.tokenizer import Tokenizer
-from model.vla import VLAConfig
+from model.vla import VLAConfig, param_shapes
 
 
 class CheckpointError(RuntimeError):
@@ -107,15 +107,13 @@ def load(path: str | Path, step: int | None = None):
 
     Params come back as float32 numpy/jax arrays whatever precision they were stored in.
     """
-    from model.vla import init_params  # local: keeps import of this module light
-
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path}: no such file or directory")
     if not path.is_dir():
         raise CheckpointError(f"checkpoint {path}: not a directory (expected a run or export folder)")
     cfg, tok, _ = read_run_files(path)
-    like = jax.eval_shape(lambda: init_params(cfg))
+    like = param_shapes(cfg)
     if (path / "params.msgpack").is_file():
         params = _read_export(path, like)
     elif (path / "ckpt").is_dir():

@@ -123,26 +123,37 @@ def loss_fn(params, cfg: VLAConfig, batch):
     return per_ex.mean(), (per_ex, correct, count)
 
 
-def make_optimizer(tcfg: TrainConfig) -> optax.GradientTransformation:
-    sched = optax.warmup_cosine_decay_schedule(0.0, tcfg.lr, max(tcfg.warmup, 1),
-                                               max(tcfg.steps, tcfg.warmup + 1), tcfg.lr * 0.02)
+def lr_schedule(tcfg: TrainConfig) -> optax.Schedule:
+    """Linear warm-up to tcfg.lr, then cosine decay to 2% of it at tcfg.steps."""
+    return optax.warmup_cosine_decay_schedule(0.0, tcfg.lr, max(tcfg.warmup, 1),
+                                              max(tcfg.steps, tcfg.warmup + 1), tcfg.lr * 0.02)
+
+
+def make_optimizer(clip: float, weight_decay: float) -> optax.GradientTransformation:
+    """AdamW without its learning rate: the step multiplies by -lr, which it takes as an
+    argument, so the schedule (and a resumed run's longer one) never forces a recompile."""
     decay_mask = lambda p: jax.tree_util.tree_map(lambda x: x.ndim >= 2, p)  # noqa: E731
-    return optax.chain(optax.clip_by_global_norm(tcfg.clip),
-                       optax.adamw(sched, weight_decay=tcfg.weight_decay, mask=decay_mask))
+    return optax.chain(optax.clip_by_global_norm(clip), optax.scale_by_adam(),
+                       optax.add_decayed_weights(weight_decay, mask=decay_mask))
 
 
-@functools.lru_cache(maxsize=8)  # one compiled step per (config, schedule, mesh) per process
-def make_step(cfg: VLAConfig, tcfg: TrainConfig, mesh: Mesh):
-    """-> (jitted step (params, opt_state, batch) -> (params, opt_state, aux), optimizer)."""
+@functools.lru_cache(maxsize=8)  # one compiled step per (config, optimizer, mesh) per process
+def make_step(cfg: VLAConfig, mesh: Mesh, clip: float = 1.0, weight_decay: float = 0.01):
+    """-> (jitted step (params, opt_state, batch, lr) -> (params, opt_state, aux), optimizer)."""
     rep = NamedSharding(mesh, PartitionSpec())
-    opt = make_optimizer(tcfg)
+    opt = make_optimizer(clip, weight_decay)
 
-    def step(params, opt_state, batch):
+    def step(params, opt_state, batch, lr):
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, cfg, batch)
         updates, opt_state = opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, (loss, *aux)
+        params = jax.tree_util.tree_map(lambda p, u: p - lr * u, params, updates)
+        return params, opt_state, (loss, *aux)
 
     return jax.jit(step, out_shardings=(rep, rep, None), donate_argnums=(0, 1)), opt
+
+
+def all_finite(tree) -> bool:
+    return all(bool(np.isfinite(np.asarray(x)).all()) for x in jax.tree_util.tree_leaves(tree))
 
 
 @functools.lru_cache(maxsize=8)
@@ -267,10 +278,11 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
 
     mesh = make_mesh()
     rep = NamedSharding(mesh, PartitionSpec())
-    step_fn, opt = make_step(cfg, tcfg, mesh)
+    step_fn, opt = make_step(cfg, mesh, tcfg.clip, tcfg.weight_decay)
+    schedule = lr_schedule(tcfg)
     eval_step = make_eval_step(cfg)
     params = jax.device_put(init_params(cfg, tcfg.seed), rep)
-    opt_state = jax.device_put(opt.init(params), rep)
+    opt_state = jax.device_put(jax.jit(opt.init)(params), rep)  # eager init compiles per leaf
     ck = ckpt_lib.Checkpointer(out)
     loader = make_loader("train", tcfg.seed)
     start = ck.latest_step() or 0
@@ -295,6 +307,10 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         return res
 
     def save(step: int) -> None:
+        if not all_finite(params):
+            last = ck.latest_step()
+            raise NonFiniteLoss(f"parameters became non-finite by step {step}; not saving. The last "
+                                f"good checkpoint is {'step ' + str(last) if last else 'none'} in {ck.dir}")
         state = loader.state() if hasattr(loader, "state") else None
         ck.save(step, params, opt_state, {"step": step, "loader": state})
 
@@ -309,7 +325,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         while step < tcfg.steps:
             raw = next(it)
             batch = to_device(tok, cfg, raw, mesh)
-            params, opt_state, (loss, per_ex, correct, count) = step_fn(params, opt_state, batch)
+            lr = jnp.float32(schedule(step))
+            params, opt_state, (loss, per_ex, correct, count) = step_fn(params, opt_state, batch, lr)
             loss = float(loss)
             if not math.isfinite(loss):
                 last = ck.latest_step()
@@ -326,7 +343,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             if step % tcfg.log_every == 0 or step == tcfg.steps:
                 dt = time.perf_counter() - t0
                 rows = [{"step": step, "split": "train", "task": t, "loss": s[0] / s[3],
-                         "token_acc": s[1] / max(s[2], 1), "examples_per_s": seen / dt}
+                         "token_acc": s[1] / max(s[2], 1), "examples_per_s": seen / dt,
+                         "lr": float(schedule(step))}
                         for t, s in sorted(sums.items())]
                 log(rows)
                 bar.set_postfix(loss=f"{loss:.3f}", ex_s=f"{seen / dt:.0f}")

@@ -282,17 +282,29 @@ class VLA(nn.Module):
         return self.embed.attend(self.ln_f(x[:, 0])), new
 
 
-def init_params(cfg: VLAConfig, seed: int = 0) -> dict:
-    """Random parameters for cfg (float32)."""
-    return _init(cfg, seed)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1))  # eager flax init is ~10x slower on CPU
-def _init(cfg: VLAConfig, seed: int) -> dict:
+def _init_fn(cfg: VLAConfig, key) -> dict:
     h, w = cfg.image_size
     frames = jnp.zeros((1, cfg.frames, h, w, 3), jnp.uint8)
     toks = jnp.zeros((1, 4), jnp.int32)
-    return VLA(cfg).init(jax.random.PRNGKey(seed), frames, toks, toks, toks, toks.astype(bool))["params"]
+    return VLA(cfg).init(key, frames, toks, toks, toks, toks.astype(bool))["params"]
+
+
+@functools.lru_cache(maxsize=16)
+def _init_compiled(cfg: VLAConfig):
+    # Eager flax init is ~10x slower than jitted on CPU, and the init program runs once, so it
+    # is compiled without XLA's optimisation passes (3x faster to compile).
+    return jax.jit(functools.partial(_init_fn, cfg)).lower(jax.random.PRNGKey(0)).compile(
+        compiler_options={"xla_backend_optimization_level": 0})
+
+
+def init_params(cfg: VLAConfig, seed: int = 0) -> dict:
+    """Random parameters for cfg (float32)."""
+    return _init_compiled(cfg)(jax.random.PRNGKey(seed))
+
+
+def param_shapes(cfg: VLAConfig) -> dict:
+    """The parameter tree of cfg as jax.ShapeDtypeStruct leaves (no computation)."""
+    return jax.eval_shape(functools.partial(_init_fn, cfg), jax.random.PRNGKey(0))
 
 
 def param_count(params) -> int:

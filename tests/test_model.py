@@ -12,7 +12,7 @@ from langtable import codec
 from model.decode import Decoder, allowed_tokens, encode_prompts, greedy, greedy_uncached
 from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, UNK_ID, Tokenizer
 from model.train import encode_examples
-from model.vla import VLAConfig, attention_mask, flops, init_params, preset, train_mflop
+from model.vla import VLAConfig, attention_mask, flops, param_shapes, preset, train_mflop
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def tok():
 def _noisy_params(cfg, seed=0):
     """Random parameters far from init (std 0.5): logits are varied, so greedy has real choices."""
     rng = np.random.default_rng(seed)
-    shapes = jax.eval_shape(lambda: init_params(cfg))
+    shapes = param_shapes(cfg)
     return jax.tree_util.tree_map(lambda s: (0.5 * rng.standard_normal(s.shape)).astype(np.float32),
                                   shapes)
 

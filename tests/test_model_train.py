@@ -1,0 +1,254 @@
+"""Training, checkpoints, resumption, NaN stop, data parallelism and the policy (tiny preset)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from data import prompts
+from langtable import codec
+from model import checkpoint as ckpt_lib
+from model.policy import VLAPolicy, load_policy
+from model.tokenizer import Tokenizer
+from model.train import NonFiniteLoss, TrainConfig, loss_fn, to_device, train
+from model.vla import init_params, param_shapes, preset
+
+sys.path.insert(0, str(Path(__file__).parent))
+from model_fakes import FakeLoader  # noqa: E402
+
+TCFG = TrainConfig(steps=8, batch=8, lr=3e-3, warmup=2, log_every=4, eval_every=8,
+                   eval_batches=1, ckpt_every=4)
+
+
+@pytest.fixture(scope="module")
+def tok():
+    return Tokenizer.build()
+
+
+def _factory(kill_after=None):
+    def make(split, seed):
+        loader = FakeLoader(8, seed)
+        if kill_after is None or split != "train":
+            return loader
+        return _Killed(loader, kill_after)
+    return make
+
+
+class _Killed:
+    """Wraps a loader: raises KeyboardInterrupt on batch `after` + 1, like a kill mid-run."""
+
+    def __init__(self, loader, after):
+        self.loader, self.after = loader, after
+
+    def state(self):
+        return self.loader.state()
+
+    def restore(self, s):
+        self.loader.restore(s)
+
+    def __iter__(self):
+        for i, b in enumerate(self.loader):
+            if i == self.after:
+                raise KeyboardInterrupt
+            yield b
+
+
+def _leaves(params):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(params)]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, tok):
+    out = tmp_path_factory.mktemp("run")
+    res = train(preset("tiny"), TCFG, out, _factory(), tok=tok, progress=False)
+    return out, res
+
+
+def test_training_lowers_loss_and_writes_metrics(run, tok):
+    out, res = run
+    cfg = res["cfg"]
+    batch = next(iter(FakeLoader(8, 99)))
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
+    arrays = to_device(tok, cfg, batch, mesh)
+    fresh = init_params(cfg, TCFG.seed)
+    before = float(jax.jit(lambda p, b: loss_fn(p, cfg, b)[0])(fresh, arrays))
+    after = float(jax.jit(lambda p, b: loss_fn(p, cfg, b)[0])(res["params"], arrays))
+    assert after < before - 0.5
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    train_tasks = {r["task"] for r in rows if r["split"] == "train"}
+    assert train_tasks == set(prompts.TASKS)
+    val = {r["task"]: r for r in rows if r["split"] == "val"}
+    assert {"loss", "token_acc", "exact", "l1_bins"} <= set(val["action"])
+    assert (out / "curves.png").stat().st_size > 1000
+    assert ckpt_lib.Checkpointer(out).latest_step() == 8
+
+
+def test_killed_run_resumes_at_same_step_and_data(run, tmp_path, tok):
+    _, straight = run
+    out = tmp_path / "killed"
+    with pytest.raises(KeyboardInterrupt):  # dies while fetching batch 7 (checkpoint at 4)
+        train(preset("tiny"), dataclasses.replace(TCFG, eval_batches=0), out,
+              _factory(kill_after=6), tok=tok, progress=False)
+    assert ckpt_lib.Checkpointer(out).latest_step() == 4
+    resumed = train(preset("tiny"), dataclasses.replace(TCFG, eval_batches=0), out,
+                    _factory(), tok=tok, progress=False)
+    assert resumed["step"] == 8
+    for a, b in zip(_leaves(straight["params"]), _leaves(resumed["params"]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    meta = ckpt_lib.Checkpointer(out).restore(8, straight["params"], _opt_like(straight))[2]
+    assert meta["loader"]["n"] == 8  # the data stream continued where it stopped
+
+
+def _opt_like(res):
+    from model.train import make_optimizer
+
+    return jax.jit(make_optimizer(TCFG.clip, TCFG.weight_decay).init)(res["params"])
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(run, tmp_path, tok):
+    out = tmp_path / "nan"
+    shutil.copytree(run[0], out)  # a finished 8-step run, checkpoints at 4 and 8
+    bad = dataclasses.replace(TCFG, steps=12, lr=float("nan"), eval_batches=0, ckpt_every=2)
+    # step 9 turns the parameters into NaN, step 10's loss is NaN: stop before saving step 10
+    with pytest.raises(NonFiniteLoss, match=r"loss is nan at step 10.*step 8"):
+        train(preset("tiny"), bad, out, _factory(), tok=tok, progress=False)
+    assert ckpt_lib.Checkpointer(out).latest_step() == 8
+
+
+def test_checkpoint_load_export_and_errors(run, tmp_path):
+    out, res = run
+    params, cfg, tok = ckpt_lib.load(out)
+    for a, b in zip(_leaves(params), _leaves(res["params"]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    exp = ckpt_lib.export(params, cfg, tok, tmp_path / "export", dtype="float16")
+    half, cfg2, _ = ckpt_lib.load(exp)
+    assert cfg2 == cfg
+    for a, b in zip(_leaves(half), _leaves(params), strict=True):
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=1e-4)
+    assert (exp / "params.msgpack").stat().st_size < sum(x.nbytes for x in _leaves(params)) / 1.9
+    with pytest.raises(ckpt_lib.CheckpointError, match="no such file"):
+        ckpt_lib.load(tmp_path / "nowhere")
+    blob = (exp / "params.msgpack").read_bytes()
+    (exp / "params.msgpack").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(ckpt_lib.CheckpointError, match="params.msgpack.*sha256"):
+        load_policy(exp)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ckpt_lib.CheckpointError, match="config.json"):
+        load_policy(tmp_path / "empty")
+
+
+_SHARD_SCRIPT = r"""
+import json, sys
+import jax, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+sys.path.insert(0, sys.argv[1])
+from model_fakes import FakeLoader
+from model.tokenizer import Tokenizer
+from model.train import make_step, to_device
+from model.vla import init_params, preset
+assert len(jax.devices()) == 2, jax.devices()
+tok = Tokenizer.build()
+cfg = preset("tiny", vocab_size=len(tok))
+raw = next(iter(FakeLoader(8, 3)))
+out = {}
+for name, devs in (("one", jax.devices()[:1]), ("two", jax.devices())):
+    mesh = Mesh(np.array(devs), ("data",))
+    step, opt = make_step(cfg, mesh)
+    rep = NamedSharding(mesh, PartitionSpec())
+    params = jax.device_put(init_params(cfg), rep)
+    state = jax.device_put(jax.jit(opt.init)(params), rep)
+    batch = to_device(tok, cfg, raw, mesh)
+    assert len(batch["frames"].sharding.device_set) == len(devs)
+    params, state, aux = step(params, state, batch, np.float32(1e-3))
+    params, state, aux2 = step(params, state, batch, np.float32(1e-3))
+    out[name] = {"loss": float(aux[0]), "loss2": float(aux2[0]), "per_ex": np.asarray(aux[1]).tolist(),
+                 "params": [np.asarray(x).ravel()[:50].tolist() for x in jax.tree_util.tree_leaves(params)]}
+print(json.dumps(out))
+"""
+
+
+def test_sharded_step_equals_single_device():
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu"}
+    tests = str(Path(__file__).parent)
+    root = str(Path(__file__).parents[1])
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", _SHARD_SCRIPT, tests], env=env, cwd=root,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    one, two = out["one"], out["two"]
+    assert one["loss"] == pytest.approx(two["loss"], rel=1e-6)
+    np.testing.assert_allclose(one["per_ex"], two["per_ex"], rtol=1e-5)
+    assert one["loss2"] == pytest.approx(two["loss2"], rel=1e-5)  # after one update
+    # Adam's first step is +-lr where |grad| >> eps; near-zero gradients (summed in another
+    # order across devices) move by a small fraction of lr = 1e-3
+    for a, b in zip(one["params"], two["params"], strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+class _CountingDecoder:
+    def __init__(self, inner):
+        self.inner, self.calls = inner, 0
+
+    def __call__(self, frames, texts):
+        self.calls += 1
+        self.frames = frames
+        return self.inner(frames, texts)
+
+
+def test_policy_chunks_and_previous_frame(tok):
+    cfg = preset("tiny", vocab_size=len(tok), chunk=3, execute=2)
+    rng = np.random.default_rng(0)
+    shapes = param_shapes(cfg)
+    params = jax.tree_util.tree_map(lambda s: 0.5 * rng.standard_normal(s.shape).astype(np.float32),
+                                    shapes)
+    pol = VLAPolicy(params, cfg, tok)
+    pol.decoder = _CountingDecoder(pol.decoder)
+    pol.reset(2)
+    obs = lambda: {"rgb": rng.integers(0, 256, (2, 96, 128, 3), dtype=np.uint8),  # noqa: E731
+                   "effector": np.full((2, 2), 0.3), "effector_target": np.full((2, 2), 0.3),
+                   "instruction": ["push the red moon to the blue cube", "move the star up"]}
+    o0 = obs()
+    a = pol(o0)
+    assert a.shape == (2, 2) and a.dtype == np.float64
+    np.testing.assert_array_equal(pol.decoder.frames[:, 0], o0["rgb"])  # first step: frame twice
+    np.testing.assert_array_equal(pol.decoder.frames[:, 1], o0["rgb"])
+    for _ in range(3):
+        a = pol(obs())
+        assert np.all(np.abs(a) <= codec.ACTION_MAX)
+        np.testing.assert_array_equal(codec.quantize(a), a)
+    assert pol.decoder.calls == 2  # chunks of 3, 2 executed: decode on steps 0 and 2
+    with pytest.raises(ValueError, match="reset for 2 envs"):
+        pol({**o0, "rgb": o0["rgb"][:1]})
+
+
+def test_policy_on_live_env(run):
+    gym = pytest.importorskip("gymnasium")
+    pytest.importorskip("langtable.env")
+    import langtable  # noqa: F401  (registers the env id)
+
+    out, _ = run
+    pol = load_policy(out)
+    envs = [gym.make("langtable/LanguageTable-v0", task="block2block", blocks="block4",
+                     max_steps=5) for _ in range(2)]
+    obs = [e.reset(seed=i)[0] for i, e in enumerate(envs)]
+    pol.reset(2)
+    for _ in range(3):
+        batch = {k: (np.stack([o[k] for o in obs]) if k != "instruction" else [o[k] for o in obs])
+                 for k in obs[0]}
+        act = pol(batch)
+        assert act.shape == (2, 2)
+        np.testing.assert_array_equal(codec.quantize(act), act)
+        obs = [e.step(a)[0] for e, a in zip(envs, act, strict=True)]
+    for e in envs:
+        e.close()
