@@ -12,10 +12,11 @@ to [-codec.ACTION_MAX, codec.ACTION_MAX]. float64 actions are used as given (no 
 so `codec.decode(text)` replays bit for bit. A NaN/inf entry, a wrong shape or a non-numeric
 action raises ValueError naming the problem.
 
-Episode: terminated = success (Language-Table's rule for the family, tasks.is_success); reward
+Episode: terminated on success (Language-Table's rule for the family, tasks.is_success) or when
+the named (or the reference) object has fallen off, a failure (info["success"] False); reward
 1.0 on success else 0.0; truncated after `max_steps` control steps. An object whose centre leaves
 the board falls off: it is removed and listed in info["fallen"] (every object fallen so far this
-episode); if it was the named (or the reference) object the task can no longer succeed. info:
+episode). info:
 "success", "task" (family), "instruction", "fallen", "task_spec" (Task.to_dict()).
 
 Vector envs: `gymnasium.make_vec(..., vectorization_mode="sync")` works as is; for "async" pass
@@ -211,8 +212,10 @@ class LanguageTableEnv(gym.Env):
             self._scene = self._scene.without(fallen)
         self._step += 1
         success = self._success()
-        truncated = self._step >= self.config.max_steps
-        return self._obs(), float(success), success, truncated, self._info(success)
+        # the named (or reference) object fell off: the task can never succeed, so end it here
+        lost = any(n in self._scene.fallen for n in (self.task.block, self.task.target) if n)
+        truncated = self._step >= self.config.max_steps and not lost
+        return self._obs(), float(success), success or lost, truncated, self._info(success)
 
     def _success(self) -> bool:
         return bool(tasks.is_success(self.task, self.positions()))

@@ -121,8 +121,9 @@ def test_named_object_falling_off_means_failure():
         if o["name"] == env.task.block:
             o.update(x=board.X_MIN + 0.005, vx=-1.0)
     env.reset(options={"state": state})
-    _, reward, terminated, _, info = env.step(np.zeros(2))
-    assert env.task.block in info["fallen"] and not info["success"] and reward == 0.0 and not terminated
+    _, reward, terminated, truncated, info = env.step(np.zeros(2))
+    assert env.task.block in info["fallen"] and not info["success"] and reward == 0.0
+    assert terminated and not truncated  # a lost task ends the episode, as a failure
 
 
 def test_reset_follows_language_table_placement():
