@@ -13,8 +13,10 @@ config.json, tokenizer.json and manifest.json with the sha256 of params.msgpack.
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 import jax
@@ -167,3 +169,29 @@ def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str =
     write_json(out / "manifest.json", {"sha256": hashlib.sha256(blob).hexdigest(), "dtype": dtype,
                                        "bytes": len(blob)})
     return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m model.checkpoint RUN OUT [--dtype float16]: export a run for shipping."""
+    ap = argparse.ArgumentParser(prog="python -m model.checkpoint",
+                                 description="export a training run as a compact policy folder")
+    ap.add_argument("run", help="run folder (langtable train --out)")
+    ap.add_argument("out", help="export folder to write")
+    ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    ap.add_argument("--dtype", default="float16", choices=("float16", "float32"))
+    args = ap.parse_args(argv)
+    try:
+        params, cfg, tok = load(args.run, args.step)
+    except CheckpointError as e:
+        print(f"export: {e}", file=sys.stderr)
+        return 1
+    conf = json.loads((Path(args.run) / "config.json").read_text())
+    out = export(params, cfg, tok, args.out, args.dtype,
+                 extra={"train": conf.get("train"), "source": str(args.run)})
+    size = (out / "params.msgpack").stat().st_size
+    print(f"exported {args.run} -> {out} ({args.dtype}, {size / 1e6:.2f} MB of parameters)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -28,6 +28,8 @@ from model.tokenizer import Tokenizer
 from model.vla import VLAConfig
 
 PROMPT_LEN = 40  # fixed prompt padding: one compiled decoder for every instruction
+# Where the shipped policy lives (an export folder, model.checkpoint.export); issue 6 fills it.
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
 
 
 class VLAPolicy:

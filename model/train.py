@@ -292,6 +292,12 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         if meta.get("loader") is not None and hasattr(loader, "restore"):
             loader.restore(meta["loader"])
         print(f"resuming {out} from step {start}", file=sys.stderr)
+        if (out / "metrics.jsonl").exists():  # drop rows a killed run logged past its checkpoint
+            rows = (out / "metrics.jsonl").read_text().splitlines()
+            keep = [r for r in rows if r.strip() and json.loads(r)["step"] <= start]
+            tmp = out / "metrics.jsonl.tmp"
+            tmp.write_text("".join(r + "\n" for r in keep))
+            tmp.replace(out / "metrics.jsonl")
     metrics_path = out / "metrics.jsonl"
 
     def log(rows: list[dict]) -> None:
@@ -299,10 +305,15 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             for r in rows:
                 f.write(json.dumps(r) + "\n")
 
+    # The held-out batches are drawn once (a fixed seed), so every evaluation scores the same
+    # examples and a missing validation split fails now rather than mid-run.
+    val_batches = []
+    if tcfg.eval_batches:
+        val_batches = [b for _, b in zip(range(tcfg.eval_batches), make_loader("val", 12345),
+                                         strict=False)]
+
     def run_eval(step: int) -> dict:
-        batches = [b for _, b in zip(range(tcfg.eval_batches), make_loader("val", 12345),
-                                     strict=False)]
-        res = evaluate(params, cfg, tok, eval_step, batches, mesh)
+        res = evaluate(params, cfg, tok, eval_step, val_batches, mesh)
         log([{"step": step, "split": "val", "task": t, **m} for t, m in sorted(res.items())])
         return res
 

@@ -119,10 +119,11 @@ PRESETS: dict[str, VLAConfig] = {
     # Tests: a few training steps take seconds.
     "tiny": VLAConfig(patch=32, conv_channels=(8,), img_width=16, width=32, layers=1, heads=1,
                       img_heads=1, mlp_ratio=2, max_text_len=48),
-    # The CPU default: 12 image tokens per frame of 32 x 32 px (the hMLP stem resolves 4, 8, 16
-    # px on the way), width 64, 4 layers: about 70 MFLOP per training example.
+    # The CPU default: 12 image tokens per frame of 32 x 32 px (the hMLP stem resolves 4, 8 and
+    # 16 px on the way; a block is ~8 px), width 64, 4 layers, MLP ratio 2: 67 train MFLOP per
+    # example at 24 text tokens, 76 at 32 (`--set layers=3`: 56 / 62).
     "small": VLAConfig(patch=16, conv_channels=(16, 32), img_width=64, token_merge=2,
-                       width=64, layers=4, heads=2),
+                       width=64, layers=4, heads=2, mlp_ratio=2),
     # GPU: 48 tokens per frame, a 4-layer ViT per frame, 8 layers of width 384.
     "base": VLAConfig(patch=16, conv_channels=(32, 64), img_width=256, img_layers=4, img_heads=4,
                       width=384, layers=8, heads=6),
@@ -157,7 +158,11 @@ class Dense(nn.Dense):
 
 
 class Block(nn.Module):
-    """Pre-LN transformer block. x (B, T, D); mask (B, T, S) bool over keys; optional KV cache."""
+    """Pre-LN transformer block. x (B, T, D); mask (B, T, S) bool over keys; optional KV cache.
+
+    The LayerNorms feeding a Dense have no scale or bias: the Dense absorbs them exactly
+    (W diag(s), b W + c), and XLA:CPU otherwise materialises the broadcast scale (~6% of a step).
+    """
 
     width: int
     heads: int
@@ -167,7 +172,7 @@ class Block(nn.Module):
     def __call__(self, x, mask, cache=None, index=None):
         b, t, d = x.shape
         hd = d // self.heads
-        h = nn.LayerNorm(name="ln1")(x)
+        h = nn.LayerNorm(use_scale=False, use_bias=False, name="ln1")(x)
         qkv = Dense(3 * d, name="qkv")(h).reshape(b, t, 3, self.heads, hd)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         if cache is not None:  # write this step's keys/values at `index`, attend over the cache
@@ -178,7 +183,7 @@ class Block(nn.Module):
         logits = jnp.where(mask[:, None], logits, jnp.finfo(logits.dtype).min)
         att = jnp.einsum("bhts,bshd->bthd", jax.nn.softmax(logits, axis=-1), v)
         x = x + Dense(d, name="out")(att.reshape(b, t, d))
-        h = nn.LayerNorm(name="ln2")(x)
+        h = nn.LayerNorm(use_scale=False, use_bias=False, name="ln2")(x)
         h = Dense(self.mlp_ratio * d, name="fc1")(h)
         x = x + Dense(d, name="fc2")(nn.gelu(h))
         return x, (k, v)
@@ -218,7 +223,8 @@ class ImageEncoder(nn.Module):
         m = cfg.token_merge
         if m > 1:
             x = _space_to_depth(x.reshape(b * f, gh, gw, cfg.img_width), m)
-        x = nn.LayerNorm(name="ln")(x.reshape(b, f, cfg.tokens_per_frame, -1))
+        x = nn.LayerNorm(use_scale=False, use_bias=False, name="ln")(
+            x.reshape(b, f, cfg.tokens_per_frame, -1))
         x = Dense(cfg.width, name="proj")(x)
         x = x + self.param("frame", nn.initializers.normal(0.02), (f, 1, cfg.width))
         return x.reshape(b, f * cfg.tokens_per_frame, cfg.width)
