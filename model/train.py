@@ -233,12 +233,14 @@ def plot_curves(metrics_path: Path, out_png: Path) -> None:
     series: dict[tuple, list] = defaultdict(list)
     for r in rows:
         series[(r["split"], r["task"])].append(r)
+    colors = {t: f"C{i}" for i, t in enumerate(prompts.TASKS)}  # one colour per task, both splits
     for (split, task), rs in sorted(series.items()):
         steps = [r["step"] for r in rs]
+        c = colors.get(task, "k")
         axes[0].plot(steps, [r["loss"] for r in rs], ("-" if split == "train" else "o--"),
-                     label=f"{task} ({split})")
+                     color=c, label=f"{task} ({split})")
         if split == "val":
-            axes[1].plot(steps, [r["exact"] for r in rs], "o-", label=task)
+            axes[1].plot(steps, [r["exact"] for r in rs], "o-", color=c, label=task)
             if task == "action":
                 axes[2].plot(steps, [r["l1_bins"] for r in rs], "o-", label="action L1 (bins)")
     axes[0].set(xlabel="step", ylabel="loss", yscale="log", title="loss per task")
