@@ -3,8 +3,10 @@
     langtable bench-model [--config small --batch 128 --steps 20 --iters 200]
 
 Prints, all measured in this run on this machine:
-- the float32 matmul ceiling: a (1024 x 2048) @ (2048 x 2048) matmul through JAX, GFLOP/s;
-- training examples/s on synthetic action-task batches (random frames, real prompts), the
+- the float32 matmul ceiling: a (1024 x 2048) @ (2048 x 2048) matmul through JAX, GFLOP/s
+  (best of 10, measured before and after the training timing; the higher is used);
+- training examples/s (batch / median step time, host-side tokenisation included) on
+  synthetic action-task batches (random frames, real prompts), the
   model's train MFLOP/example (3 x the analytic forward matmul FLOPs, model.vla.train_mflop)
   and XLA's own FLOP count of the compiled step, and MFU = achieved model FLOP/s / ceiling;
 - action latency at batch 1 (p50, p99 over --iters calls of the constrained greedy decoder,
@@ -76,15 +78,18 @@ def bench_train(cfg, tok, batch: int, steps: int) -> dict:
     for i in range(3):  # warm-up
         params, opt_state, aux = step(params, opt_state, batches[i % 4], lr)
     jax.block_until_ready(aux)
-    t = time.perf_counter()
+    times = []
     for i in range(steps):
+        t = time.perf_counter()
         # host-side encoding is part of a training step's cost, so it is inside the timing
         b = to_device(tok, cfg, raws[i % 4], mesh)
         params, opt_state, aux = step(params, opt_state, b, lr)
-    jax.block_until_ready(aux)
-    dt = time.perf_counter() - t
+        jax.block_until_ready(aux)
+        times.append(time.perf_counter() - t)
+    # the median step: the machine is shared, and a burst of someone else's work is not ours
+    dt = float(np.median(times))
     text_len = batches[0]["tokens"].shape[1]
-    return {"batch": batch, "text_len": text_len, "examples_per_s": batch * steps / dt,
+    return {"batch": batch, "text_len": text_len, "examples_per_s": batch / dt,
             "train_mflop_per_example": train_mflop(cfg, text_len),
             "xla_mflop_per_example": xla_flops / batch / 1e6}
 
@@ -124,8 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     tok = Tokenizer.build()
     cfg = preset(args.config, vocab_size=len(tok))
-    ceiling = matmul_ceiling()
+    before = matmul_ceiling()
     tr = bench_train(cfg, tok, args.batch, args.steps)
+    ceiling = max(before, matmul_ceiling())  # best of both: MFU is never flattered by a slow one
     lat = bench_latency(cfg, tok, args.iters)
     mfu = tr["examples_per_s"] * tr["train_mflop_per_example"] * 1e6 / (ceiling * 1e9)
     res = {"config": args.config, "params": param_count(init_params(cfg)),

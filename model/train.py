@@ -261,9 +261,17 @@ class NonFiniteLoss(RuntimeError):
 
 
 def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
-          tok: Tokenizer | None = None, progress: bool = True) -> dict:
+          tok: Tokenizer | None = None, progress: bool = True,
+          init_from: str | Path | None = None) -> dict:
     """Train (or resume) into `out`. make_loader(split, seed) -> iterator of loader batches with
-    .state()/.restore() for resumption. Returns a summary dict (final step, last metrics)."""
+    .state()/.restore() for resumption. init_from: a run or export folder whose parameters (and
+    tokenizer) start a new run, e.g. a DAgger round on relabelled data; the optimizer and the
+    data stream start fresh. Returns a summary dict (final step, last metrics)."""
+    init_params_from = None
+    if init_from is not None and not (Path(out) / "config.json").exists():
+        init_params_from, cfg_init, tok = ckpt_lib.load(init_from)
+        if cfg_init.replace(vocab_size=0) != cfg.replace(vocab_size=0):
+            raise ValueError(f"--init-from {init_from} has a different model config than requested")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     conf_path = out / "config.json"
@@ -283,7 +291,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     step_fn, opt = make_step(cfg, mesh, tcfg.clip, tcfg.weight_decay)
     schedule = lr_schedule(tcfg)
     eval_step = make_eval_step(cfg)
-    params = jax.device_put(init_params(cfg, tcfg.seed), rep)
+    params = jax.device_put(init_params_from if init_params_from is not None
+                            else init_params(cfg, tcfg.seed), rep)
     opt_state = jax.device_put(jax.jit(opt.init)(params), rep)  # eager init compiles per leaf
     ck = ckpt_lib.Checkpointer(out)
     loader = make_loader("train", tcfg.seed)
@@ -420,6 +429,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-every", type=int, default=TrainConfig.eval_every)
     ap.add_argument("--eval-batches", type=int, default=TrainConfig.eval_batches)
     ap.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
+    ap.add_argument("--init-from", default=None,
+                    help="start a new run from this run/export folder's parameters (fine-tuning, DAgger)")
     args = ap.parse_args(argv)
     try:
         weights = parse_weights(args.weights)
@@ -441,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
           f"params, {train_mflop(cfg, 24, len(tok)):.1f} train MFLOP/example, "
           f"{len(jax.devices())} device(s)", file=sys.stderr)
     try:
-        res = train(cfg, tcfg, args.out, make_loader, tok=tok)
+        res = train(cfg, tcfg, args.out, make_loader, tok=tok, init_from=args.init_from)
     except NonFiniteLoss as e:
         print(f"langtable train: {e}", file=sys.stderr)
         return 1

@@ -252,3 +252,15 @@ def test_policy_on_live_env(run):
         obs = [e.step(a)[0] for e, a in zip(envs, act, strict=True)]
     for e in envs:
         e.close()
+
+
+def test_init_from_starts_a_new_run_from_parameters(run, tmp_path, tok):
+    src, res = run
+    new = train(preset("tiny"), dataclasses.replace(TCFG, steps=0, eval_batches=0),
+                tmp_path / "dagger", _factory(), progress=False, init_from=src)
+    for a, b in zip(_leaves(new["params"]), _leaves(res["params"]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert new["tok"].pieces == tok.pieces
+    with pytest.raises(ValueError, match="different model config"):
+        train(preset("tiny", layers=2), TCFG, tmp_path / "other", _factory(), progress=False,
+              init_from=src)
