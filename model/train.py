@@ -12,7 +12,9 @@ loss and token accuracy; on held-out batches loss, token accuracy and exact matc
 (constrained) answer, and for the action task the L1 error in bins.
 
 Resuming: rerunning the same command continues from the newest checkpoint at the same step and
-data position (the loader's state is saved in each checkpoint). A non-finite loss stops the run
+data position (the loader's state is saved in each checkpoint). The learning-rate schedule is
+a function of the step and of this invocation's --steps, so a rerun with a larger --steps
+extends the run (the cosine tail stretches) without recompiling. A non-finite loss stops the run
 with an error before anything is saved, so the last checkpoint stays the last good one.
 
 Parallelism: data parallel over every local device with a `jax.sharding.Mesh` over axis "data":
