@@ -40,9 +40,9 @@ def _clear(out: Path) -> None:
     for name in _OUTPUTS:
         (out / name).unlink(missing_ok=True)
     videos = out / "videos"
-    if videos.is_dir():
-        for p in list(videos.glob("*.mp4")) + list(videos.glob("*.gif")):
-            p.unlink()
+    if videos.is_dir():  # only the names `langtable eval` gives its videos
+        for p in [*videos.glob("*_s*_e*.mp4"), videos / "grid.mp4", videos / "grid.gif"]:
+            p.unlink(missing_ok=True)
 
 
 def main(argv: list[str] | None = None) -> int:
