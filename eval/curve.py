@@ -1,0 +1,134 @@
+"""Learning curve: closed-loop success against training minutes, for every checkpoint of a run.
+
+    python -m eval.curve runs/train/NAME --episodes 10 [--seeds 1] [--split seen]
+
+Checkpoints are the run's Orbax steps in RUN/ckpt/<step> and any copies kept in
+RUN/snapshots/<step> (train keeps only the last few). Each one is exported (float16, as it
+would ship) to RUN/curve/step_<N>/policy and evaluated with `langtable eval` (same scenes for
+every step) into RUN/curve/step_<N>/eval. Training minutes come from the run's metrics.jsonl
+(steps x batch / logged examples per second). Writes RUN/curve/curve.json and curve.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+
+def checkpoint_steps(run: Path) -> dict[int, Path]:
+    """{step: Orbax step folder} over RUN/ckpt and RUN/snapshots (completed steps only)."""
+    found = {}
+    for sub in ("snapshots", "ckpt"):
+        for d in sorted((run / sub).glob("*")):
+            if d.name.isdigit() and (d / "_CHECKPOINT_METADATA").exists():
+                found[int(d.name)] = d
+    return dict(sorted(found.items()))
+
+
+def training_minutes(run: Path) -> dict[int, float]:
+    """{logged step: cumulative training minutes} from metrics.jsonl's train rows."""
+    batch = json.loads((run / "config.json").read_text())["train"]["batch"]
+    rates = {}
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        if row.get("split") == "train" and row.get("examples_per_s"):
+            rates[row["step"]] = row["examples_per_s"]
+    minutes, total, prev = {0: 0.0}, 0.0, 0
+    for step in sorted(rates):
+        total += (step - prev) * batch / rates[step] / 60
+        minutes[step], prev = total, step
+    return minutes
+
+
+def _minutes_at(minutes: dict[int, float], step: int) -> float:
+    return minutes[max(s for s in minutes if s <= step)]
+
+
+def _matches(results: Path, args: argparse.Namespace) -> bool:
+    """Whether an earlier evaluation of a step used the same protocol."""
+    if not results.exists():
+        return False
+    r = json.loads(results.read_text())
+    return (r["episodes_per_family"], r["seeds"], r["split"]) == (args.episodes, args.seeds, args.split)
+
+
+def export_step(run: Path, step: int, folder: Path, out: Path) -> Path:
+    """Export one Orbax step (from ckpt/ or snapshots/) as a float16 policy folder."""
+    from model import checkpoint
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name in ("config.json", "tokenizer.json"):
+            shutil.copy(run / name, tmp / name)
+        shutil.copytree(folder, tmp / "ckpt" / str(step))
+        params, cfg, tok = checkpoint.load(tmp, step)
+    return checkpoint.export(params, cfg, tok, out, dtype="float16", extra={"step": step})
+
+
+def plot(points: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    xs = [p["minutes"] for p in points]
+    for fam in points[0]["families"]:
+        ax.plot(xs, [100 * p["families"][fam] for p in points], marker=".", lw=1, alpha=0.6, label=fam)
+    ax.plot(xs, [100 * p["mean"] for p in points], marker="o", lw=2.5, color="black", label="mean")
+    ax.set_xlabel("training minutes (2-core CPU)")
+    ax.set_ylabel("closed-loop success %")
+    ax.set_ylim(0, 100)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=6, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m eval.curve", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", type=Path, help="training run folder (langtable train --out)")
+    ap.add_argument("--episodes", type=int, default=10, help="episodes per family per seed")
+    ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument("--split", default="seen")
+    ap.add_argument("--blocks", default="block8")
+    ap.add_argument("--num-envs", type=int, default=25)
+    args = ap.parse_args(argv)
+    from eval import run as eval_run
+
+    steps = checkpoint_steps(args.run)
+    if not steps:
+        ap.error(f"{args.run}: no completed checkpoints in ckpt/ or snapshots/")
+    minutes = training_minutes(args.run)
+    points = []
+    for step, folder in steps.items():
+        dest = args.run / "curve" / f"step_{step}"
+        results = dest / "eval" / "results.json"
+        if not _matches(results, args):  # finished steps are kept: rerunning resumes the curve
+            shutil.rmtree(dest, ignore_errors=True)
+            policy = export_step(args.run, step, folder, dest / "policy")
+            eval_run.main(["--policy", str(policy), "--tasks", "all", "--blocks", args.blocks,
+                           "--episodes", str(args.episodes), "--seeds", str(args.seeds),
+                           "--split", args.split, "--out", str(dest / "eval"),
+                           "--num-envs", str(args.num_envs), "--no-progress"])
+        r = json.loads(results.read_text())
+        points.append({"step": step, "minutes": round(_minutes_at(minutes, step), 2),
+                       "mean": r["overall"]["mean"], "std": r["overall"]["std"],
+                       "families": {f: r["summary"][f]["mean"] for f in r["families"]}})
+        print(f"step {step}: {points[-1]['minutes']:.1f} min, success {100 * points[-1]['mean']:.1f}%")
+    out = args.run / "curve"
+    (out / "curve.json").write_text(json.dumps(points, indent=1))
+    plot(points, out / "curve.png", f"{args.run.name}: {args.split}, {args.episodes} episodes x "
+         f"{args.seeds} seeds per family per checkpoint")
+    print(f"wrote {out / 'curve.json'} and {out / 'curve.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
