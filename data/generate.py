@@ -135,15 +135,18 @@ class Roller:
             self.policies.reset_policy(self.policy, [seeds["policy"]])
         done = False
         while not done:
-            bins = oracle.act(state)
-            labels.append(bins)
             if self.policy is None:
+                bins, label = oracle.act_and_label(state)
                 action = codec.from_bins(bins)
+                if cfg.noise > 0:  # executed != label: keep what was stepped, for replay
+                    executed.append(action)
             else:
+                label = oracle.label(state)
                 batch = {"rgb": obs["rgb"][None], "effector": obs["effector"][None],
                          "effector_target": obs["effector_target"][None], "instruction": [obs["instruction"]]}
                 action = np.asarray(self.policy(batch, [state]), dtype=np.float64)[0]
                 executed.append(action)
+            labels.append(label)
             obs, _, terminated, truncated, info = env.step(action)
             state = u.get_state()
             frames.append(obs["rgb"])
@@ -157,7 +160,7 @@ class Roller:
             success=bool(flags[-1]), frames=np.stack(frames), action=np.array(labels, np.int8).reshape(-1, 2),
             effector=np.array(eff, np.float32), effector_target=np.array(tgt, np.float32),
             success_flags=np.array(flags), names=names, poses=np.stack(poses), initial_state=initial,
-            task=task.to_dict(), executed=np.array(executed, np.float64).reshape(-1, 2) if self.policy else None,
+            task=task.to_dict(), executed=np.array(executed, np.float64).reshape(-1, 2) if executed else None,
         )
 
     def shard(self, root: str, k: int, tick=None) -> dict:
@@ -167,7 +170,8 @@ class Roller:
         episodes = []
         for i in range(a, b):
             ep = self.rollout(i)
-            if ep.success or self.cfg.keep_failed:
+            # relabelled episodes are kept even when they fail: those states are DAgger's point
+            if ep.success or self.cfg.keep_failed or self.policy is not None:
                 episodes.append(ep)
             if tick is not None:
                 tick()

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from langtable import board
+from langtable import board, codec
 
 TASKS = ("action", "instruction", "position", "timesteps", "success")
 POS_GRID = 50  # cells per board axis for the arm-position answer: 9 mm x 12 mm cells
@@ -74,4 +74,4 @@ def is_action_prompt(prompt: str) -> bool:
 
 def answer_integers() -> tuple[int, ...]:
     """Every integer any task's answer may contain: actions, grid cells and step counts."""
-    return tuple(sorted(set(range(-10, 11)) | set(range(POS_GRID)) | set(range(MAX_TIMESTEPS + 1))))
+    return tuple(sorted(set(codec.VALUES) | set(range(POS_GRID)) | set(range(MAX_TIMESTEPS + 1))))

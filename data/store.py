@@ -21,8 +21,8 @@ A shard is one .npz archive (no pickle; strings are UTF-8 JSON in a uint8 array)
     ep_offsets    int64 (E+1,) episode e owns frames [ep_offsets[e], ep_offsets[e+1]): T_e + 1
                               frames; its steps are [ep_offsets[e] - e, ep_offsets[e+1] - e - 1)
     action        int8 (N, 2)  label bins per step (oracle action; the DAgger label when relabelled)
-    executed      float64 (N, 2) metres the env stepped; only in relabelled datasets (otherwise
-                              the executed action is exactly codec.from_bins(action))
+    executed      float64 (N, 2) metres the env stepped; only in relabelled or noisy datasets
+                              (otherwise the executed action is exactly codec.from_bins(action))
     effector      float32 (F, 2) effector position, metres, at each frame
     effector_target float32 (F, 2) effector target, metres
     success       bool (F,)   tasks.is_success at each frame
@@ -97,7 +97,7 @@ class Episode:
     poses: np.ndarray  # float32 (T+1, len(names), 3), NaN when fallen
     initial_state: dict  # env.get_state() at reset, for replay
     task: dict = field(default_factory=dict)  # Task.to_dict()
-    executed: np.ndarray | None = None  # float64 (T, 2) metres, relabelled datasets only
+    executed: np.ndarray | None = None  # float64 (T, 2) metres, relabelled or noisy datasets only
 
     @property
     def length(self) -> int:

@@ -16,24 +16,16 @@ import time
 from pathlib import Path
 
 from eval import run
+from model.policy import DEFAULT_CHECKPOINT
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_CHECKPOINT = REPO / "model" / "checkpoints" / "default"
 # files a previous demo in the same directory left; removed so the demo can be rerun in place
 _OUTPUTS = ("episodes.jsonl", "run.json", "results.json", "table.md", "success.png")
 
 
 def shipped_policy() -> str | None:
-    """The shipped checkpoint path (model.policy.DEFAULT_CHECKPOINT if the model package names
-    one, else DEFAULT_CHECKPOINT) when it exists, else None."""
-    path = DEFAULT_CHECKPOINT
-    try:
-        from model import policy as mp
-
-        path = Path(getattr(mp, "DEFAULT_CHECKPOINT", path))
-    except ImportError:
-        pass
-    return str(path) if path.exists() else None
+    """The shipped checkpoint path (model.policy.DEFAULT_CHECKPOINT) when it exists, else None."""
+    return str(DEFAULT_CHECKPOINT) if DEFAULT_CHECKPOINT.exists() else None
 
 
 def _clear(out: Path) -> None:

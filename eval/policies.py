@@ -126,10 +126,8 @@ def check_checkpoint(path: str | Path) -> Path:
 def load_checkpoint_policy(path: str | Path, **kw) -> Policy:
     """model.policy.load_policy(path), with a missing or unreadable checkpoint as a ValueError."""
     p = check_checkpoint(path)
-    try:
-        from model.policy import load_policy
-    except ImportError as e:  # the model package is not there (yet)
-        raise ValueError(f"cannot load checkpoint {str(p)!r}: model.policy is unavailable ({e})") from e
+    from model.policy import load_policy  # lazily: jax is only needed for checkpoints
+
     try:
         policy = load_policy(str(p), **kw)
     except Exception as e:  # any failure to read it means it is not a checkpoint we can use

@@ -11,7 +11,7 @@ import sys
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench-sim": ("langtable.bench_sim", "benchmark env steps/s against gym-pusht"),
-    "bench-oracle": ("langtable.bench_oracle", "oracle success per task family"),
+    "bench-oracle": ("eval.bench_oracle", "oracle success per task family"),
     "generate": ("data.generate", "generate oracle demonstrations (parallel, resumable)"),
     "inspect": ("data.inspect", "summarise a generated dataset"),
     "bench-data": ("data.bench", "examples/s delivered by the co-training loader"),

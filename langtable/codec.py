@@ -24,7 +24,7 @@ BIN = 0.005  # m per bin
 ACTION_MAX = N * BIN  # 0.05 m, the env's action bound per axis
 VALUES = tuple(range(-N, N + 1))  # the 21 integers an axis may take
 
-_INT = re.compile(r"^(0|-?[1-9][0-9]*)$")
+_INT = re.compile(r"0|-?[1-9][0-9]*")  # used with fullmatch: no sign on 0, no padding, no "\n"
 
 
 def to_bins(delta: np.ndarray) -> np.ndarray:
@@ -66,7 +66,7 @@ def parse(text: str, k: int = 1) -> np.ndarray:
     parts = text.split(" ")
     if len(parts) != 2 * k:
         raise ValueError(f"malformed action {text!r}: expected {2 * k} integers separated by single spaces")
-    if not all(_INT.match(p) for p in parts):
+    if not all(_INT.fullmatch(p) for p in parts):
         raise ValueError(f"malformed action {text!r}: every value must be an integer")
     vals = np.array([int(p) for p in parts], dtype=np.int64)
     if np.any(np.abs(vals) > N):

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from langtable import board, codec
+from langtable.env import positions
 from langtable.objects import ALL_OBJECTS
 from langtable.tasks import Task, goal_point, is_success
 
@@ -46,12 +47,7 @@ class OracleConfig:
     push_tol: float = 0.018  # lateral error allowed while already in contact
     clearance: float = 0.010  # margin around objects on the pusher's and the block's path
     block2block_stop: float = 0.03  # block2block: aim to stop this far from the target's centre
-    noise: float = 0.0  # std of Gaussian action noise, metres (0: off)
-
-
-def positions(state: dict) -> dict[str, np.ndarray]:
-    """On-table object centres {name: (2,) metres} of a scene state."""
-    return {o["name"]: np.array([o["x"], o["y"]], dtype=np.float64) for o in state["objects"]}
+    noise: float = 0.0  # std of Gaussian noise on executed actions, metres (0: off)
 
 
 @functools.cache
@@ -185,12 +181,27 @@ class Oracle:
         norm = float(np.linalg.norm(move))
         if norm > cfg.max_step:
             move *= cfg.max_step / norm
-        delta = effector + move - target
-        if cfg.noise > 0:
-            delta = delta + self._rng.normal(0.0, cfg.noise, size=2)
-        return np.clip(delta, -codec.ACTION_MAX, codec.ACTION_MAX)
+        return np.clip(effector + move - target, -codec.ACTION_MAX, codec.ACTION_MAX)
+
+    def act_and_label(self, state: dict) -> tuple[np.ndarray, np.ndarray]:
+        """(bins to execute, clean bins to store as the label), int64 (2,) each.
+
+        With noise (DART-style data diversity) the executed action is the clean one plus seeded
+        Gaussian noise, re-quantised; the label stays the clean action for the state reached.
+        """
+        delta = self.desired_delta(state)
+        clean = codec.to_bins(delta)
+        if self.config.noise <= 0:
+            return clean, clean
+        noisy = delta + self._rng.normal(0.0, self.config.noise, size=2)
+        return codec.to_bins(np.clip(noisy, -codec.ACTION_MAX, codec.ACTION_MAX)), clean
 
     def act(self, state: dict) -> np.ndarray:
+        """Bins to execute (noisy when noise > 0)."""
+        return self.act_and_label(state)[0]
+
+    def label(self, state: dict) -> np.ndarray:
+        """The clean oracle action for a state (never noisy): the DAgger / dataset label."""
         return codec.to_bins(self.desired_delta(state))
 
     def act_text(self, state: dict) -> str:

@@ -61,3 +61,14 @@ def test_plan_goes_around_a_disc_and_straight_when_free():
     assert np.allclose(free, goal)
     way = plan_next(start, goal, np.array([[0.3, 0.0]]), np.array([0.03]))
     assert abs(way[0] - 0.3) > 0.03  # steps sideways around the disc
+
+
+def test_noise_perturbs_the_executed_action_but_never_the_label():
+    env = gym.make(langtable.ENV_ID, task="block2block", blocks="block8")
+    env.reset(seed=2)
+    s = env.unwrapped.get_state()
+    noisy = Oracle(noise=0.02, seed=3)
+    pairs = [noisy.act_and_label(s) for _ in range(20)]
+    clean = Oracle().act(s).tolist()
+    assert all(label.tolist() == clean for _, label in pairs)
+    assert any(executed.tolist() != clean for executed, _ in pairs)

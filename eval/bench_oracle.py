@@ -17,8 +17,9 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from eval.metrics import wilson
+from eval.run import families_from
 from langtable import codec
-from langtable.tasks import FAMILIES
 
 
 def run_episodes(family: str, blocks: str, seeds: list[int], max_steps: int) -> list[tuple[bool, int]]:
@@ -44,16 +45,6 @@ def run_episodes(family: str, blocks: str, seeds: list[int], max_steps: int) -> 
     return out
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k/n."""
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return centre - half, centre + half
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="langtable bench-oracle", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -63,10 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
-    families = FAMILIES if args.tasks == "all" else tuple(args.tasks.split(","))
-    for f in families:
-        if f not in FAMILIES:
-            ap.error(f"unknown task family {f!r}: expected one of {', '.join(FAMILIES)}")
+    try:
+        families = families_from(args.tasks)
+    except ValueError as e:
+        ap.error(str(e))
     if args.episodes < 1:
         ap.error("--episodes must be at least 1")
 
