@@ -252,16 +252,9 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
     """Every check that needs no rollout; ValueError naming the problem."""
     from langtable.objects import MODES
 
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-    if args.max_steps < 1:
-        raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
-    if args.num_envs < 1:
-        raise ValueError(f"--num-envs must be >= 1, got {args.num_envs}")
-    if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    for name in ("episodes", "seeds", "max_steps", "num_envs", "workers"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.video < 0:
         raise ValueError(f"--video must be >= 0, got {args.video}")
     if args.split not in SPLITS:
