@@ -23,7 +23,6 @@ import json
 import multiprocessing as mp
 import os
 import queue
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -33,7 +32,7 @@ import numpy as np
 
 import langtable
 from data import store
-from langtable import codec, tasks
+from langtable import codec, provenance, tasks
 from langtable.env import positions
 from langtable.oracle import Oracle
 
@@ -208,20 +207,9 @@ def _work(job: tuple[str, int]) -> tuple[int, dict]:
 
 
 def code_version() -> dict:
-    """langtable.__version__, the git commit, and whether langtable/ or data/ had uncommitted
-    changes (then the commit alone does not pin the code that made the data)."""
-    out = {"langtable": langtable.__version__, "git_commit": None, "git_dirty": None}
-    repo = Path(__file__).resolve().parents[1]
-    try:
-        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
-        if r.returncode == 0:
-            out["git_commit"] = r.stdout.strip()
-            r = subprocess.run(["git", "status", "--porcelain", "--", "langtable", "data"], cwd=repo,
-                               capture_output=True, text=True, timeout=10)
-            out["git_dirty"] = bool(r.stdout.strip()) if r.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return out
+    """The code version, dirty when langtable/ or data/ have uncommitted changes (then the
+    commit alone does not pin the code that made the data)."""
+    return provenance.code_version(("langtable", "data"))
 
 
 def env_config(cfg: GenConfig) -> dict:

@@ -23,7 +23,6 @@ import json
 import os
 import queue as queue_mod
 import shlex
-import subprocess
 import sys
 import time
 import traceback
@@ -34,6 +33,7 @@ from pathlib import Path
 from eval import metrics
 from eval.policies import SPECS, check_checkpoint, make_policy, policy_config
 from eval.rollout import SPLITS, BatchRollout, EnvConfig, EpisodeSpec, RolloutStats, episode_specs
+from langtable import provenance
 
 SCHEMA = "langtable.eval/1"
 CONFIG_KEYS = ("policy", "split", "env", "policy_kw")  # must match on --resume
@@ -57,19 +57,7 @@ def families_from(tasks: str) -> list[str]:
 
 
 def code_version() -> dict:
-    import langtable
-
-    out = {"langtable": langtable.__version__, "git_commit": None, "git_dirty": None}
-    root = Path(langtable.__file__).resolve().parents[1]
-    try:
-        out["git_commit"] = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
-                                           text=True, timeout=10, check=True).stdout.strip()
-        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                                capture_output=True, text=True, timeout=10, check=True).stdout
-        out["git_dirty"] = bool(status.strip())
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return out
+    return provenance.code_version()
 
 
 def _write_json(path: Path, obj) -> None:
