@@ -1,6 +1,6 @@
 """Policies for closed-loop evaluation, behind one protocol, built from a spec string.
 
-The protocol (runs/CONTRACT.md): `reset(n)` before a batch of n episodes, then
+The protocol (docs/INTERFACES.md): `reset(n)` before a batch of n episodes, then
 `policy(obs, states) -> (n, 2) float64` deltas in metres, where `obs` is the batched env
 observation (rgb uint8 (n, H, W, 3), effector (n, 2) m, effector_target (n, 2) m, instruction
 list[str]) and `states` the scene states (env.unwrapped.get_state()) or None.

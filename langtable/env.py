@@ -33,7 +33,7 @@ odd_objects=True adds the pen, banana and puck; with probability ODD_NAMED_PROB 
 insists that the named object be one of them (redrawing the task, then the layout), so most
 episodes test unseen object dynamics while some keep a block as the named object.
 
-State: `env.unwrapped.get_state()` is a JSON-serialisable dict (runs/CONTRACT.md) and
+State: `env.unwrapped.get_state()` is a JSON-serialisable dict (docs/INTERFACES.md) and
 `env.reset(options={"state": s})` restores it exactly: further steps are bit-identical (see
 physics.py for why that holds in pymunk).
 """
@@ -241,7 +241,7 @@ class LanguageTableEnv(gym.Env):
         return {n: poses[i, :2].copy() for i, n in enumerate(self._scene.names)}
 
     def get_state(self) -> dict:
-        """The scene as a JSON-serialisable dict (runs/CONTRACT.md); reset(options={"state": s})
+        """The scene as a JSON-serialisable dict (docs/INTERFACES.md); reset(options={"state": s})
         restores it exactly."""
         self._require_reset()
         s = self._scene.state()

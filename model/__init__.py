@@ -5,6 +5,6 @@ vla.py         VLAConfig, presets tiny/small/base, the network, the prefix-LM ma
 decode.py      KV-cached batched greedy decoding and the action-grammar constraint
 train.py       `langtable train`: co-training loop, metrics, Orbax checkpoints, data parallelism
 checkpoint.py  run folders (Orbax) and compact float16 export folders; loading with clear errors
-policy.py      load_policy(path): the Policy protocol of runs/CONTRACT.md
+policy.py      load_policy(path): the Policy protocol of docs/INTERFACES.md
 bench.py       `langtable bench-model`: examples/s, MFU against a measured matmul ceiling, latency
 """

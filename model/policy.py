@@ -1,4 +1,4 @@
-"""The learned policy: a checkpoint behind the Policy protocol of runs/CONTRACT.md.
+"""The learned policy: a checkpoint behind the Policy protocol of docs/INTERFACES.md.
 
     policy = load_policy("runs/NAME")         # a run folder (latest step) or an export folder
     policy.reset(n)                           # n parallel envs
