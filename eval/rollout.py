@@ -17,13 +17,14 @@ import hashlib
 import json
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from eval.policies import reset_policy, reset_slots
 from langtable import codec
+from langtable.env import EnvConfig
 
 SPLITS: dict[str, dict[str, Any]] = {
     "seen": {"instruction_split": "train", "odd_objects": False},
@@ -45,21 +46,12 @@ def state_sha(state: dict) -> str:
     return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16]
 
 
-@dataclass(frozen=True)
-class EnvConfig:
-    """Keywords of gymnasium.make("langtable/LanguageTable-v0", ...) except the task family."""
-
-    blocks: str = "block8"
-    max_steps: int = 200
-    obs_size: tuple[int, int] = (96, 128)  # pixels (H, W)
-    odd_objects: bool = False
-    instruction_split: str = "train"
-
-    @staticmethod
-    def for_split(split: str, **kw) -> EnvConfig:
-        if split not in SPLITS:
-            raise ValueError(f"unknown split {split!r}: expected one of {tuple(SPLITS)}")
-        return EnvConfig(**{**SPLITS[split], **kw})
+def split_config(split: str, **kw) -> EnvConfig:
+    """The env config of an evaluation split (SPLITS), with overrides; its task is set per
+    episode by make_env."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}: expected one of {tuple(SPLITS)}")
+    return EnvConfig(**{**SPLITS[split], **kw})
 
 
 def make_env(family: str, cfg: EnvConfig):
@@ -67,12 +59,8 @@ def make_env(family: str, cfg: EnvConfig):
 
     import langtable
 
-    return gym.make(
-        langtable.ENV_ID, task=family, blocks=cfg.blocks, obs_size=tuple(cfg.obs_size),
-        max_steps=cfg.max_steps, odd_objects=cfg.odd_objects,
-        instruction_split=cfg.instruction_split, render_mode="rgb_array",
-        disable_env_checker=True,
-    )
+    return gym.make(langtable.ENV_ID, **asdict(replace(cfg, task=family)), render_mode="rgb_array",
+                    disable_env_checker=True)
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,15 @@ from pathlib import Path
 
 from eval import metrics
 from eval.policies import SPECS, check_checkpoint, make_policy, policy_config
-from eval.rollout import SPLITS, BatchRollout, EnvConfig, EpisodeSpec, RolloutStats, episode_specs
+from eval.rollout import (
+    SPLITS,
+    BatchRollout,
+    EnvConfig,
+    EpisodeSpec,
+    RolloutStats,
+    episode_specs,
+    split_config,
+)
 from langtable import provenance
 
 SCHEMA = "langtable.eval/1"
@@ -252,7 +260,7 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
     families = families_from(args.tasks)
     if args.policy not in SPECS:
         check_checkpoint(args.policy)
-    return families, EnvConfig.for_split(args.split, blocks=args.blocks, max_steps=args.max_steps)
+    return families, split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)
 
 
 def policy_kwargs(args: argparse.Namespace) -> dict:

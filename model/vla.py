@@ -47,6 +47,8 @@ class VLAConfig:
     vocab_size: int = 0  # set from the tokenizer (model.train.build)
     image_size: tuple[int, int] = (96, 128)
     frames: int = 2
+    posemb: str = "learn"  # image token positions: "learn" (a learned table) or "sincos" (fixed 2-D)
+    fuse_frames: bool = False  # stack the frames' channels before the stem: one token set, not F
     stem: str = "conv"  # "patch" (one linear patch embedding) or "conv" (hMLP stem)
     patch: int = 16  # pixels per image token side
     conv_channels: tuple[int, ...] = (16, 32)  # conv stem: widths before the last stage
@@ -65,6 +67,8 @@ class VLAConfig:
 
     def __post_init__(self):
         h, w = self.image_size
+        if self.posemb not in ("learn", "sincos"):
+            raise ValueError(f"posemb must be 'learn' or 'sincos', got {self.posemb!r}")
         if self.stem not in ("patch", "conv"):
             raise ValueError(f"stem must be 'patch' or 'conv', got {self.stem!r}")
         if h % self.patch or w % self.patch:
@@ -90,7 +94,7 @@ class VLAConfig:
 
     @property
     def image_tokens(self) -> int:
-        return self.frames * self.tokens_per_frame
+        return (1 if self.fuse_frames else self.frames) * self.tokens_per_frame
 
     @property
     def stem_strides(self) -> tuple[int, ...]:
@@ -189,6 +193,22 @@ class Block(nn.Module):
         return x, (k, v)
 
 
+def sincos_2d(gh: int, gw: int, width: int, temperature: float = 100.0) -> np.ndarray:
+    """Fixed 2-D position embedding (MAE / big_vision "sincos2d"): (gh * gw, width) float32,
+    a quarter of the channels each for sin and cos of the row and of the column, at geometric
+    frequencies. Unlike a learned table at init (std 0.02), every token's grid cell is readable
+    from the first step, so attention can localise before any position has been learned. The
+    temperature is 100, not ViT's 10,000: our grids are 3-12 cells a side, and at 10,000 half
+    the channels would be near-constant across them."""
+    if width % 4:
+        raise ValueError(f"sincos posemb needs a width divisible by 4, got {width}")
+    rows, cols = np.meshgrid(np.arange(gh), np.arange(gw), indexing="ij")
+    omega = 1.0 / temperature ** (np.arange(width // 4) / (width // 4))
+    r = rows.reshape(-1, 1) * omega
+    c = cols.reshape(-1, 1) * omega
+    return np.concatenate([np.sin(r), np.cos(r), np.sin(c), np.cos(c)], axis=1).astype(np.float32)
+
+
 def _space_to_depth(x, s):
     """(N, H, W, C) -> (N, H/s, W/s, s*s*C): a non-overlapping s x s conv is then one matmul."""
     n, h, w, c = x.shape
@@ -197,7 +217,9 @@ def _space_to_depth(x, s):
 
 
 class ImageEncoder(nn.Module):
-    """uint8 frames (B, F, H, W, 3) -> image tokens (B, F * tokens_per_frame, width)."""
+    """uint8 frames (B, F, H, W, 3) -> image tokens (B, cfg.image_tokens, width): F x
+    tokens_per_frame, or tokens_per_frame with fuse_frames (the F frames enter the stem as one
+    3F-channel image)."""
 
     cfg: VLAConfig
 
@@ -208,7 +230,12 @@ class ImageEncoder(nn.Module):
         if (hh, ww) != tuple(cfg.image_size) or f != cfg.frames:
             raise ValueError(f"frames {frames.shape} do not match config image_size "
                              f"{cfg.image_size} x {cfg.frames} frames")
-        x = frames.reshape(b * f, hh, ww, 3).astype(jnp.float32) / 127.5 - 1.0
+        if cfg.fuse_frames:  # early fusion: one (H, W, 3F) image; motion is then a pixel feature
+            x = frames.transpose(0, 2, 3, 1, 4).reshape(b, 1, hh, ww, 3 * f)
+            f = 1
+        else:
+            x = frames
+        x = x.reshape(b * f, hh, ww, -1).astype(jnp.float32) / 127.5 - 1.0
         widths = (cfg.img_width,) if cfg.stem == "patch" else (*cfg.conv_channels, cfg.img_width)
         for i, (s, c) in enumerate(zip(cfg.stem_strides, widths, strict=True)):
             x = Dense(c, name=f"stem{i}")(_space_to_depth(x, s))
@@ -216,7 +243,10 @@ class ImageEncoder(nn.Module):
                 x = nn.gelu(x)
         gh, gw = cfg.grid
         x = x.reshape(b * f, gh * gw, cfg.img_width)
-        x = x + self.param("pos", nn.initializers.normal(0.02), (gh * gw, cfg.img_width))
+        if cfg.posemb == "sincos":
+            x = x + sincos_2d(gh, gw, cfg.img_width)
+        else:
+            x = x + self.param("pos", nn.initializers.normal(0.02), (gh * gw, cfg.img_width))
         full = jnp.ones((b * f, gh * gw, gh * gw), bool)
         for i in range(cfg.img_layers):
             x, _ = Block(cfg.img_width, cfg.img_heads, cfg.mlp_ratio, name=f"vit{i}")(x, full)
@@ -327,7 +357,7 @@ def flops(cfg: VLAConfig, text_len: int, vocab_size: int | None = None) -> float
     """Matmul FLOPs of one forward pass for one example with text_len text tokens."""
     v = vocab_size or cfg.vocab_size
     h, w = cfg.image_size
-    total, cin, pix = 0.0, 3, h * w
+    total, cin, pix = 0.0, 3 * (cfg.frames if cfg.fuse_frames else 1), h * w
     widths = (cfg.img_width,) if cfg.stem == "patch" else (*cfg.conv_channels, cfg.img_width)
     for s, c in zip(cfg.stem_strides, widths, strict=True):
         pix //= s * s
@@ -336,7 +366,7 @@ def flops(cfg: VLAConfig, text_len: int, vocab_size: int | None = None) -> float
     n0 = cfg.grid[0] * cfg.grid[1]
     total += cfg.img_layers * _block_flops(n0, n0, cfg.img_width, cfg.mlp_ratio)
     total += 2 * cfg.tokens_per_frame * cfg.token_merge**2 * cfg.img_width * cfg.width
-    total *= cfg.frames
+    total *= 1 if cfg.fuse_frames else cfg.frames
     s = cfg.image_tokens + text_len
     total += cfg.layers * _block_flops(s, s, cfg.width, cfg.mlp_ratio)
     total += 2 * text_len * cfg.width * v

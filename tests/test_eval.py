@@ -11,7 +11,7 @@ import pytest
 
 from eval import run
 from eval.policies import make_policy
-from eval.rollout import EnvConfig, episode_specs, rollout
+from eval.rollout import EnvConfig, episode_specs, rollout, split_config
 from eval.video import read_video, write_gif, write_video
 
 FAMS = ["block2block", "separate"]
@@ -80,14 +80,14 @@ def test_vector_rollout_equals_single_env_rollouts(spec):
 def test_splits_set_the_env():
     from eval.rollout import make_env
 
-    odd = make_env("block2block", EnvConfig.for_split("unseen_objects"))
+    odd = make_env("block2block", split_config("unseen_objects"))
     odd.reset(seed=0)
     names = {o["name"] for o in odd.unwrapped.get_state()["objects"]}
     assert {"pen", "banana", "puck"} <= names
-    assert EnvConfig.for_split("unseen_instructions").instruction_split == "test"
-    assert EnvConfig.for_split("seen") == EnvConfig()
+    assert split_config("unseen_instructions").instruction_split == "test"
+    assert split_config("seen") == EnvConfig()
     with pytest.raises(ValueError, match="unknown split"):
-        EnvConfig.for_split("train")
+        split_config("train")
 
 
 def test_worker_processes_give_the_same_episodes(tmp_path):

@@ -109,8 +109,9 @@ def test_presets_and_flops(tok):
         preset("huge")
 
 
-def test_cached_decode_equals_uncached(tok):
-    cfg = preset("tiny", vocab_size=len(tok), chunk=2)
+@pytest.mark.parametrize("fuse", [False, True])
+def test_cached_decode_equals_uncached(tok, fuse):
+    cfg = preset("tiny", vocab_size=len(tok), chunk=2, fuse_frames=fuse)
     params = _noisy_params(cfg)
     rng = np.random.default_rng(0)
     texts = [prompts.action_prompt("push the red moon to the blue cube"),
@@ -127,6 +128,21 @@ def test_cached_decode_equals_uncached(tok):
     np.testing.assert_array_equal(cached, ref)
     assert len(set(cached[1].tolist())) > 1  # the free-text rows made real choices
     assert cached[0, 4] == EOS_ID and cached[0, 5] == PAD_ID  # 2k integers, <eos>, then pads
+
+
+def test_fused_frames_one_token_set_that_sees_both_frames(tok):
+    from model.vla import ImageEncoder
+    split, fused = (preset("tiny", vocab_size=len(tok), fuse_frames=f) for f in (False, True))
+    assert fused.image_tokens == split.image_tokens // 2 == split.tokens_per_frame
+    assert flops(fused, 24) < flops(split, 24)
+    rng = np.random.default_rng(0)
+    frames = jnp.asarray(rng.integers(0, 256, (2, 2, 96, 128, 3), dtype=np.uint8))
+    enc = ImageEncoder(fused)
+    params = enc.init(jax.random.PRNGKey(0), frames)
+    out = np.asarray(enc.apply(params, frames))
+    assert out.shape == (2, fused.image_tokens, fused.width)
+    swapped = np.asarray(enc.apply(params, frames[:, ::-1]))
+    assert not np.allclose(out, swapped)  # the order of the frames (motion) is visible
 
 
 @pytest.mark.parametrize("chunk", [1, 4])
