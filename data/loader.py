@@ -1,4 +1,4 @@
-"""CotrainLoader: a deterministic, resumable stream of the five co-training tasks.
+"""CotrainLoader: a deterministic, resumable stream of the co-training tasks (data/prompts.py).
 
     loader = CotrainLoader("data/default", {"action": 0.6, "instruction": 0.1, "position": 0.1,
                            "timesteps": 0.1, "success": 0.1}, batch_size=64, seed=0, split="train")
@@ -46,6 +46,7 @@ import numpy as np
 
 from data import prompts, store
 from langtable import codec
+from langtable.objects import ALL_OBJECTS
 
 VAL_EVERY = 20
 SPLITS = ("train", "val")
@@ -87,6 +88,8 @@ class Pool:
     ep_solved: np.ndarray  # bool (E,)
     ep_actionable: np.ndarray  # bool (E,) labels usable for the action task
     instructions: list[str]  # (E,)
+    obj_xy: np.ndarray  # float32 (F, K, 2) object centres, metres, NaN when fallen or absent
+    phrases: list[list[str]]  # (E,) each object's full name ("red moon"), in obj_xy's order
 
     @property
     def num_frames(self) -> int:
@@ -96,7 +99,8 @@ class Pool:
 def _empty_pool(hw: tuple[int, int]) -> Pool:
     z = np.zeros(0, np.int64)
     return Pool(np.zeros((0, *hw, 3), np.uint8), np.zeros((0, 2), np.float32), np.zeros(0, bool), z, z,
-                np.zeros((0, 2), np.int8), z, z, z, z, np.zeros(0, bool), np.zeros(0, bool), [])
+                np.zeros((0, 2), np.int8), z, z, z, z, np.zeros(0, bool), np.zeros(0, bool), [],
+                np.zeros((0, 0, 2), np.float32), [])
 
 
 def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc=None) -> Pool:
@@ -135,6 +139,13 @@ def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc
     relabelled = np.array(["executed" in sh.arrays for sh, _ in sel], bool)
     pool.ep_actionable = pool.ep_solved | relabelled
     pool.instructions = [sh.episodes_meta[e]["instruction"] for sh, e in sel]
+    k = max(len(sh.episodes_meta[e]["names"]) for sh, e in sel)
+    pool.obj_xy = np.full((n_frames, k, 2), np.nan, np.float32)
+    for (sh, e), f0 in zip(sel, ep_frame0, strict=True):
+        fa, fb = sh.frame_range(e)
+        n = len(sh.episodes_meta[e]["names"])
+        pool.obj_xy[f0:f0 + fb - fa, :n] = sh.arrays["poses"][fa:fb, :n, :2]
+    pool.phrases = [[ALL_OBJECTS[n].phrase for n in sh.episodes_meta[e]["names"]] for sh, e in sel]
     return pool
 
 
@@ -145,7 +156,8 @@ class Plan:
     task: np.ndarray  # int64 (n,) index into prompts.TASKS
     frame_a: np.ndarray  # int64 (n,)
     frame_b: np.ndarray  # int64 (n,)
-    aux: np.ndarray  # int64 (n,): action: pool step; timesteps: gap; success: 1 yes / 0 no
+    aux: np.ndarray  # int64 (n,): action: pool step; timesteps: gap; success: 1 yes / 0 no;
+    #                  locate: object index into the pool's obj_xy
 
     def __len__(self) -> int:
         return int(self.task.shape[0])
@@ -160,8 +172,9 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator)
     later = pool.frame_t >= 1
     pos_frames = np.flatnonzero(pool.success & later)
     neg_frames = np.flatnonzero(~pool.success & later)
+    located = np.flatnonzero(~np.isnan(pool.obj_xy[:, :, 0]).all(axis=1))  # frames with an object
     available = np.array([steps.size > 0, solved.size > 0, pool.num_frames > 0, multi.size > 0,
-                          pos_frames.size + neg_frames.size > 0])
+                          pos_frames.size + neg_frames.size > 0, located.size > 0])
     w = np.where(available, weights, 0.0)
     if n == 0 or w.sum() == 0:
         z = np.zeros(0, np.int64)
@@ -201,11 +214,17 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator)
         fa[i] = pool.ep_frame0[pool.frame_ep[f]]
         fb[i] = f
         aux[i] = yes
+    i = idx["locate"]
+    if i.size:
+        f = located[rng.integers(located.size, size=i.size)]
+        fa[i], fb[i] = prev_cur(f)
+        on_table = ~np.isnan(pool.obj_xy[f, :, 0])  # (n, K), at least one True per row
+        aux[i] = np.argmax(np.where(on_table, rng.random(on_table.shape), -1.0), axis=1)
     return Plan(task, fa, fb, aux)
 
 
 class CotrainLoader:
-    """Batches of the five co-training tasks from a generated dataset (see module docstring).
+    """Batches of the co-training tasks from a generated dataset (see module docstring).
 
     data_dir: one dataset directory, or a list of them streamed as one (DAgger aggregation: the
     oracle dataset plus relabelled rollouts; their frame sizes must match).
@@ -373,6 +392,9 @@ class CotrainLoader:
             return prompts.position_prompt(), prompts.position_answer(pool.effector[fb].astype(np.float64))
         if name == "timesteps":
             return prompts.timesteps_prompt(), str(int(aux))
+        if name == "locate":
+            xy = pool.obj_xy[fb, aux].astype(np.float64)
+            return prompts.locate_prompt(pool.phrases[ep][aux]), prompts.position_answer(xy)
         return prompts.success_prompt(instr), prompts.YES if aux else prompts.NO
 
     def next_batch(self) -> dict:

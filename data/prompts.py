@@ -11,6 +11,12 @@ disagree. Each example is (two frames, prompt, target):
 | position    | previous, current              | `Q: where is the arm? A:`                                     | `R C` (grid cell) |
 | timesteps   | earlier, later (same episode)  | `Q: how many steps are between the frames? A:`                | `N`               |
 | success     | first, later                   | `Q: did the robot <instr>? A:`                                | `yes` / `no`      |
+| locate      | previous, current              | `Q: where is the <object>? A:`                                | `R C` (grid cell) |
+
+The first five are RT-2's Language-Table co-training tasks. `locate` is ours and off by default
+(weight 0): a referring-expression question, the kind of grounding data RT-2 gets from web VQA,
+asked of a uniformly chosen on-table object with its full name ("red moon"), answered on the same
+grid as the arm.
 
 With the effector option, the action prompt carries the arm's grid cell as integers:
 `Q: the arm is at R C. what action should the robot take to <instr>? A:`.
@@ -24,7 +30,7 @@ import numpy as np
 
 from langtable import board, codec
 
-TASKS = ("action", "instruction", "position", "timesteps", "success")
+TASKS = ("action", "instruction", "position", "timesteps", "success", "locate")
 POS_GRID = 50  # cells per board axis for the arm-position answer: 9 mm x 12 mm cells
 MAX_TIMESTEPS = 40  # the timesteps task draws gaps of 1..MAX_TIMESTEPS steps
 YES, NO = "yes", "no"
@@ -52,6 +58,10 @@ def instruction_prompt() -> str:
 
 def position_prompt() -> str:
     return "Q: where is the arm? A:"
+
+
+def locate_prompt(phrase: str) -> str:
+    return f"Q: where is the {phrase}? A:"
 
 
 def position_answer(xy: np.ndarray) -> str:

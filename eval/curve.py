@@ -50,10 +50,13 @@ def _minutes_at(minutes: dict[int, float], step: int) -> float:
 
 def _matches(results: Path, args: argparse.Namespace) -> bool:
     """Whether an earlier evaluation of a step used the same protocol."""
+    from eval.run import families_from
+
     if not results.exists():
         return False
     r = json.loads(results.read_text())
-    return (r["episodes_per_family"], r["seeds"], r["split"]) == (args.episodes, args.seeds, args.split)
+    return ((r["episodes_per_family"], r["seeds"], r["split"], r["families"])
+            == (args.episodes, args.seeds, args.split, families_from(args.tasks)))
 
 
 def export_step(run: Path, step: int, folder: Path, out: Path) -> Path:
@@ -98,9 +101,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--split", default="seen")
     ap.add_argument("--blocks", default="block8")
+    ap.add_argument("--tasks", default="all", help="'all' or a comma list of families")
     ap.add_argument("--num-envs", type=int, default=25)
     args = ap.parse_args(argv)
     from eval import run as eval_run
+
+    try:
+        eval_run.families_from(args.tasks)
+    except ValueError as e:
+        ap.error(str(e))
 
     steps = checkpoint_steps(args.run)
     if not steps:
@@ -113,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         if not _matches(results, args):  # finished steps are kept: rerunning resumes the curve
             shutil.rmtree(dest, ignore_errors=True)
             policy = export_step(args.run, step, folder, dest / "policy")
-            eval_run.main(["--policy", str(policy), "--tasks", "all", "--blocks", args.blocks,
+            eval_run.main(["--policy", str(policy), "--tasks", args.tasks, "--blocks", args.blocks,
                            "--episodes", str(args.episodes), "--seeds", str(args.seeds),
                            "--split", args.split, "--out", str(dest / "eval"),
                            "--num-envs", str(args.num_envs), "--no-progress"])

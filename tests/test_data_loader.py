@@ -11,6 +11,7 @@ from test_data_store import make_dataset, synthetic_episode
 from data import prompts, store
 from data.loader import CotrainLoader, is_val
 from langtable import codec
+from langtable.objects import ALL_OBJECTS
 
 ALL = {t: 1.0 for t in prompts.TASKS}
 
@@ -72,6 +73,15 @@ def test_examples_are_well_formed_and_true(ds):
                 gap = _find(f[1], ep) - _find(f[0], ep)
                 assert p == prompts.timesteps_prompt() and y == str(gap)
                 assert 1 <= gap <= prompts.MAX_TIMESTEPS
+            elif task == "locate":
+                ep = next(e for e in eps.values() if any(np.array_equal(f[1], x) for x in e.frames))
+                t = _find(f[1], ep)
+                assert _find(f[0], ep) == max(t - 1, 0)
+                phrase = p.removeprefix("Q: where is the ").removesuffix("? A:")
+                named = [k for k, n in enumerate(ep.names) if ALL_OBJECTS[n].phrase == phrase]
+                assert p == prompts.locate_prompt(phrase) and len(named) == 1
+                assert not np.isnan(ep.poses[t, named[0], 0])  # only on-table objects are asked
+                assert y == prompts.position_answer(ep.poses[t, named[0], :2].astype(np.float64))
             else:
                 ep = eps[_instr(p)]
                 assert p == prompts.success_prompt(ep.instruction)
