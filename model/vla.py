@@ -48,7 +48,12 @@ class VLAConfig:
     image_size: tuple[int, int] = (96, 128)
     frames: int = 2
     posemb: str = "learn"  # image token positions: "learn" (a learned table) or "sincos" (fixed 2-D)
-    fuse_frames: bool = False  # stack the frames' channels before the stem: one token set, not F
+    fuse_frames: bool = False
+    # Gemma's embedding scale: token and text-position tables start at std 1/sqrt(width) and
+    # enter the stream times sqrt(width) (unit scale, like the image tokens and every block's
+    # output); off, they start at std 0.02 and the first block's output drowns which word is
+    # where (kept for checkpoints trained that way).
+    scaled_embed: bool = False  # stack the frames' channels before the stem: one token set, not F
     stem: str = "conv"  # "patch" (one linear patch embedding) or "conv" (hMLP stem)
     patch: int = 16  # pixels per image token side
     conv_channels: tuple[int, ...] = (16, 32)  # conv stem: widths before the last stage
@@ -246,7 +251,8 @@ class ImageEncoder(nn.Module):
         if cfg.posemb == "sincos":
             x = x + sincos_2d(gh, gw, cfg.img_width)
         else:
-            x = x + self.param("pos", nn.initializers.normal(0.02), (gh * gw, cfg.img_width))
+            std = 1.0 if cfg.scaled_embed else 0.02  # unit scale, as the stem's output
+            x = x + self.param("pos", nn.initializers.normal(std), (gh * gw, cfg.img_width))
         full = jnp.ones((b * f, gh * gw, gh * gw), bool)
         for i in range(cfg.img_layers):
             x, _ = Block(cfg.img_width, cfg.img_heads, cfg.mlp_ratio, name=f"vit{i}")(x, full)
@@ -270,14 +276,15 @@ class VLA(nn.Module):
         if cfg.vocab_size <= 0:
             raise ValueError("VLAConfig.vocab_size must be set from the tokenizer")
         self.image = ImageEncoder(cfg)
-        self.embed = nn.Embed(cfg.vocab_size, cfg.width, embedding_init=nn.initializers.normal(0.02))
-        self.text_pos = self.param("text_pos", nn.initializers.normal(0.02),
-                                   (cfg.max_text_len, cfg.width))
+        std = 1 / math.sqrt(cfg.width) if cfg.scaled_embed else 0.02
+        self.embed = nn.Embed(cfg.vocab_size, cfg.width, embedding_init=nn.initializers.normal(std))
+        self.text_pos = self.param("text_pos", nn.initializers.normal(std), (cfg.max_text_len, cfg.width))
         self.blocks = [Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)]
         self.ln_f = nn.LayerNorm()
 
     def _text(self, tokens, pos):
-        return self.embed(tokens) + jnp.take(self.text_pos, pos, axis=0)
+        x = self.embed(tokens) + jnp.take(self.text_pos, pos, axis=0)
+        return x * math.sqrt(self.cfg.width) if self.cfg.scaled_embed else x
 
     def _run(self, frames, tokens, pos, mask_ar, valid):
         img = self.image(frames)

@@ -107,11 +107,24 @@ def test_presets_and_flops(tok):
         preset("small", chunk=2, execute=3)
     with pytest.raises(ValueError, match="preset"):
         preset("huge")
+    with pytest.raises(ValueError, match="posemb"):
+        preset("small", posemb="rope")
 
 
-@pytest.mark.parametrize("fuse", [False, True])
-def test_cached_decode_equals_uncached(tok, fuse):
-    cfg = preset("tiny", vocab_size=len(tok), chunk=2, fuse_frames=fuse)
+def test_sincos_posemb_tells_every_cell_apart():
+    from model.vla import sincos_2d
+    pe = sincos_2d(6, 8, 64)
+    assert pe.shape == (48, 64) and pe.dtype == np.float32
+    d = np.linalg.norm(pe[:, None] - pe[None], axis=-1)
+    assert d[~np.eye(48, dtype=bool)].min() > 0.1  # distinct cells, distinct codes
+    assert d[0, 1] < d[0, 7]  # nearer cells, nearer codes
+    with pytest.raises(ValueError, match="divisible by 4"):
+        sincos_2d(6, 8, 30)
+
+
+@pytest.mark.parametrize("variant", [{}, {"fuse_frames": True, "posemb": "sincos", "scaled_embed": True}])
+def test_cached_decode_equals_uncached(tok, variant):
+    cfg = preset("tiny", vocab_size=len(tok), chunk=2, **variant)
     params = _noisy_params(cfg)
     rng = np.random.default_rng(0)
     texts = [prompts.action_prompt("push the red moon to the blue cube"),
