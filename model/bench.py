@@ -1,6 +1,6 @@
 """`langtable bench-model`: training throughput, MFU and action latency of a preset.
 
-    langtable bench-model [--config small --batch 128 --steps 20 --iters 200]
+    langtable bench-model [--config small --batch 128 --steps 20 --iters 200 --set FIELD=VALUE]
 
 Prints, all measured in this run on this machine:
 - the float32 matmul ceiling: a (1024 x 2048) @ (2048 x 2048) matmul through JAX, GFLOP/s
@@ -28,7 +28,7 @@ from data import prompts
 from langtable import codec
 from model.decode import Decoder
 from model.tokenizer import Tokenizer
-from model.train import make_mesh, make_step, to_device
+from model.train import make_mesh, make_step, parse_overrides, to_device
 from model.vla import init_params, param_count, preset, train_mflop
 
 INSTRUCTIONS = ("push the red moon to the blue cube", "move the green star to the top left corner",
@@ -125,22 +125,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--steps", type=int, default=20, help="timed training steps")
     ap.add_argument("--iters", type=int, default=200, help="timed batch-1 decodes")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a model config field, as langtable train --set")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     tok = Tokenizer.build()
-    cfg = preset(args.config, vocab_size=len(tok))
+    try:
+        cfg = preset(args.config, vocab_size=len(tok), **parse_overrides(args.set))
+    except ValueError as e:
+        ap.error(str(e))
     before = matmul_ceiling()
     tr = bench_train(cfg, tok, args.batch, args.steps)
     ceiling = max(before, matmul_ceiling())  # best of both: MFU is never flattered by a slow one
     lat = bench_latency(cfg, tok, args.iters)
     mfu = tr["examples_per_s"] * tr["train_mflop_per_example"] * 1e6 / (ceiling * 1e9)
-    res = {"config": args.config, "params": param_count(init_params(cfg)),
+    res = {"config": args.config, "overrides": args.set, "params": param_count(init_params(cfg)),
            "devices": f"{len(jax.devices())} x {jax.devices()[0].platform}",
            "matmul_ceiling_gflops": ceiling, **tr, "mfu": mfu, **lat}
     if args.json:
         print(json.dumps(res))
         return 0
-    print(f"config {args.config}: {res['params']:,} params on {res['devices']}")
+    print(f"config {args.config} {' '.join(args.set)}: {res['params']:,} params on {res['devices']}")
     print(f"matmul ceiling (f32 1024x2048x2048): {ceiling:.1f} GFLOP/s")
     print(f"training: batch {tr['batch']}, text length {tr['text_len']}: "
           f"{tr['examples_per_s']:.0f} examples/s; {tr['train_mflop_per_example']:.1f} train MFLOP/example "

@@ -416,7 +416,9 @@ def parse_overrides(items: list[str]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="langtable train", description=__doc__.split("\n")[0])
-    ap.add_argument("--data", required=True, help="dataset folder (langtable generate)")
+    ap.add_argument("--data", required=True,
+                    help="dataset folder (langtable generate), or several joined by commas, streamed "
+                         "as one (DAgger: the oracle data plus relabelled rollouts)")
     ap.add_argument("--config", default="small", help="model preset: tiny, small, base")
     ap.add_argument("--out", required=True, help="run folder (rerun to resume)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -446,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
     from data.loader import CotrainLoader
 
     def make_loader(split: str, seed: int):
-        return CotrainLoader(args.data, weights, batch_size=tcfg.batch, seed=seed, split=split,
+        return CotrainLoader(args.data.split(","), weights, batch_size=tcfg.batch, seed=seed, split=split,
                              chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt)
 
     tok = Tokenizer.build()
