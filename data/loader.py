@@ -157,7 +157,7 @@ class Plan:
     frame_a: np.ndarray  # int64 (n,)
     frame_b: np.ndarray  # int64 (n,)
     aux: np.ndarray  # int64 (n,): action: pool step; timesteps: gap; success: 1 yes / 0 no;
-    #                  locate: object index into the pool's obj_xy
+    #                  locate, relative: object index into the pool's obj_xy
 
     def __len__(self) -> int:
         return int(self.task.shape[0])
@@ -174,7 +174,7 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator)
     neg_frames = np.flatnonzero(~pool.success & later)
     located = np.flatnonzero(~np.isnan(pool.obj_xy[:, :, 0]).all(axis=1))  # frames with an object
     available = np.array([steps.size > 0, solved.size > 0, pool.num_frames > 0, multi.size > 0,
-                          pos_frames.size + neg_frames.size > 0, located.size > 0])
+                          pos_frames.size + neg_frames.size > 0, located.size > 0, located.size > 0])
     w = np.where(available, weights, 0.0)
     if n == 0 or w.sum() == 0:
         z = np.zeros(0, np.int64)
@@ -214,7 +214,7 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator)
         fa[i] = pool.ep_frame0[pool.frame_ep[f]]
         fb[i] = f
         aux[i] = yes
-    i = idx["locate"]
+    i = np.concatenate([idx["locate"], idx["relative"]])
     if i.size:
         f = located[rng.integers(located.size, size=i.size)]
         fa[i], fb[i] = prev_cur(f)
@@ -392,9 +392,12 @@ class CotrainLoader:
             return prompts.position_prompt(), prompts.position_answer(pool.effector[fb].astype(np.float64))
         if name == "timesteps":
             return prompts.timesteps_prompt(), str(int(aux))
-        if name == "locate":
+        if name in ("locate", "relative"):
             xy = pool.obj_xy[fb, aux].astype(np.float64)
-            return prompts.locate_prompt(pool.phrases[ep][aux]), prompts.position_answer(xy)
+            phrase = pool.phrases[ep][aux]
+            if name == "locate":
+                return prompts.locate_prompt(phrase), prompts.position_answer(xy)
+            return prompts.relative_prompt(phrase), prompts.relative_answer(xy, pool.effector[fb])
         return prompts.success_prompt(instr), prompts.YES if aux else prompts.NO
 
     def next_batch(self) -> dict:

@@ -12,11 +12,14 @@ disagree. Each example is (two frames, prompt, target):
 | timesteps   | earlier, later (same episode)  | `Q: how many steps are between the frames? A:`                | `N`               |
 | success     | first, later                   | `Q: did the robot <instr>? A:`                                | `yes` / `no`      |
 | locate      | previous, current              | `Q: where is the <object>? A:`                                | `R C` (grid cell) |
+| relative    | previous, current              | `Q: where is the <object> from the arm? A:`                   | `dR dC`           |
 
 The first five are RT-2's Language-Table co-training tasks. `locate` is ours and off by default
 (weight 0): a referring-expression question, the kind of grounding data RT-2 gets from web VQA,
 asked of a uniformly chosen on-table object with its full name ("red moon"), answered on the same
-grid as the arm.
+grid as the arm. `relative` (ours, off by default) asks the same of the object's offset from
+the arm, in REL_UNIT steps clipped to [-10, 10] (the action's integer tokens): the
+subtraction that turns "where is the block" and "where is the arm" into an action.
 
 With the effector option, the action prompt carries the arm's grid cell as integers:
 `Q: the arm is at R C. what action should the robot take to <instr>? A:`.
@@ -30,10 +33,11 @@ import numpy as np
 
 from langtable import board, codec
 
-TASKS = ("action", "instruction", "position", "timesteps", "success", "locate")
+TASKS = ("action", "instruction", "position", "timesteps", "success", "locate", "relative")
 POS_GRID = 50  # cells per board axis for the arm-position answer: 9 mm x 12 mm cells
 MAX_TIMESTEPS = 40  # the timesteps task draws gaps of 1..MAX_TIMESTEPS steps
 YES, NO = "yes", "no"
+REL_UNIT = 0.03  # metres per step of the relative task's offsets: +-10 steps span +-30 cm
 
 
 def position_cell(xy: np.ndarray) -> tuple[int, int]:
@@ -62,6 +66,17 @@ def position_prompt() -> str:
 
 def locate_prompt(phrase: str) -> str:
     return f"Q: where is the {phrase}? A:"
+
+
+def relative_prompt(phrase: str) -> str:
+    return f"Q: where is the {phrase} from the arm? A:"
+
+
+def relative_answer(xy: np.ndarray, effector: np.ndarray) -> str:
+    """Object (2,) and arm (2,) metres -> "dR dC": the offset in REL_UNIT steps, rounded, clipped
+    to the action range [-10, 10] (row along x, column along y, as position_answer)."""
+    d = np.clip(np.rint((np.asarray(xy) - np.asarray(effector)) / REL_UNIT), -codec.N, codec.N)
+    return f"{int(d[0])} {int(d[1])}"
 
 
 def position_answer(xy: np.ndarray) -> str:

@@ -73,15 +73,19 @@ def test_examples_are_well_formed_and_true(ds):
                 gap = _find(f[1], ep) - _find(f[0], ep)
                 assert p == prompts.timesteps_prompt() and y == str(gap)
                 assert 1 <= gap <= prompts.MAX_TIMESTEPS
-            elif task == "locate":
+            elif task in ("locate", "relative"):
                 ep = next(e for e in eps.values() if any(np.array_equal(f[1], x) for x in e.frames))
                 t = _find(f[1], ep)
                 assert _find(f[0], ep) == max(t - 1, 0)
-                phrase = p.removeprefix("Q: where is the ").removesuffix("? A:")
+                phrase = p.removeprefix("Q: where is the ").removesuffix("? A:").removesuffix(" from the arm")
                 named = [k for k, n in enumerate(ep.names) if ALL_OBJECTS[n].phrase == phrase]
-                assert p == prompts.locate_prompt(phrase) and len(named) == 1
-                assert not np.isnan(ep.poses[t, named[0], 0])  # only on-table objects are asked
-                assert y == prompts.position_answer(ep.poses[t, named[0], :2].astype(np.float64))
+                assert len(named) == 1 and not np.isnan(ep.poses[t, named[0], 0])  # on-table only
+                xy = ep.poses[t, named[0], :2].astype(np.float64)
+                if task == "locate":
+                    assert p == prompts.locate_prompt(phrase) and y == prompts.position_answer(xy)
+                else:
+                    assert p == prompts.relative_prompt(phrase)
+                    assert y == prompts.relative_answer(xy, ep.effector[t])
             else:
                 ep = eps[_instr(p)]
                 assert p == prompts.success_prompt(ep.instruction)
@@ -199,3 +203,10 @@ def test_several_directories_stream_as_one(ds, tmp_path):
     want = next(loader)["target"]
     again = CotrainLoader([ds, other], {"instruction": 1.0}, **kw)
     assert next(again.restore(state))["target"] == want
+
+
+def test_relative_answer_is_the_clipped_offset_in_units():
+    arm = np.array([0.30, 0.0])
+    assert prompts.relative_answer(arm + [0.06, -0.031], arm) == "2 -1"
+    assert prompts.relative_answer(arm + [1.0, -1.0], arm) == "10 -10"  # clipped to the action range
+    assert prompts.relative_answer(arm, arm) == "0 0"
