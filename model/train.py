@@ -264,16 +264,20 @@ class NonFiniteLoss(RuntimeError):
 
 def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
           tok: Tokenizer | None = None, progress: bool = True,
-          init_from: str | Path | None = None) -> dict:
+          init_from: str | Path | None = None, provenance: dict | None = None) -> dict:
     """Train (or resume) into `out`. make_loader(split, seed) -> iterator of loader batches with
     .state()/.restore() for resumption. init_from: a run or export folder whose parameters (and
     tokenizer) start a new run, e.g. a DAgger round on relabelled data; the optimizer and the
-    data stream start fresh. Returns a summary dict (final step, last metrics)."""
-    init_params_from = None
+    data stream start fresh. provenance: extra facts for config.json (the data, the command).
+    Returns a summary dict (final step, last metrics)."""
+    init_params_from, origin = None, None
     if init_from is not None and not (Path(out) / "config.json").exists():
         init_params_from, cfg_init, tok = ckpt_lib.load(init_from)
         if cfg_init.replace(vocab_size=0) != cfg.replace(vocab_size=0):
             raise ValueError(f"--init-from {init_from} has a different model config than requested")
+        is_run = (Path(init_from) / "ckpt").is_dir()  # a run folder: its latest step was loaded
+        origin = {"path": str(init_from),
+                  "step": ckpt_lib.Checkpointer(init_from).latest_step() if is_run else None}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     conf_path = out / "config.json"
@@ -286,7 +290,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         tok = tok or Tokenizer.build()
         cfg = cfg.replace(vocab_size=len(tok))
         tok.save(out / "tokenizer.json")
-        ckpt_lib.write_json(conf_path, {"model": cfg.to_dict(), "train": dataclasses.asdict(tcfg)})
+        ckpt_lib.write_json(conf_path, {"model": cfg.to_dict(), "train": dataclasses.asdict(tcfg),
+                                        "init_from": origin, **(provenance or {})})
 
     mesh = make_mesh()
     rep = NamedSharding(mesh, PartitionSpec())
@@ -456,7 +461,8 @@ def main(argv: list[str] | None = None) -> int:
           f"params, {train_mflop(cfg, 24, len(tok)):.1f} train MFLOP/example, "
           f"{len(jax.devices())} device(s)", file=sys.stderr)
     try:
-        res = train(cfg, tcfg, args.out, make_loader, tok=tok, init_from=args.init_from)
+        res = train(cfg, tcfg, args.out, make_loader, tok=tok, init_from=args.init_from,
+                    provenance={"data": args.data.split(","), "command": sys.argv})
     except NonFiniteLoss as e:
         print(f"langtable train: {e}", file=sys.stderr)
         return 1

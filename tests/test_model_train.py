@@ -261,6 +261,8 @@ def test_init_from_starts_a_new_run_from_parameters(run, tmp_path, tok):
     for a, b in zip(_leaves(new["params"]), _leaves(res["params"]), strict=True):
         np.testing.assert_array_equal(a, b)
     assert new["tok"].pieces == tok.pieces
+    conf = json.loads((tmp_path / "dagger" / "config.json").read_text())
+    assert conf["init_from"] == {"path": str(src), "step": 8}  # where the parameters came from
     with pytest.raises(ValueError, match="different model config"):
         train(preset("tiny", layers=2), TCFG, tmp_path / "other", _factory(), progress=False,
               init_from=src)
