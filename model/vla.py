@@ -128,11 +128,13 @@ PRESETS: dict[str, VLAConfig] = {
     # Tests: a few training steps take seconds.
     "tiny": VLAConfig(patch=32, conv_channels=(8,), img_width=16, width=32, layers=1, heads=1,
                       img_heads=1, mlp_ratio=2, max_text_len=48),
-    # The CPU default: 12 image tokens per frame of 32 x 32 px (the hMLP stem resolves 4, 8 and
-    # 16 px on the way; a block is ~8 px), width 64, 4 layers, MLP ratio 2: 67 train MFLOP per
-    # example at 24 text tokens, 76 at 32 (`--set layers=3`: 56 / 62).
-    "small": VLAConfig(patch=16, conv_channels=(16, 32), img_width=64, token_merge=2,
-                       width=64, layers=4, heads=2, mlp_ratio=2),
+    # The CPU default: the two frames fused into one 6-channel image, 48 image tokens of 16 x 16
+    # px (the hMLP stem resolves 4 and 8 px on the way; a block is ~8 px) at fixed sin-cos
+    # positions, width 64, 4 layers, MLP ratio 2: 88 train MFLOP per example at 24 text tokens,
+    # 99 at 32. The first shipped policy used token_merge=2 and two token sets (12 per frame,
+    # learned positions): 67-76 MFLOP, and it learned nothing in 30 CPU-minutes.
+    "small": VLAConfig(patch=16, conv_channels=(16, 32), img_width=64, token_merge=1,
+                       fuse_frames=True, posemb="sincos", width=64, layers=4, heads=2, mlp_ratio=2),
     # GPU: 48 tokens per frame, a 4-layer ViT per frame, 8 layers of width 384.
     "base": VLAConfig(patch=16, conv_channels=(32, 64), img_width=256, img_layers=4, img_heads=4,
                       width=384, layers=8, heads=6),
