@@ -166,8 +166,14 @@ def test_loader_on_generated_data_is_well_formed(reference):
                 assert 1 <= int(y) <= prompts.MAX_TIMESTEPS
             elif task == "success":
                 assert y in (prompts.YES, prompts.NO) and p.startswith("Q: did the robot ")
+            elif task == "locate":
+                assert p.startswith("Q: where is the ") and p.endswith("? A:")
+                assert all(0 <= int(v) < prompts.POS_GRID for v in y.split(" "))
+            elif task == "relative":
+                assert p.endswith(" from the arm? A:")
+                assert all(-codec.N <= int(v) <= codec.N for v in y.split(" "))
             else:
-                assert y and p == prompts.instruction_prompt()
+                assert task == "instruction" and y and p == prompts.instruction_prompt()
 
 
 def test_regenerate_hint_restores_a_corrupt_shard(tmp_path, reference):
