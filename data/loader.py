@@ -119,11 +119,14 @@ def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc
     pool.frames = alloc(n_frames) if alloc is not None else np.empty((n_frames, *hw, 3), np.uint8)
     ep_frame0 = np.concatenate([[0], np.cumsum(lens + 1)[:-1]]).astype(np.int64)
     ep_step0 = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+    names = [sh.episodes_meta[e]["names"] for sh, e in sel]
+    pool.obj_xy = np.full((n_frames, max(map(len, names)), 2), np.nan, np.float32)
     eff, succ, act = [], [], []
-    for (sh, e), f0 in zip(sel, ep_frame0, strict=True):
+    for (sh, e), f0, n in zip(sel, ep_frame0, map(len, names), strict=True):
         fa, fb = sh.frame_range(e)
         sa, sb = sh.step_range(e)
         sh.decode(np.arange(fa, fb), out=pool.frames[f0:f0 + fb - fa])
+        pool.obj_xy[f0:f0 + fb - fa, :n] = sh.arrays["poses"][fa:fb, :n, :2]
         eff.append(sh.arrays["effector"][fa:fb])
         succ.append(sh.arrays["success"][fa:fb])
         act.append(sh.arrays["action"][sa:sb])
@@ -139,13 +142,7 @@ def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc
     relabelled = np.array(["executed" in sh.arrays for sh, _ in sel], bool)
     pool.ep_actionable = pool.ep_solved | relabelled
     pool.instructions = [sh.episodes_meta[e]["instruction"] for sh, e in sel]
-    k = max(len(sh.episodes_meta[e]["names"]) for sh, e in sel)
-    pool.obj_xy = np.full((n_frames, k, 2), np.nan, np.float32)
-    for (sh, e), f0 in zip(sel, ep_frame0, strict=True):
-        fa, fb = sh.frame_range(e)
-        n = len(sh.episodes_meta[e]["names"])
-        pool.obj_xy[f0:f0 + fb - fa, :n] = sh.arrays["poses"][fa:fb, :n, :2]
-    pool.phrases = [[ALL_OBJECTS[n].phrase for n in sh.episodes_meta[e]["names"]] for sh, e in sel]
+    pool.phrases = [[ALL_OBJECTS[n].phrase for n in ns] for ns in names]
     return pool
 
 

@@ -48,12 +48,12 @@ class VLAConfig:
     image_size: tuple[int, int] = (96, 128)
     frames: int = 2
     posemb: str = "learn"  # image token positions: "learn" (a learned table) or "sincos" (fixed 2-D)
-    fuse_frames: bool = False
+    fuse_frames: bool = False  # stack the frames' channels before the stem: one token set, not F
     # Gemma's embedding scale: token and text-position tables start at std 1/sqrt(width) and
     # enter the stream times sqrt(width) (unit scale, like the image tokens and every block's
     # output); off, they start at std 0.02 and the first block's output drowns which word is
     # where (kept for checkpoints trained that way).
-    scaled_embed: bool = False  # stack the frames' channels before the stem: one token set, not F
+    scaled_embed: bool = False
     stem: str = "conv"  # "patch" (one linear patch embedding) or "conv" (hMLP stem)
     patch: int = 16  # pixels per image token side
     conv_channels: tuple[int, ...] = (16, 32)  # conv stem: widths before the last stage
@@ -98,8 +98,13 @@ class VLAConfig:
         return g[0] * g[1] // self.token_merge**2
 
     @property
+    def token_sets(self) -> int:
+        """Image-token sets the encoder emits: one per frame, or one for all with fuse_frames."""
+        return 1 if self.fuse_frames else self.frames
+
+    @property
     def image_tokens(self) -> int:
-        return (1 if self.fuse_frames else self.frames) * self.tokens_per_frame
+        return self.token_sets * self.tokens_per_frame
 
     @property
     def stem_strides(self) -> tuple[int, ...]:
@@ -366,7 +371,7 @@ def flops(cfg: VLAConfig, text_len: int, vocab_size: int | None = None) -> float
     """Matmul FLOPs of one forward pass for one example with text_len text tokens."""
     v = vocab_size or cfg.vocab_size
     h, w = cfg.image_size
-    total, cin, pix = 0.0, 3 * (cfg.frames if cfg.fuse_frames else 1), h * w
+    total, cin, pix = 0.0, 3 * cfg.frames // cfg.token_sets, h * w
     widths = (cfg.img_width,) if cfg.stem == "patch" else (*cfg.conv_channels, cfg.img_width)
     for s, c in zip(cfg.stem_strides, widths, strict=True):
         pix //= s * s
@@ -375,7 +380,7 @@ def flops(cfg: VLAConfig, text_len: int, vocab_size: int | None = None) -> float
     n0 = cfg.grid[0] * cfg.grid[1]
     total += cfg.img_layers * _block_flops(n0, n0, cfg.img_width, cfg.mlp_ratio)
     total += 2 * cfg.tokens_per_frame * cfg.token_merge**2 * cfg.img_width * cfg.width
-    total *= 1 if cfg.fuse_frames else cfg.frames
+    total *= cfg.token_sets
     s = cfg.image_tokens + text_len
     total += cfg.layers * _block_flops(s, s, cfg.width, cfg.mlp_ratio)
     total += 2 * text_len * cfg.width * v
