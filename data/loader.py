@@ -8,7 +8,7 @@
                                # same stream exactly
 
 Every prompt and answer comes from data/prompts.py (its table documents them); per task:
-- action: frames (t-1, t) (t = 0 repeats frame 0); target codec.format_bins of the step-t label,
+- action: frames (t-1, t) (t = 0 repeats frame 0; (t, t) with history=False); target codec.format_bins of the step-t label,
   or with chunk = k the labels of steps t..t+k-1, padded past the episode end with "0 0".
   Only from episodes the oracle solved, or from any relabelled episode (its labels are oracle
   actions whatever the executing policy did).
@@ -160,7 +160,7 @@ class Plan:
         return int(self.task.shape[0])
 
 
-def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator) -> Plan:
+def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator, history: bool = True) -> Plan:
     """n random examples from a pool; tasks with no eligible data in this pool are re-weighted out."""
     T = len(prompts.TASKS)
     steps = np.flatnonzero(pool.ep_actionable[pool.step_ep]) if pool.action.size else np.zeros(0, np.int64)
@@ -181,6 +181,8 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator)
     idx = {name: np.flatnonzero(task == i) for i, name in enumerate(prompts.TASKS)}
 
     def prev_cur(frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if not history:  # the current frame twice: nothing to read the last action off
+            return frames, frames
         return np.where(pool.frame_t[frames] > 0, frames - 1, frames), frames
 
     i = idx["action"]
@@ -227,12 +229,14 @@ class CotrainLoader:
     oracle dataset plus relabelled rollouts; their frame sizes must match).
     weights: {task: weight} over data.prompts.TASKS (missing tasks weigh 0). chunk: actions per
     action target. effector_in_prompt: the action prompt carries the arm's grid cell.
+    history: the one-instant tasks (action, position, locate, relative) see frames (t-1, t);
+    False shows frame t twice (model.vla.VLAConfig.history says why).
     pool_shards: shards decoded at a time; reuse: examples drawn per decoded frame;
     skip_corrupt: warn and skip a damaged shard instead of raising CorruptShardError.
     """
 
     def __init__(self, data_dir: str | Path | list[str | Path], weights: dict[str, float], batch_size: int, seed: int,
-                 split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, *,
+                 split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, history: bool = True, *,
                  pool_shards: int = 8, reuse: float = 4.0, skip_corrupt: bool = False, prefetch: bool = True):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: expected one of {SPLITS}")
@@ -253,7 +257,7 @@ class CotrainLoader:
         if len(sizes) > 1:
             raise ValueError(f"datasets {[str(r) for r in self.roots]} have different frame sizes {sorted(sizes)}")
         self.weights, self.batch_size, self.seed, self.split = w, int(batch_size), int(seed), split
-        self.chunk, self.effector_in_prompt = int(chunk), bool(effector_in_prompt)
+        self.chunk, self.effector_in_prompt, self.history = int(chunk), bool(effector_in_prompt), bool(history)
         self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
         self.hw = sizes.pop()
         self.shards = [(d, k) for d in range(len(self.roots)) for k in self._check_shards(d)]
@@ -324,7 +328,7 @@ class CotrainLoader:
                 warnings.warn(f"skipping: {e}", stacklevel=2)
         pool = build_pool(shards, self.split, self.hw, self._alloc)
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, SPLITS.index(self.split), epoch, group, 1]))
-        plan = draw_plan(pool, self.weights, int(round(self.reuse * pool.num_frames)), rng)
+        plan = draw_plan(pool, self.weights, int(round(self.reuse * pool.num_frames)), rng, self.history)
         return pool, plan
 
     def _alloc(self, n: int) -> np.ndarray:
@@ -431,7 +435,7 @@ class CotrainLoader:
     def _config(self) -> dict:
         return {"data": [m["fingerprint"] for m in self.manifests], "weights": self.weights.tolist(), "batch_size": self.batch_size,
                 "seed": self.seed, "split": self.split, "chunk": self.chunk,
-                "effector_in_prompt": self.effector_in_prompt, "pool_shards": self.pool_shards,
+                "effector_in_prompt": self.effector_in_prompt, "history": self.history, "pool_shards": self.pool_shards,
                 "reuse": self.reuse, "shards": [list(s) for s in self.shards]}
 
     def state(self) -> dict:

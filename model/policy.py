@@ -59,8 +59,8 @@ class VLAPolicy:
         eff = np.asarray(obs["effector"], np.float64)
         need = [i for i in range(n) if not self.queue[i]]
         if need:
-            frames = np.stack([np.stack([rgb[i] if self.prev[i] is None else self.prev[i], rgb[i]])
-                               for i in range(n)])
+            frames = np.stack([np.stack([rgb[i] if self.prev[i] is None or not self.cfg.history else self.prev[i],
+                                         rgb[i]]) for i in range(n)])
             texts = [prompts.action_prompt(instr[i], eff[i] if self.cfg.effector_in_prompt else None)
                      for i in range(n)]
             # Decode every env (one compiled batch shape); keep the answers of those that asked.

@@ -53,7 +53,7 @@ from langtable import codec
 from model import checkpoint as ckpt_lib
 from model.decode import Decoder
 from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, Tokenizer
-from model.vla import VLA, VLAConfig, init_params, param_count, preset, train_mflop
+from model.vla import VLA, VLAConfig, init_params, param_count, param_shapes, preset, train_mflop
 
 EVAL_MAX_NEW = 20  # decode budget for held-out answers (the longest instruction is ~15 tokens)
 DEFAULT_WEIGHTS = {"action": 0.5, "instruction": 0.125, "position": 0.125, "timesteps": 0.125,
@@ -262,6 +262,10 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
+def _shapes(tree) -> dict[str, tuple[int, ...]]:
+    return {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
 def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
           tok: Tokenizer | None = None, progress: bool = True,
           init_from: str | Path | None = None, provenance: dict | None = None) -> dict:
@@ -273,8 +277,14 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     init_params_from, origin = None, None
     if init_from is not None and not (Path(out) / "config.json").exists():
         init_params_from, cfg_init, tok = ckpt_lib.load(init_from)
-        if cfg_init.replace(vocab_size=0) != cfg.replace(vocab_size=0):
-            raise ValueError(f"--init-from {init_from} has a different model config than requested")
+        # Only the parameters must fit: options that leave them alone (history, chunk,
+        # effector_in_prompt) may change between a run and the one it starts.
+        want = param_shapes(cfg.replace(vocab_size=len(tok)))
+        if _shapes(init_params_from) != _shapes(want):
+            diff = {k: (v, cfg.to_dict()[k]) for k, v in cfg_init.to_dict().items()
+                    if k != "vocab_size" and cfg.to_dict()[k] != v}
+            raise ValueError(f"--init-from {init_from}: its parameters do not fit the requested model "
+                             f"(config fields that differ, theirs vs requested: {diff})")
         is_run = (Path(init_from) / "ckpt").is_dir()  # a run folder: its latest step was loaded
         origin = {"path": str(init_from),
                   "step": ckpt_lib.Checkpointer(init_from).latest_step() if is_run else None}
@@ -454,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def make_loader(split: str, seed: int):
         return CotrainLoader(args.data.split(","), weights, batch_size=tcfg.batch, seed=seed, split=split,
-                             chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt)
+                             chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt, history=cfg.history)
 
     tok = Tokenizer.build()
     print(f"model {args.config}: {param_count(init_params(cfg.replace(vocab_size=len(tok)))):,} "

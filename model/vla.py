@@ -69,6 +69,14 @@ class VLAConfig:
     chunk: int = 1  # actions per action target ("X1 Y1 ... Xk Yk")
     execute: int = 1  # actions of a chunk the policy executes before asking again
     effector_in_prompt: bool = False  # action prompt carries the arm's grid cell
+    # The action (and position, locate, relative) inputs are frames (t-1, t); False: (t, t).
+    # With the previous frame the model reads the last action off the motion between the two
+    # and repeats it (the "copycat" shortcut of behaviour cloning from observation histories,
+    # Wen et al. 2020): the oracle's actions change slowly, so offline loss rewards it, and
+    # closed loop the arm keeps going the way it went and pushes blocks off the board. Measured
+    # on the first shipped policy (history on): its answers matched the previous step's label
+    # (L1 0.95 bins) twice as well as the current one (1.90). True for checkpoints without it.
+    history: bool = True
 
     def __post_init__(self):
         h, w = self.image_size
@@ -139,7 +147,8 @@ PRESETS: dict[str, VLAConfig] = {
     # 99 at 32. The first shipped policy used token_merge=2 and two token sets (12 per frame,
     # learned positions): 67-76 MFLOP, and it learned nothing in 30 CPU-minutes.
     "small": VLAConfig(patch=16, conv_channels=(16, 32), img_width=64, token_merge=1,
-                       fuse_frames=True, posemb="sincos", width=64, layers=4, heads=2, mlp_ratio=2),
+                       fuse_frames=True, posemb="sincos", width=64, layers=4, heads=2, mlp_ratio=2,
+                       history=False),
     # GPU: 48 tokens per frame, a 4-layer ViT per frame, 8 layers of width 384.
     "base": VLAConfig(patch=16, conv_channels=(32, 64), img_width=256, img_layers=4, img_heads=4,
                       width=384, layers=8, heads=6),

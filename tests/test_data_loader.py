@@ -125,6 +125,25 @@ def test_effector_in_prompt(ds):
     assert all(p.startswith("Q: the arm is at ") for p in next(loader)["prompt"])
 
 
+def test_history_off_shows_the_current_frame_twice(ds):
+    eps = _episodes()
+    weights = {"action": 1.0, "position": 1.0, "locate": 1.0, "relative": 1.0, "timesteps": 1.0}
+    loader = CotrainLoader(ds, weights, batch_size=64, seed=3, history=False, prefetch=False)
+    moved = 0
+    for _ in range(4):
+        b = next(loader)
+        for f, p, y, task in zip(b["frames"], b["prompt"], b["target"], b["task"], strict=True):
+            if task == "timesteps":  # a two-instant task keeps its frame pair
+                moved += not np.array_equal(f[0], f[1])
+                continue
+            np.testing.assert_array_equal(f[0], f[1])
+            if task == "action":  # the label is still the one of the frame shown
+                ep = eps[_instr(p)]
+                np.testing.assert_array_equal(codec.parse(y), ep.action[_find(f[1], ep)])
+    assert moved > 0
+    assert loader.state()["config"]["history"] is False
+
+
 def test_deterministic_given_seed_and_prefetch_invariant(ds):
     def take(seed, prefetch, n=12):
         loader = CotrainLoader(ds, ALL, batch_size=32, seed=seed, pool_shards=2, prefetch=prefetch)

@@ -230,6 +230,15 @@ def test_policy_chunks_and_previous_frame(tok):
     assert pol.decoder.calls == 2  # chunks of 3, 2 executed: decode on steps 0 and 2
     with pytest.raises(ValueError, match="reset for 2 envs"):
         pol({**o0, "rgb": o0["rgb"][:1]})
+    # history off: every step decodes the current frame twice, whatever came before
+    pol = VLAPolicy(params, cfg.replace(chunk=1, execute=1, history=False), tok)
+    pol.decoder = _CountingDecoder(pol.decoder)
+    pol.reset(2)
+    for _ in range(2):
+        o = obs()
+        pol(o)
+        np.testing.assert_array_equal(pol.decoder.frames[:, 0], o["rgb"])
+        np.testing.assert_array_equal(pol.decoder.frames[:, 1], o["rgb"])
 
 
 def test_policy_on_live_env(run):
@@ -263,6 +272,11 @@ def test_init_from_starts_a_new_run_from_parameters(run, tmp_path, tok):
     assert new["tok"].pieces == tok.pieces
     conf = json.loads((tmp_path / "dagger" / "config.json").read_text())
     assert conf["init_from"] == {"path": str(src), "step": 8}  # where the parameters came from
-    with pytest.raises(ValueError, match="different model config"):
+    with pytest.raises(ValueError, match=r"do not fit.*'layers': \(1, 2\)"):
         train(preset("tiny", layers=2), TCFG, tmp_path / "other", _factory(), progress=False,
               init_from=src)
+    # options that leave the parameters alone may change: the new run records its own config
+    train(preset("tiny", history=False, chunk=2), dataclasses.replace(TCFG, steps=0, eval_batches=0),
+          tmp_path / "nohist", _factory(), progress=False, init_from=src)
+    model = json.loads((tmp_path / "nohist" / "config.json").read_text())["model"]
+    assert model["history"] is False and model["chunk"] == 2
