@@ -299,18 +299,6 @@ def parse_range(text: str | None, n: int) -> list[int]:
     return list(range(a, b))
 
 
-def parse_tasks(text: str) -> tuple[str, ...]:
-    from langtable.tasks import FAMILIES
-
-    if text == "all":
-        return tuple(FAMILIES)
-    fams = tuple(t.strip() for t in text.split(",") if t.strip())
-    bad = [f for f in fams if f not in FAMILIES]
-    if bad or not fams:
-        raise ValueError(f"unknown task families {bad}: expected 'all' or a comma list of {FAMILIES}")
-    return fams
-
-
 def parse_size(text: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in text.lower().split("x"))
@@ -397,7 +385,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.episodes < 1 or a.shard_size < 1 or a.workers < 1:
             raise ValueError("--episodes, --shard-size and --workers must be positive")
-        cfg = GenConfig(episodes=a.episodes, tasks=parse_tasks(a.tasks), blocks=a.blocks, seed=a.seed,
+        cfg = GenConfig(episodes=a.episodes, tasks=tasks.parse_families(a.tasks), blocks=a.blocks, seed=a.seed,
                         keep_failed=a.keep_failed, noise=a.noise, obs_size=parse_size(a.obs_size),
                         max_steps=a.max_steps, relabel_with=a.relabel_with, shard_size=a.shard_size)
         generate(a.out, cfg, workers=a.workers, shards=a.shards, progress=not a.quiet)

@@ -52,16 +52,10 @@ class UsageError(ValueError):
 
 
 def families_from(tasks: str) -> list[str]:
-    """"all" or a comma list of family names -> families; ValueError naming an unknown one."""
-    from langtable.tasks import FAMILIES
+    """"all" or a comma list of family names -> families (langtable.tasks.parse_families)."""
+    from langtable.tasks import parse_families
 
-    if tasks == "all":
-        return list(FAMILIES)
-    names = [t.strip() for t in tasks.split(",") if t.strip()]
-    bad = [t for t in names if t not in FAMILIES]
-    if bad or not names:
-        raise ValueError(f"unknown task {', '.join(map(repr, bad)) or repr(tasks)}: expected 'all' or some of {FAMILIES}")
-    return list(dict.fromkeys(names))
+    return list(parse_families(tasks))
 
 
 def code_version() -> dict:

@@ -47,6 +47,21 @@ from langtable import board, instructions, objects
 FAMILIES = ("block2block", "block2absolutelocation", "block2relativelocation",
             "block2blockrelativelocation", "separate")
 
+
+
+def parse_families(text: str) -> tuple[str, ...]:
+    """A --tasks argument, "all" or a comma list of family names -> families (in the order
+    given, repeats dropped); ValueError naming any unknown one."""
+    if text.strip() == "all":
+        return FAMILIES
+    names = tuple(dict.fromkeys(t.strip() for t in text.split(",") if t.strip()))
+    bad = [t for t in names if t not in FAMILIES]
+    if bad or not names:
+        raise ValueError(f"unknown task {', '.join(map(repr, bad)) or repr(text)}: "
+                         f"expected 'all' or a comma list of {FAMILIES}")
+    return names
+
+
 # Language-Table thresholds, metres.
 BLOCK2BLOCK_MIN_START = 0.06
 BLOCK2BLOCK_SUCCESS = 0.05

@@ -380,3 +380,13 @@ def test_rules_match_distances(p, q, g):
                target="blue_cube", offset=(0.08, 0.0), target_start=tuple(q))
     a = tasks.is_success(rel, {"red_moon": p, "blue_cube": q})
     assert a == tasks.is_success(rel, {"green_star": g, "blue_cube": q, "red_moon": p})
+
+
+def test_parse_families():
+    from langtable.tasks import FAMILIES, parse_families
+
+    assert parse_families("all") == FAMILIES
+    assert parse_families(" separate, block2block ,separate") == ("separate", "block2block")
+    for bad in ("block2moon", "block2block,moon", " , "):
+        with pytest.raises(ValueError, match="unknown task"):
+            parse_families(bad)
