@@ -21,7 +21,7 @@ import numpy as np
 from data import prompts, store
 from data.loader import CotrainLoader
 
-DEFAULT_WEIGHTS = {"action": 0.6, "instruction": 0.1, "position": 0.1, "timesteps": 0.1, "success": 0.1}
+DEFAULT_WEIGHTS = prompts.DEFAULT_WEIGHTS  # the training default mixture
 
 
 def bench_loader(root: str, batch_size: int, seconds: float, **kw) -> dict:

@@ -34,6 +34,9 @@ import numpy as np
 from langtable import board, codec
 
 TASKS = ("action", "instruction", "position", "timesteps", "success", "locate", "relative")
+# RT-2 weights robot data at about half of each batch; the four other RT-2 tasks share the rest.
+DEFAULT_WEIGHTS = {"action": 0.5, "instruction": 0.125, "position": 0.125, "timesteps": 0.125,
+                   "success": 0.125}
 POS_GRID = 50  # cells per board axis for the arm-position answer: 9 mm x 12 mm cells
 MAX_TIMESTEPS = 40  # the timesteps task draws gaps of 1..MAX_TIMESTEPS steps
 YES, NO = "yes", "no"

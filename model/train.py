@@ -56,8 +56,7 @@ from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, Tokenizer
 from model.vla import VLA, VLAConfig, init_params, param_count, param_shapes, preset, train_mflop
 
 EVAL_MAX_NEW = 20  # decode budget for held-out answers (the longest instruction is ~15 tokens)
-DEFAULT_WEIGHTS = {"action": 0.5, "instruction": 0.125, "position": 0.125, "timesteps": 0.125,
-                   "success": 0.125}
+DEFAULT_WEIGHTS = prompts.DEFAULT_WEIGHTS
 
 
 @dataclass(frozen=True)
