@@ -36,6 +36,12 @@ def _mean_std(xs: list[float]) -> tuple[float, float]:
     return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
 
 
+def _fallen_per_episode(eps: list[dict]) -> float:
+    """Objects knocked off the board per episode (a closed-loop policy that keeps pushing one
+    way shows up here long before its success rate says why)."""
+    return float(np.mean([len(e.get("fallen", [])) for e in eps])) if eps else float("nan")
+
+
 def family_summary(eps: list[dict], seeds: Iterable[int]) -> dict:
     """Statistics of one family's episode records (dicts with success, steps, seed)."""
     seeds = sorted(set(seeds))
@@ -56,6 +62,7 @@ def family_summary(eps: list[dict], seeds: Iterable[int]) -> dict:
         "mean_steps": float(steps.mean()) if n else float("nan"),
         "median_steps": float(np.median(steps)) if n else float("nan"),
         "median_steps_success": float(np.median(ok_steps)) if ok_steps.size else None,
+        "fallen_per_episode": _fallen_per_episode(eps),
     }
 
 
@@ -75,6 +82,7 @@ def summarize(episodes: list[dict], families: Iterable[str], seeds: Iterable[int
         "wilson95": [lo, hi],
         "mean_steps": float(steps.mean()) if n else float("nan"),
         "median_steps": float(np.median(steps)) if n else float("nan"),
+        "fallen_per_episode": _fallen_per_episode([e for e in episodes if e["family"] in fams]),
     }
     return {"families": fams, "overall": overall}
 
@@ -84,16 +92,18 @@ def _pct(x: float) -> str:
 
 
 def markdown_table(summary: dict, title: str = "") -> str:
-    """family | success % (mean +- std over seeds) | Wilson 95% | episodes | median steps."""
+    """family | success % (mean +- std over seeds) | Wilson 95% | episodes | median steps |
+    objects fallen per episode."""
     rows = [
-        "| family | success % (mean ± std over seeds) | pooled, Wilson 95% | episodes | median steps |",
-        "|---|---|---|---|---|",
+        "| family | success % (mean ± std over seeds) | pooled, Wilson 95% | episodes | median steps "
+        "| fallen / episode |",
+        "|---|---|---|---|---|---|",
     ]
     items = list(summary["families"].items()) + [("**mean**", summary["overall"])]
     for name, v in items:
         lo, hi = v["wilson95"]
         rows.append(
             f"| {name} | {_pct(v['mean'])} ± {_pct(v['std'])} | {_pct(v['rate'])} [{_pct(lo)}, {_pct(hi)}] "
-            f"| {v['episodes']} | {v['median_steps']:.0f} |"
+            f"| {v['episodes']} | {v['median_steps']:.0f} | {v.get('fallen_per_episode', float('nan')):.2f} |"
         )
     return (f"{title}\n\n" if title else "") + "\n".join(rows)

@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("model.train", "train the VLA model"),
     "bench-model": ("model.bench", "training throughput, MFU and action latency"),
     "eval": ("eval.run", "closed-loop evaluation with error bars and videos"),
+    "offline": ("eval.offline", "held-out action agreement of a checkpoint; the copycat test"),
     "plot": ("eval.plot", "bar chart of several eval results"),
     "demo": ("eval.demo", "roll out the shipped policy: table, video and GIF"),
 }

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from eval import rollout as R
-from eval.metrics import summarize, wilson
+from eval.metrics import markdown_table, summarize, wilson
 from eval.policies import RandomPolicy, reset_policy
 
 
@@ -145,3 +145,8 @@ def test_wilson_and_seed_std():
     assert fam["successes"] == 9 and fam["episodes"] == 15
     assert fam["mean"] == pytest.approx(0.6) and fam["std"] == pytest.approx(0.2)
     assert summ["overall"]["mean"] == pytest.approx(0.6)
+    eps[0]["fallen"] = ["red_moon", "blue_cube"]  # records without the key count as none fallen
+    summ = summarize(eps, ["a"], range(3))
+    assert summ["families"]["a"]["fallen_per_episode"] == pytest.approx(2 / 15)
+    assert summ["overall"]["fallen_per_episode"] == pytest.approx(2 / 15)
+    assert markdown_table(summ).splitlines()[-1].endswith("| 0.13 |")

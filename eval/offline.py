@@ -1,0 +1,113 @@
+"""Offline action agreement of a checkpoint on held-out episodes, and the copycat test.
+
+    langtable offline POLICY --data DIR [--episodes 40] [--tasks all] [--out FILE.json]
+
+For every step t of the first `--episodes` validation episodes (data.loader.is_val) of the
+dataset, the policy's constrained greedy answer to the action prompt is compared with the
+oracle's labels, as L1 in bins per axis:
+
+- `as_trained`: the input the policy sees in closed loop (frames (t-1, t), or (t, t) when its
+  config has history off) against the label of step t: the usual held-out figure;
+- `vs_previous_label`: the same answers against the label of step t-1 (t >= 1);
+- `without_history`: frames (t, t) against the label of step t;
+- `repeat_previous_label`, `answer_zero`: what answering the previous label, or "0 0", scores.
+
+A policy that sees the previous frame and scores better against the previous label than the
+current one reads the last action off the motion between the frames and repeats it: the copycat
+shortcut (model.vla.VLAConfig.history). It looks good offline and drifts in closed loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from data import prompts, store
+from data.loader import is_val
+from langtable import codec
+from langtable.tasks import parse_families
+
+BATCH = 64  # one compiled decoder shape: episodes are cut into padded batches of this size
+
+
+def _answers(decoder, frames: np.ndarray, texts: list[str], chunk: int) -> np.ndarray:
+    """frames (n, 2, H, W, 3), n prompts -> bins (n, 2) of the first action of each answer."""
+    out = []
+    for a in range(0, len(texts), BATCH):
+        f, t = frames[a:a + BATCH], texts[a:a + BATCH]
+        pad = BATCH - len(t)
+        f = np.concatenate([f, np.repeat(f[-1:], pad, 0)]) if pad else f
+        out += decoder(f, t + [t[-1]] * pad)[:len(t)]
+    return np.stack([codec.parse(s, chunk).reshape(-1, 2)[0] for s in out])
+
+
+def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]) -> dict:
+    """The figures of the module docstring, over `episodes` held-out episodes of `families`."""
+    cfg, dec = policy.cfg, policy.decoder
+    man = store.load_manifest(data)
+    err = {k: [] for k in ("as_trained", "vs_previous_label", "without_history", "repeat_previous_label",
+                           "answer_zero")}
+    used = 0
+    for k in sorted(int(k) for k in man["shards"]):
+        if used >= episodes:
+            break
+        sh = store.read_shard(data, k, manifest=man)
+        for e, meta in enumerate(sh.episodes_meta):
+            if used >= episodes:
+                break
+            if not is_val(meta["index"]) or meta["family"] not in families or not meta["success"]:
+                continue
+            ep = sh.episode(e)
+            n = ep.length
+            if n < 2:
+                continue
+            cur = ep.frames[:n]
+            prev = np.concatenate([cur[:1], cur[:-1]])
+            texts = [prompts.action_prompt(ep.instruction, ep.effector[t].astype(np.float64)
+                                           if cfg.effector_in_prompt else None) for t in range(n)]
+            seen = _answers(dec, np.stack([prev if cfg.history else cur, cur], 1), texts, cfg.chunk)
+            lab = ep.action.astype(np.int64)
+            err["as_trained"].append(np.abs(seen - lab))
+            err["vs_previous_label"].append(np.abs(seen[1:] - lab[:-1]))
+            err["without_history"].append(np.abs((seen if not cfg.history else
+                                                  _answers(dec, np.stack([cur, cur], 1), texts, cfg.chunk)) - lab))
+            err["repeat_previous_label"].append(np.abs(lab[:-1] - lab[1:]))
+            err["answer_zero"].append(np.abs(lab))
+            used += 1
+    if used == 0:
+        raise ValueError(f"{data}: no solved validation episodes of {list(families)}")
+    res = {k: float(np.concatenate(v).mean()) for k, v in err.items()}
+    res.update(episodes=used, steps=int(sum(len(v) for v in err["as_trained"])), history=cfg.history)
+    res["copycat"] = bool(cfg.history and res["vs_previous_label"] < res["as_trained"])
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="langtable offline", description=__doc__.split("\n\n")[0])
+    p.add_argument("policy", help="a run or export folder")
+    p.add_argument("--data", required=True, help="dataset folder (langtable generate)")
+    p.add_argument("--episodes", type=int, default=40, help="held-out episodes to score")
+    p.add_argument("--tasks", default="all", help="'all' or a comma list of families")
+    p.add_argument("--out", default=None, help="also write the figures as JSON here")
+    a = p.parse_args(argv)
+    from model.policy import load_policy
+
+    try:
+        fams = parse_families(a.tasks)
+        res = agreement(load_policy(a.policy), a.data, a.episodes, fams)
+    except (ValueError, OSError, RuntimeError) as e:  # bad tasks, checkpoint or shard
+        p.error(str(e))
+    res.update(policy=a.policy, data=a.data, tasks=list(fams))
+    text = json.dumps(res, indent=1)
+    print(text)
+    if a.out:
+        store.atomic_write(Path(a.out), text.encode())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

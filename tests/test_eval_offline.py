@@ -1,0 +1,66 @@
+"""eval.offline: offline action agreement and the copycat test, with scripted stand-in policies."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from test_data_store import make_dataset, synthetic_episode
+
+from data.loader import is_val
+from eval import offline
+from langtable import codec
+from model.vla import preset
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds")
+    make_dataset(root, episodes=200, shard_size=20)
+    return root
+
+
+class CopycatDecoder:
+    """Answers the action that moved the first frame to the second (a lookup of the synthetic
+    episodes' frames), "0 0" when both frames are the same: a perfect copycat."""
+
+    def __init__(self, episodes):
+        self.moved = {}
+        for ep in episodes:
+            for t in range(ep.length):
+                self.moved[ep.frames[t].tobytes() + ep.frames[t + 1].tobytes()] = ep.action[t]
+
+    def __call__(self, frames, texts):
+        assert len(texts) == offline.BATCH and frames.shape[0] == offline.BATCH  # one compiled shape
+        return [codec.format_bins(self.moved.get(a.tobytes() + b.tobytes(), np.zeros(2, np.int64)))
+                for a, b in frames]
+
+
+def _policy(history: bool):
+    eps = [synthetic_episode(i) for i in range(200)]
+    return SimpleNamespace(cfg=preset("tiny", history=history), decoder=CopycatDecoder(eps))
+
+
+def test_a_copycat_is_caught(ds):
+    res = offline.agreement(_policy(True), ds, 5, ("block2block", "separate"))
+    assert res["episodes"] == 5 and res["steps"] > 5
+    assert res["vs_previous_label"] == 0.0  # it repeats the last action exactly
+    assert res["without_history"] == pytest.approx(res["answer_zero"])  # and knows nothing else
+    assert res["as_trained"] > res["vs_previous_label"] and res["copycat"]
+
+
+def test_history_off_sees_the_current_frame_twice(ds):
+    res = offline.agreement(_policy(False), ds, 5, ("block2block", "separate"))
+    assert res["as_trained"] == res["without_history"] == pytest.approx(res["answer_zero"])
+    assert not res["copycat"]
+
+
+def test_only_solved_validation_episodes_of_the_families(ds):
+    eps = [synthetic_episode(i) for i in range(200)]
+    want = [e for e in eps if is_val(e.index) and e.success and e.family == "separate"]
+    res = offline.agreement(_policy(True), ds, 1000, ("separate",))
+    assert res["episodes"] == len(want) > 0
+    assert res["steps"] == sum(e.length for e in want)
+    with pytest.raises(ValueError, match="no solved validation episodes"):
+        offline.agreement(_policy(True), ds, 5, ("block2absolutelocation",))
