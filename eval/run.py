@@ -234,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="worker processes, each with --num-envs envs")
     p.add_argument("--policy-seed", type=int, default=0, help="seed of a stochastic policy (random, noisy oracle)")
     p.add_argument("--oracle-noise", type=float, default=0.0, help="oracle action noise std, metres")
+    p.add_argument("--execute", type=int, default=None, metavar="N",
+                   help="checkpoint policies: actions of each decoded chunk to run before asking again "
+                        "(default: the checkpoint's own; 1..chunk)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -262,7 +265,7 @@ def policy_kwargs(args: argparse.Namespace) -> dict:
         return {"noise": args.oracle_noise, "seed": args.policy_seed}
     if args.policy == "random":
         return {"seed": args.policy_seed}
-    return {}
+    return {} if args.execute is None else {"execute": args.execute}
 
 
 def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print) -> dict:

@@ -73,7 +73,11 @@ class VLAPolicy:
         return np.stack([self.queue[i].pop(0) for i in range(n)]).astype(np.float64)
 
 
-def load_policy(path: str | Path, step: int | None = None) -> VLAPolicy:
-    """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem."""
+def load_policy(path: str | Path, step: int | None = None, execute: int | None = None) -> VLAPolicy:
+    """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem.
+    execute: actions of each decoded chunk to run before asking again (default: the
+    checkpoint's; at most its chunk)."""
     params, cfg, tok = ckpt_lib.load(path, step)
+    if execute is not None:
+        cfg = cfg.replace(execute=int(execute))  # VLAConfig checks 1 <= execute <= chunk
     return VLAPolicy(params, cfg, tok)

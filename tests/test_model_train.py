@@ -263,6 +263,13 @@ def test_policy_on_live_env(run):
         e.close()
 
 
+def test_load_policy_execute_override(run):
+    out, _ = run
+    assert load_policy(out).cfg.execute == 1 and load_policy(out, execute=1).cfg.execute == 1
+    with pytest.raises(ValueError, match=r"execute must lie in \[1, chunk=1\]"):
+        load_policy(out, execute=2)
+
+
 def test_init_from_starts_a_new_run_from_parameters(run, tmp_path, tok):
     src, res = run
     new = train(preset("tiny"), dataclasses.replace(TCFG, steps=0, eval_batches=0),
