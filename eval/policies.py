@@ -126,7 +126,13 @@ def check_checkpoint(path: str | Path) -> Path:
 def load_checkpoint_policy(path: str | Path, **kw) -> Policy:
     """model.policy.load_policy(path), with a missing or unreadable checkpoint as a ValueError."""
     p = check_checkpoint(path)
+    from model import state_bc
     from model.policy import load_policy  # lazily: jax is only needed for checkpoints
+
+    if state_bc.is_state_bc(p):  # the privileged-state baseline (model/state_bc.py)
+        if kw:
+            raise ValueError(f"{str(p)!r} is a state-BC policy: it takes no options ({sorted(kw)})")
+        return state_bc.StateBCPolicy(p)
 
     try:
         policy = load_policy(str(p), **kw)

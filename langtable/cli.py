@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("data.inspect", "summarise a generated dataset"),
     "bench-data": ("data.bench", "examples/s delivered by the co-training loader"),
     "train": ("model.train", "train the VLA model"),
+    "state-bc": ("model.state_bc", "train the privileged-state BC baseline (MLP on true positions)"),
     "bench-model": ("model.bench", "training throughput, MFU and action latency"),
     "eval": ("eval.run", "closed-loop evaluation with error bars and videos"),
     "offline": ("eval.offline", "held-out action agreement of a checkpoint; the copycat test"),

@@ -1,0 +1,65 @@
+"""model.state_bc: features, training on generated oracle data, saving, and the eval policy."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from data import generate as gen
+from eval import policies
+from eval.rollout import EnvConfig, episode_specs, rollout
+from langtable import codec
+from langtable.tasks import Task
+from model import state_bc
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sbc_data")
+    cfg = gen.GenConfig(episodes=24, tasks=("block2block", "separate"), blocks="block4", seed=3,
+                        obs_size=(24, 32), shard_size=8, max_steps=60)
+    gen.generate(root, cfg, workers=1, progress=False)
+    return root
+
+
+def test_features_are_relative_and_padded():
+    task = Task(family="block2block", block="red_moon", instruction="push the red moon to the blue cube",
+                goal=(0.4, 0.1), target="blue_cube", target_start=(0.4, 0.1))
+    pos = {"red_moon": np.array([0.3, 0.0]), "blue_cube": np.array([0.4, 0.1])}
+    f = state_bc.features(np.array([0.35, -0.05]), np.array([0.36, -0.05]), pos, task) / state_bc.FEATURE_SCALE
+    assert f.shape == (8 + 2 * state_bc.NEIGHBOURS,) and f.dtype == np.float32
+    np.testing.assert_allclose(f[2:4], [0.01, 0.0], atol=1e-7)  # target - arm
+    np.testing.assert_allclose(f[4:6], [-0.05, 0.05], atol=1e-7)  # block - arm
+    np.testing.assert_allclose(f[6:8], [0.1, 0.1], atol=1e-7)  # goal (the target's centre) - block
+    np.testing.assert_allclose(f[8:10], [0.1, 0.1], atol=1e-7)  # the one neighbour, then zeros
+    assert not f[10:].any()
+
+
+def test_trains_saves_and_acts_in_the_env(data, tmp_path):
+    x, bins, val = state_bc.dataset_features(data)
+    assert len(x) == len(bins) == len(val) and x.shape[1] == 8 + 2 * state_bc.NEIGHBOURS
+    assert np.abs(bins).max() <= codec.N
+    cfg = state_bc.StateBCConfig(steps=300, batch=128)
+    params = state_bc.train(cfg, x, bins, log=None)
+    fit = np.abs(state_bc.predict(params, x) - bins).mean()
+    assert fit < 0.6 * np.abs(bins).mean()  # far better than answering "0 0" on its own data
+    state_bc.save(tmp_path / "p", params, {"config": {"steps": 300}})
+    assert json.loads((tmp_path / "p" / state_bc.CONFIG_FILE).read_text())["config"]["steps"] == 300
+    pol = policies.make_policy(str(tmp_path / "p"))
+    assert isinstance(pol, state_bc.StateBCPolicy) and pol.needs_states
+    specs = episode_specs(["separate"], 1, 2)
+    res = list(rollout(pol, specs, EnvConfig(blocks="block4", max_steps=5, obs_size=(24, 32)),
+                       num_envs=2, progress=False))
+    assert len(res) == 2
+    with pytest.raises(ValueError, match="needs the scene states"):
+        pol({}, None)
+    with pytest.raises(ValueError, match="takes no options"):
+        policies.make_policy(str(tmp_path / "p"), execute=2)
+
+
+def test_a_broken_save_is_a_clear_error(tmp_path):
+    (tmp_path / state_bc.CONFIG_FILE).write_text("{}")
+    with pytest.raises(ValueError, match="not a readable state-BC policy"):
+        policies.make_policy(str(tmp_path))
