@@ -59,8 +59,8 @@ class VLAPolicy:
         eff = np.asarray(obs["effector"], np.float64)
         need = [i for i in range(n) if not self.queue[i]]
         if need:
-            frames = np.stack([np.stack([rgb[i] if self.prev[i] is None or not self.cfg.history else self.prev[i],
-                                         rgb[i]]) for i in range(n)])
+            frames = np.stack([np.stack([rgb[i] if self.prev[i] is None else self.prev[i], rgb[i]])
+                               for i in range(n)])
             texts = [prompts.action_prompt(instr[i], eff[i] if self.cfg.effector_in_prompt else None)
                      for i in range(n)]
             # Decode every env (one compiled batch shape); keep the answers of those that asked.
@@ -68,8 +68,9 @@ class VLAPolicy:
             for i in need:
                 chunk = codec.decode(answers[i], self.cfg.chunk).reshape(-1, 2)
                 self.queue[i] = list(chunk[: self.cfg.execute])
-        for i in range(n):
-            self.prev[i] = rgb[i].copy()
+        if self.cfg.history:  # without history the previous frame is never shown: keep none
+            for i in range(n):
+                self.prev[i] = rgb[i].copy()
         return np.stack([self.queue[i].pop(0) for i in range(n)]).astype(np.float64)
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import json
 import sys
 import time
@@ -143,10 +144,10 @@ def save(out: str | Path, params, meta: dict) -> None:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     arrays = {f"{kind}{i}": np.asarray(a) for i, (w, b) in enumerate(params) for kind, a in (("w", w), ("b", b))}
-    tmp = out / (PARAMS_FILE + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    tmp.replace(out / PARAMS_FILE)  # the config is written last: its presence marks a complete save
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    store.atomic_write(out / PARAMS_FILE, buf.getvalue())
+    # the config is written last: its presence marks a complete save
     store.atomic_write(out / CONFIG_FILE, json.dumps(meta, indent=1).encode())
 
 

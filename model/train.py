@@ -280,8 +280,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         # effector_in_prompt) may change between a run and the one it starts.
         want = param_shapes(cfg.replace(vocab_size=len(tok)))
         if _shapes(init_params_from) != _shapes(want):
-            diff = {k: (v, cfg.to_dict()[k]) for k, v in cfg_init.to_dict().items()
-                    if k != "vocab_size" and cfg.to_dict()[k] != v}
+            theirs, ours = cfg_init.to_dict(), cfg.to_dict()
+            diff = {k: (v, ours[k]) for k, v in theirs.items() if k != "vocab_size" and ours[k] != v}
             raise ValueError(f"--init-from {init_from}: its parameters do not fit the requested model "
                              f"(config fields that differ, theirs vs requested: {diff})")
         is_run = (Path(init_from) / "ckpt").is_dir()  # a run folder: its latest step was loaded
