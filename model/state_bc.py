@@ -34,7 +34,7 @@ import optax
 
 from data import store
 from data.loader import is_val
-from langtable import codec
+from langtable import board, codec
 from langtable.env import positions
 from langtable.tasks import Task, goal_point
 
@@ -60,7 +60,7 @@ def features(effector: np.ndarray, target: np.ndarray, pos: dict[str, np.ndarray
     g = np.asarray(goal_point(task, pos), np.float64)
     near = sorted((n for n in pos if n != task.block), key=lambda n: float(np.linalg.norm(pos[n] - p)))
     rel = [pos[n] - p for n in near[:NEIGHBOURS]] + [np.zeros(2)] * max(NEIGHBOURS - len(near), 0)
-    f = np.concatenate([effector - 0.375, target - effector, p - effector, g - p, *rel])
+    f = np.concatenate([effector - board.CENTER, target - effector, p - effector, g - p, *rel])
     return (f * FEATURE_SCALE).astype(np.float32)
 
 
