@@ -11,7 +11,8 @@ Every prompt and answer comes from data/prompts.py (its table documents them); p
 - action: frames (t-1, t) (t = 0 repeats frame 0; (t, t) with history=False); target codec.format_bins of the step-t label,
   or with chunk = k the labels of steps t..t+k-1, padded past the episode end with "0 0".
   Only from episodes the oracle solved, or from any relabelled episode (its labels are oracle
-  actions whatever the executing policy did).
+  actions whatever the executing policy did). With plan=True the target starts with
+  prompts.plan_answer at frame t: the named block from the arm, the goal from the block.
 - instruction: (first, last) frame of a solved episode -> its instruction.
 - position: frames (t-1, t) of any episode -> position_answer(effector at t).
 - timesteps: frames (t, t+g) of one episode, g uniform in 1..min(MAX_TIMESTEPS, T) -> "g".
@@ -47,6 +48,7 @@ import numpy as np
 from data import prompts, store
 from langtable import codec
 from langtable.objects import ALL_OBJECTS
+from langtable.tasks import Task, goal_point
 
 VAL_EVERY = 20
 SPLITS = ("train", "val")
@@ -90,6 +92,8 @@ class Pool:
     instructions: list[str]  # (E,)
     obj_xy: np.ndarray  # float32 (F, K, 2) object centres, metres, NaN when fallen or absent
     phrases: list[list[str]]  # (E,) each object's full name ("red moon"), in obj_xy's order
+    ep_block: np.ndarray  # int64 (E,) the named block's index into obj_xy
+    goal_xy: np.ndarray  # float32 (F, 2) metres: langtable.tasks.goal_point at frame f
 
     @property
     def num_frames(self) -> int:
@@ -100,7 +104,7 @@ def _empty_pool(hw: tuple[int, int]) -> Pool:
     z = np.zeros(0, np.int64)
     return Pool(np.zeros((0, *hw, 3), np.uint8), np.zeros((0, 2), np.float32), np.zeros(0, bool), z, z,
                 np.zeros((0, 2), np.int8), z, z, z, z, np.zeros(0, bool), np.zeros(0, bool), [],
-                np.zeros((0, 0, 2), np.float32), [])
+                np.zeros((0, 0, 2), np.float32), [], z, np.zeros((0, 2), np.float32))
 
 
 def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc=None) -> Pool:
@@ -143,6 +147,13 @@ def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc
     pool.ep_actionable = pool.ep_solved | relabelled
     pool.instructions = [sh.episodes_meta[e]["instruction"] for sh, e in sel]
     pool.phrases = [[ALL_OBJECTS[n].phrase for n in ns] for ns in names]
+    tasks = [Task.from_dict(sh.episodes_meta[e]["task"]) for sh, e in sel]
+    pool.ep_block = np.array([ns.index(t.block) for t, ns in zip(tasks, names, strict=True)], np.int64)
+    pool.goal_xy = np.empty((n_frames, 2), np.float32)
+    for task, ns, f0, n in zip(tasks, names, ep_frame0, lens + 1, strict=True):
+        for f in range(f0, f0 + n):  # the goal moves with the target block in two families
+            xy = pool.obj_xy[f, :len(ns)].astype(np.float64)
+            pool.goal_xy[f] = goal_point(task, {m: xy[i] for i, m in enumerate(ns) if not np.isnan(xy[i, 0])})
     return pool
 
 
@@ -230,13 +241,15 @@ class CotrainLoader:
     weights: {task: weight} over data.prompts.TASKS (missing tasks weigh 0). chunk: actions per
     action target. effector_in_prompt: the action prompt carries the arm's grid cell.
     history: the one-instant tasks (action, position, locate, relative) see frames (t-1, t);
-    False shows frame t twice (model.vla.VLAConfig.history says why).
+    False shows frame t twice (model.vla.VLAConfig.history says why). plan: action targets
+    start with prompts.plan_answer (model.vla.VLAConfig.plan).
     pool_shards: shards decoded at a time; reuse: examples drawn per decoded frame;
     skip_corrupt: warn and skip a damaged shard instead of raising CorruptShardError.
     """
 
     def __init__(self, data_dir: str | Path | list[str | Path], weights: dict[str, float], batch_size: int, seed: int,
-                 split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, history: bool = True, *,
+                 split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, history: bool = True,
+                 plan: bool = False, *,
                  pool_shards: int = 8, reuse: float = 4.0, skip_corrupt: bool = False, prefetch: bool = True):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: expected one of {SPLITS}")
@@ -258,6 +271,7 @@ class CotrainLoader:
             raise ValueError(f"datasets {[str(r) for r in self.roots]} have different frame sizes {sorted(sizes)}")
         self.weights, self.batch_size, self.seed, self.split = w, int(batch_size), int(seed), split
         self.chunk, self.effector_in_prompt, self.history = int(chunk), bool(effector_in_prompt), bool(history)
+        self.plan = bool(plan)
         self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
         self.hw = sizes.pop()
         self.shards = [(d, k) for d in range(len(self.roots)) for k in self._check_shards(d)]
@@ -386,7 +400,13 @@ class CotrainLoader:
             bins = pool.action[aux:aux + take]
             if take < self.chunk:
                 bins = np.concatenate([bins, np.zeros((self.chunk - take, 2), bins.dtype)])
-            return prompts.action_prompt(instr, eff), action_text(bins)
+            answer = action_text(bins)
+            if self.plan:
+                eff_t = pool.effector[fb].astype(np.float64)
+                block = pool.obj_xy[fb, pool.ep_block[ep]].astype(np.float64)
+                block = eff_t if np.isnan(block[0]) else block  # fell (a relabelled episode)
+                answer = f"{prompts.plan_answer(block, pool.goal_xy[fb].astype(np.float64), eff_t)} {answer}"
+            return prompts.action_prompt(instr, eff), answer
         if name == "instruction":
             return prompts.instruction_prompt(), instr
         if name == "position":
@@ -436,7 +456,8 @@ class CotrainLoader:
         return {"data": [m["fingerprint"] for m in self.manifests], "weights": self.weights.tolist(), "batch_size": self.batch_size,
                 "seed": self.seed, "split": self.split, "chunk": self.chunk,
                 "effector_in_prompt": self.effector_in_prompt, "history": self.history, "pool_shards": self.pool_shards,
-                "reuse": self.reuse, "shards": [list(s) for s in self.shards]}
+                "reuse": self.reuse, "shards": [list(s) for s in self.shards],
+                **({"plan": True} if self.plan else {})}  # absent when off: older states restore
 
     def state(self) -> dict:
         """The stream position as JSON-able data (taken between batches)."""

@@ -6,7 +6,7 @@ disagree. Each example is (two frames, prompt, target):
 
 | task        | frames                         | prompt                                                        | target            |
 |-------------|--------------------------------|---------------------------------------------------------------|-------------------|
-| action      | previous, current              | `Q: what action should the robot take to <instr>? A:`          | `X Y` (or a chunk)|
+| action      | previous, current              | `Q: what action should the robot take to <instr>? A:`          | `X Y` (a chunk; a plan first) |
 | instruction | first, last of an episode      | `Q: what instruction is the robot following? A:`              | `<instr>`         |
 | position    | previous, current              | `Q: where is the arm? A:`                                     | `R C` (grid cell) |
 | timesteps   | earlier, later (same episode)  | `Q: how many steps are between the frames? A:`                | `N`               |
@@ -20,6 +20,13 @@ asked of a uniformly chosen on-table object with its full name ("red moon"), ans
 grid as the arm. `relative` (ours, off by default) asks the same of the object's offset from
 the arm, in REL_UNIT steps clipped to [-10, 10] (the action's integer tokens): the
 subtraction that turns "where is the block" and "where is the arm" into an action.
+
+With the plan option (model.vla.VLAConfig.plan), the action target starts with a chain of thought
+in RT-2's plan-then-act form (its section 4.4): the named block's offset from the arm, then the
+goal's offset from the block (tasks.goal_point), each as relative_answer integers, then the
+action: `bR bC gR gC X Y`. These are the quantities a policy on the true state acts on
+(model/state_bc.py); the model writes them first, so that the action is conditioned on which
+block and which goal it found. `action_part` keeps the action.
 
 With the effector option, the action prompt carries the arm's grid cell as integers:
 `Q: the arm is at R C. what action should the robot take to <instr>? A:`.
@@ -41,6 +48,7 @@ POS_GRID = 50  # cells per board axis for the arm-position answer: 9 mm x 12 mm 
 MAX_TIMESTEPS = 40  # the timesteps task draws gaps of 1..MAX_TIMESTEPS steps
 YES, NO = "yes", "no"
 REL_UNIT = 0.03  # metres per step of the relative task's offsets: +-10 steps span +-30 cm
+PLAN_INTS = 4  # integers the plan option writes before the action: block - arm, goal - block
 
 
 def position_cell(xy: np.ndarray) -> tuple[int, int]:
@@ -80,6 +88,22 @@ def relative_answer(xy: np.ndarray, effector: np.ndarray) -> str:
     to the action range [-10, 10] (row along x, column along y, as position_answer)."""
     d = np.clip(np.rint((np.asarray(xy) - np.asarray(effector)) / REL_UNIT), -codec.N, codec.N)
     return f"{int(d[0])} {int(d[1])}"
+
+
+def plan_answer(block: np.ndarray, goal: np.ndarray, effector: np.ndarray) -> str:
+    """The plan option's chain of thought: block (2,), goal (2,), arm (2,) metres -> "bR bC gR gC",
+    relative_answer(block, arm) then relative_answer(goal, block)."""
+    return f"{relative_answer(block, effector)} {relative_answer(goal, block)}"
+
+
+def action_part(answer: str, plan: bool) -> str:
+    """An action-task answer -> its "X Y ..." actions: drops the plan's PLAN_INTS leading integers."""
+    if not plan:
+        return answer
+    words = answer.split(" ")  # single spaces, so that codec.parse still sees a malformed answer
+    if len(words) < PLAN_INTS:
+        raise ValueError(f"plan answer {answer!r} has fewer than the {PLAN_INTS} plan integers")
+    return " ".join(words[PLAN_INTS:])
 
 
 def position_answer(xy: np.ndarray) -> str:

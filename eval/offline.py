@@ -34,7 +34,7 @@ from langtable.tasks import parse_families
 BATCH = 64  # one compiled decoder shape: episodes are cut into padded batches of this size
 
 
-def _answers(decoder, frames: np.ndarray, texts: list[str], chunk: int) -> np.ndarray:
+def _answers(decoder, frames: np.ndarray, texts: list[str], cfg) -> np.ndarray:
     """frames (n, 2, H, W, 3), n prompts -> bins (n, 2) of the first action of each answer."""
     out = []
     for a in range(0, len(texts), BATCH):
@@ -42,7 +42,7 @@ def _answers(decoder, frames: np.ndarray, texts: list[str], chunk: int) -> np.nd
         pad = BATCH - len(t)
         f = np.concatenate([f, np.repeat(f[-1:], pad, 0)]) if pad else f
         out += decoder(f, t + [t[-1]] * pad)[:len(t)]
-    return np.stack([codec.parse(s, chunk).reshape(-1, 2)[0] for s in out])
+    return np.stack([codec.parse(prompts.action_part(s, cfg.plan), cfg.chunk).reshape(-1, 2)[0] for s in out])
 
 
 def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]) -> dict:
@@ -69,12 +69,12 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
             prev = np.concatenate([cur[:1], cur[:-1]])
             texts = [prompts.action_prompt(ep.instruction, ep.effector[t].astype(np.float64)
                                            if cfg.effector_in_prompt else None) for t in range(n)]
-            seen = _answers(dec, np.stack([prev if cfg.history else cur, cur], 1), texts, cfg.chunk)
+            seen = _answers(dec, np.stack([prev if cfg.history else cur, cur], 1), texts, cfg)
             lab = ep.action.astype(np.int64)
             err["as_trained"].append(np.abs(seen - lab))
             err["vs_previous_label"].append(np.abs(seen[1:] - lab[:-1]))
             err["without_history"].append(np.abs((seen if not cfg.history else
-                                                  _answers(dec, np.stack([cur, cur], 1), texts, cfg.chunk)) - lab))
+                                                  _answers(dec, np.stack([cur, cur], 1), texts, cfg)) - lab))
             err["repeat_previous_label"].append(np.abs(lab[:-1] - lab[1:]))
             err["answer_zero"].append(np.abs(lab))
             used += 1

@@ -104,7 +104,7 @@ def bench_latency(cfg, tok, iters: int) -> dict:
     for _ in range(iters):
         t = time.perf_counter()
         out = dec(one["frames"], one["prompt"])
-        codec.decode(out[0], cfg.chunk)
+        codec.decode(prompts.action_part(out[0], cfg.plan), cfg.chunk)
         times.append(time.perf_counter() - t)
     b32 = synthetic_batch(32, cfg, rng)
     dec.ids(b32["frames"], b32["prompt"])
@@ -112,7 +112,7 @@ def bench_latency(cfg, tok, iters: int) -> dict:
     t = time.perf_counter()
     for _ in range(n):
         for s in dec(b32["frames"], b32["prompt"]):
-            codec.decode(s, cfg.chunk)
+            codec.decode(prompts.action_part(s, cfg.plan), cfg.chunk)
     dt = time.perf_counter() - t
     ms = np.array(times) * 1e3
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),

@@ -5,9 +5,10 @@ once (`VLA.prefill`), then one token per step (`VLA.step`) against the cache; pa
 masked as keys and text positions count valid tokens only, so the result equals the
 uncached forward pass (`greedy_uncached`, the reference the tests compare against).
 
-Constraint (RT-2's): for an action prompt (data.prompts.is_action_prompt) the first 2k steps
-may only emit the integer tokens -10..10 and step 2k only <eos>, so every action output
-parses with langtable.codec.parse, trained or not. Masking the other logits to -inf is the
+Constraint (RT-2's): for an action prompt (data.prompts.is_action_prompt) the first n =
+`answer_ints(cfg)` steps (2k, plus the plan's 4 with cfg.plan) may only emit the integer tokens
+-10..10 and step n only <eos>, so every action output parses with langtable.codec.parse (after
+data.prompts.action_part), trained or not. Masking the other logits to -inf is the
 whole mechanism. Other prompts decode the full vocabulary (never <pad>, <bos> or <unk>).
 """
 
@@ -40,17 +41,22 @@ def encode_prompts(tok: Tokenizer, texts: list[str], length: int | None = None):
     return out, lens, is_action
 
 
-def allowed_tokens(tok: Tokenizer, chunk: int, steps: int) -> np.ndarray:
-    """(2, steps, V) bool: row 0 free text, row 1 the action grammar (2k integers, then eos)."""
+def answer_ints(cfg: VLAConfig) -> int:
+    """Integers in an action answer: 2 per chunked action, plus the plan's with cfg.plan."""
+    return 2 * cfg.chunk + (prompts_lib.PLAN_INTS if cfg.plan else 0)
+
+
+def allowed_tokens(tok: Tokenizer, ints: int, steps: int) -> np.ndarray:
+    """(2, steps, V) bool: row 0 free text, row 1 the action grammar (`ints` integers, then eos)."""
     v = len(tok)
     free = np.ones(v, bool)
     free[[PAD_ID, BOS_ID, UNK_ID]] = False
     table = np.zeros((2, steps, v), bool)
     table[0] = free
     for t in range(steps):
-        if t < 2 * chunk:
+        if t < ints:
             table[1, t, tok.action_ids] = True
-        elif t == 2 * chunk:
+        elif t == ints:
             table[1, t, EOS_ID] = True
         else:
             table[1, t, PAD_ID] = True
@@ -141,12 +147,13 @@ class Decoder:
         self.params, self.cfg, self.tok = params, cfg, tok
         self.max_new = max_new
         self.prompt_len = prompt_len  # fixed padding avoids recompiling per batch
-        self.allowed = jnp.asarray(allowed_tokens(tok, cfg.chunk, max(max_new, 2 * cfg.chunk + 1)))
+        self.ints = answer_ints(cfg)
+        self.allowed = jnp.asarray(allowed_tokens(tok, self.ints, max(max_new, self.ints + 1)))
 
     def ids(self, frames, texts: list[str]) -> np.ndarray:
         prompt, lens, is_action = encode_prompts(self.tok, texts, self.prompt_len)
-        # The grammar fixes an action answer's length: 2k integers, the forced eos left implied.
-        steps = 2 * self.cfg.chunk if is_action.all() else self.max_new
+        # The grammar fixes an action answer's length: its integers, the forced eos left implied.
+        steps = self.ints if is_action.all() else self.max_new
         if lens.max() + 1 + steps > self.cfg.max_text_len:
             i = int(lens.argmax())
             raise ValueError(f"prompt of {lens[i]} tokens plus {steps} answer tokens exceeds "

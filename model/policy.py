@@ -8,7 +8,7 @@ Each call takes the batched env observation (rgb (n, H, W, 3) uint8, effector (n
 instruction list[str]), pairs each env's current frame with the frame it saw on the previous
 call (the first call of an episode uses the current frame twice, so the two-frame input is
 defined from step 0), prompts with data.prompts.action_prompt, decodes under the action
-grammar and converts "X Y" to metres with langtable.codec.decode. With chunks (cfg.chunk = k)
+grammar, drops a plan (cfg.plan: the model's own "bR bC gR gC") and converts "X Y" to metres with langtable.codec.decode. With chunks (cfg.chunk = k)
 the policy executes the first cfg.execute actions of each decoded chunk before asking again.
 Vector envs that autoreset one member: call `policy.reset_env(i)` for it.
 """
@@ -42,10 +42,11 @@ class VLAPolicy:
         self.n = n
         self.prev: list[np.ndarray | None] = [None] * n
         self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
+        self.last_answers: list[str | None] = [None] * n  # each env's last decoded text (its plan)
 
     def reset_env(self, i: int) -> None:
         """Forget env i's previous frame and pending actions (its episode restarted)."""
-        self.prev[i], self.queue[i] = None, []
+        self.prev[i], self.queue[i], self.last_answers[i] = None, [], None
 
     def __call__(self, obs: dict, states: list[dict] | None = None) -> np.ndarray:
         rgb = np.asarray(obs["rgb"], np.uint8)
@@ -66,7 +67,8 @@ class VLAPolicy:
             # Decode every env (one compiled batch shape); keep the answers of those that asked.
             answers = self.decoder(frames, texts)
             for i in need:
-                chunk = codec.decode(answers[i], self.cfg.chunk).reshape(-1, 2)
+                self.last_answers[i] = answers[i]
+                chunk = codec.decode(prompts.action_part(answers[i], self.cfg.plan), self.cfg.chunk).reshape(-1, 2)
                 self.queue[i] = list(chunk[: self.cfg.execute])
         if self.cfg.history:  # without history the previous frame is never shown: keep none
             for i in range(n):

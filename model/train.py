@@ -177,11 +177,12 @@ def to_device(tok: Tokenizer, cfg: VLAConfig, raw: dict, mesh: Mesh) -> dict:
     return {k: jax.device_put(v, shard) for k, v in arrays.items()}
 
 
-def _action_scores(answers: list[str], targets: list[str], chunk: int) -> tuple[list, list]:
+def _action_scores(answers: list[str], targets: list[str], cfg: VLAConfig) -> tuple[list, list]:
+    """Exact match and L1 in bins of the actions (a plan's integers are left out)."""
     exact, l1 = [], []
     for a, t in zip(answers, targets, strict=True):
-        want = codec.parse(t, chunk)
-        got = codec.parse(a, chunk)  # the constraint guarantees this parses
+        want = codec.parse(prompts.action_part(t, cfg.plan), cfg.chunk)
+        got = codec.parse(prompts.action_part(a, cfg.plan), cfg.chunk)  # the constraint makes it parse
         exact.append(float(np.array_equal(got, want)))
         l1.append(float(np.abs(got - want).mean()))
     return exact, l1
@@ -206,9 +207,13 @@ def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str
             a["correct"].append(correct[i])
             a["count"].append(count[i])
             if task == "action":
-                exact, l1 = _action_scores([answers[i]], [raw["target"][i]], cfg.chunk)
+                exact, l1 = _action_scores([answers[i]], [raw["target"][i]], cfg)
                 a["exact"] += exact
                 a["l1_bins"] += l1
+                if cfg.plan:  # how well it found the block and the goal, in REL_UNIT steps
+                    got, want = (np.array(s.split(" ")[:prompts.PLAN_INTS], np.int64)
+                                 for s in (answers[i], raw["target"][i]))
+                    a["plan_l1"].append(float(np.abs(got - want).mean()))
             else:
                 a["exact"].append(float(answers[i] == raw["target"][i]))
     out = {}
@@ -216,8 +221,9 @@ def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str
         m = {"loss": float(np.mean(a["loss"])),
              "token_acc": float(np.sum(a["correct"]) / max(np.sum(a["count"]), 1)),
              "exact": float(np.mean(a["exact"])), "n": len(a["loss"])}
-        if a["l1_bins"]:
-            m["l1_bins"] = float(np.mean(a["l1_bins"]))
+        for k in ("l1_bins", "plan_l1"):
+            if a[k]:
+                m[k] = float(np.mean(a[k]))
         out[task] = m
     return out
 
@@ -463,7 +469,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def make_loader(split: str, seed: int):
         return CotrainLoader(args.data.split(","), weights, batch_size=tcfg.batch, seed=seed, split=split,
-                             chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt, history=cfg.history)
+                             chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt, history=cfg.history,
+                             plan=cfg.plan)
 
     tok = Tokenizer.build()
     print(f"model {args.config}: {param_count(init_params(cfg.replace(vocab_size=len(tok)))):,} "

@@ -77,6 +77,10 @@ class VLAConfig:
     # on the first shipped policy (history on): its answers matched the previous step's label
     # (L1 0.95 bins) twice as well as the current one (1.90). True for checkpoints without it.
     history: bool = True
+    # The action target starts with a plan, "bR bC gR gC" (data.prompts.plan_answer: the named
+    # block from the arm, the goal from the block), then the action: a chain of thought that
+    # makes the model name the state a privileged-state policy acts on before it acts.
+    plan: bool = False
 
     def __post_init__(self):
         h, w = self.image_size

@@ -12,6 +12,7 @@ from data import prompts, store
 from data.loader import CotrainLoader, is_val
 from langtable import codec
 from langtable.objects import ALL_OBJECTS
+from langtable.tasks import Task, goal_point
 
 ALL = {t: 1.0 for t in prompts.TASKS}
 
@@ -229,3 +230,32 @@ def test_relative_answer_is_the_clipped_offset_in_units():
     assert prompts.relative_answer(arm + [0.06, -0.031], arm) == "2 -1"
     assert prompts.relative_answer(arm + [1.0, -1.0], arm) == "10 -10"  # clipped to the action range
     assert prompts.relative_answer(arm, arm) == "0 0"
+
+
+def test_plan_targets_name_the_block_and_the_goal_before_the_action(ds):
+    eps = _episodes()
+    loader = CotrainLoader(ds, {"action": 1.0}, batch_size=64, seed=2, history=False, plan=True, prefetch=False)
+    b = next(loader)
+    families = set()
+    for f, p, y in zip(b["frames"], b["prompt"], b["target"], strict=True):
+        ep = eps[_instr(p)]
+        t = _find(f[1], ep)
+        task = Task.from_dict(ep.task)
+        families.add(task.family)
+        xy = ep.poses[t, :, :2].astype(np.float64)
+        block = xy[ep.names.index(task.block)]
+        goal = goal_point(task, dict(zip(ep.names, xy, strict=True)))  # block2block: the target now
+        assert y.startswith(prompts.plan_answer(block, goal, ep.effector[t].astype(np.float64)) + " ")
+        np.testing.assert_array_equal(codec.parse(prompts.action_part(y, plan=True)), ep.action[t])
+    assert families == {"block2block", "separate"}
+    assert loader.state()["config"]["plan"] is True
+    assert "plan" not in CotrainLoader(ds, {"action": 1.0}, batch_size=8, seed=2, prefetch=False).state()["config"]
+
+
+def test_action_part_drops_the_plan_and_names_a_short_answer():
+    assert prompts.action_part("1 -2 3 4 5 -6", plan=True) == "5 -6"
+    assert prompts.action_part("5 -6", plan=False) == "5 -6"
+    with pytest.raises(ValueError, match="fewer than the 4 plan integers"):
+        prompts.action_part("1 2", plan=True)
+    with pytest.raises(ValueError, match="malformed action"):  # a double space still fails to parse
+        codec.parse(prompts.action_part("1 2 3 4 5  6", plan=True))

@@ -15,6 +15,7 @@ import pytest
 
 from data import store
 from data.loader import CotrainLoader
+from langtable.tasks import Task
 
 HW = (24, 32)
 NAMES = ["red_moon", "blue_cube", "green_star"]
@@ -34,12 +35,16 @@ def synthetic_episode(i: int, seed: int = 0, solved: bool | None = None) -> stor
         frames[t, 0, 0] = (i % 256, t % 256, 7)  # make every frame unique
     flags = np.zeros(T + 1, bool)
     flags[-1] = solved
+    poses = rng.normal(size=(T + 1, 3, 3)).astype(np.float32)
+    instruction = f"push task {i}" + (f" s{seed}" if seed else "")
+    start = tuple(float(v) for v in poses[0, 1, :2])  # block2block: the target's start
+    task = Task(FAMILIES[i % 2], NAMES[0], instruction, start if i % 2 == 0 else (0.4, 0.1),
+                *((NAMES[1], None, start) if i % 2 == 0 else ()))
     return store.Episode(
-        index=i, seed=1000 + i, family=FAMILIES[i % 2], instruction=f"push task {i}" + (f" s{seed}" if seed else ""), success=solved,
+        index=i, seed=1000 + i, family=FAMILIES[i % 2], instruction=instruction, success=solved,
         frames=frames, action=rng.integers(-10, 11, (T, 2)).astype(np.int8), effector=eff,
         effector_target=eff + np.float32(0.001), success_flags=flags, names=NAMES,
-        poses=rng.normal(size=(T + 1, 3, 3)).astype(np.float32), initial_state={"version": 1, "step": 0, "i": i},
-        task={"family": FAMILIES[i % 2]},
+        poses=poses, initial_state={"version": 1, "step": 0, "i": i}, task=task.to_dict(),
     )
 
 

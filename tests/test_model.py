@@ -9,7 +9,14 @@ import pytest
 
 from data import prompts
 from langtable import codec
-from model.decode import Decoder, allowed_tokens, encode_prompts, greedy, greedy_uncached
+from model.decode import (
+    Decoder,
+    allowed_tokens,
+    answer_ints,
+    encode_prompts,
+    greedy,
+    greedy_uncached,
+)
 from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, UNK_ID, Tokenizer
 from model.train import encode_examples
 from model.vla import VLAConfig, attention_mask, flops, param_shapes, preset, train_mflop
@@ -133,7 +140,7 @@ def test_cached_decode_equals_uncached(tok, variant):
     frames = jnp.asarray(rng.integers(0, 256, (4, 2, 96, 128, 3), dtype=np.uint8))
     prompt, lens, is_action = encode_prompts(tok, texts, 28)
     steps = 7
-    allowed = jnp.asarray(allowed_tokens(tok, cfg.chunk, steps))
+    allowed = jnp.asarray(allowed_tokens(tok, answer_ints(cfg), steps))
     args = (params, cfg, allowed, frames, jnp.asarray(prompt), jnp.asarray(lens),
             jnp.asarray(is_action), steps)
     cached = np.asarray(greedy(*args))
@@ -158,11 +165,11 @@ def test_fused_frames_one_token_set_that_sees_both_frames(tok):
     assert not np.allclose(out, swapped)  # the order of the frames (motion) is visible
 
 
-@pytest.mark.parametrize("chunk", [1, 4])
-def test_constrained_decoding_always_parses(tok, chunk):
+@pytest.mark.parametrize("chunk,plan", [(1, False), (4, False), (1, True)])
+def test_constrained_decoding_always_parses(tok, chunk, plan):
     """Untrained (random) weights: every action answer still parses; other tasks are free."""
     rng = np.random.default_rng(chunk)
-    cfg = preset("tiny", vocab_size=len(tok), chunk=chunk, execute=1)
+    cfg = preset("tiny", vocab_size=len(tok), chunk=chunk, execute=1, plan=plan)
     texts = [prompts.action_prompt(s) for s in
              ("push the red moon to the blue cube", "scoot the zebra leftwards", "move it")]
     texts.append(prompts.instruction_prompt())
@@ -172,7 +179,8 @@ def test_constrained_decoding_always_parses(tok, chunk):
         dec = Decoder(_noisy_params(cfg, seed), cfg, tok, max_new=10, prompt_len=40)
         answers = dec(frames, texts)
         for answer in answers[:3]:
-            assert codec.parse(answer, chunk).size == 2 * chunk
+            assert len(answer.split(" ")) == answer_ints(cfg)
+            assert codec.parse(prompts.action_part(answer, plan), chunk).size == 2 * chunk
         free.add(answers[3])
     assert not all(_parses(a, chunk) for a in free)  # the constraint, not luck, made them parse
 
