@@ -11,8 +11,8 @@ Every prompt and answer comes from data/prompts.py (its table documents them); p
 - action: frames (t-1, t) (t = 0 repeats frame 0; (t, t) with history=False); target codec.format_bins of the step-t label,
   or with chunk = k the labels of steps t..t+k-1, padded past the episode end with "0 0".
   Only from episodes the oracle solved, or from any relabelled episode (its labels are oracle
-  actions whatever the executing policy did). With plan=True the target starts with
-  prompts.plan_answer at frame t: the named block from the arm, the goal from the block.
+  actions whatever the executing policy did). With plan ("relative" or "absolute") the target
+  starts with prompts.plan_answer at frame t: where the named block and the goal are.
 - instruction: (first, last) frame of a solved episode -> its instruction.
 - position: frames (t-1, t) of any episode -> position_answer(effector at t).
 - timesteps: frames (t, t+g) of one episode, g uniform in 1..min(MAX_TIMESTEPS, T) -> "g".
@@ -249,7 +249,7 @@ class CotrainLoader:
 
     def __init__(self, data_dir: str | Path | list[str | Path], weights: dict[str, float], batch_size: int, seed: int,
                  split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, history: bool = True,
-                 plan: bool = False, *,
+                 plan: str = "", *,
                  pool_shards: int = 8, reuse: float = 4.0, skip_corrupt: bool = False, prefetch: bool = True):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: expected one of {SPLITS}")
@@ -271,7 +271,9 @@ class CotrainLoader:
             raise ValueError(f"datasets {[str(r) for r in self.roots]} have different frame sizes {sorted(sizes)}")
         self.weights, self.batch_size, self.seed, self.split = w, int(batch_size), int(seed), split
         self.chunk, self.effector_in_prompt, self.history = int(chunk), bool(effector_in_prompt), bool(history)
-        self.plan = bool(plan)
+        if plan not in prompts.PLANS:
+            raise ValueError(f"unknown plan {plan!r}: expected one of {prompts.PLANS}")
+        self.plan = plan
         self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
         self.hw = sizes.pop()
         self.shards = [(d, k) for d in range(len(self.roots)) for k in self._check_shards(d)]
@@ -405,7 +407,7 @@ class CotrainLoader:
                 eff_t = pool.effector[fb].astype(np.float64)
                 block = pool.obj_xy[fb, pool.ep_block[ep]].astype(np.float64)
                 block = eff_t if np.isnan(block[0]) else block  # fell (a relabelled episode)
-                answer = f"{prompts.plan_answer(block, pool.goal_xy[fb].astype(np.float64), eff_t)} {answer}"
+                answer = f"{prompts.plan_answer(block, pool.goal_xy[fb].astype(np.float64), eff_t, self.plan)} {answer}"
             return prompts.action_prompt(instr, eff), answer
         if name == "instruction":
             return prompts.instruction_prompt(), instr
@@ -457,7 +459,7 @@ class CotrainLoader:
                 "seed": self.seed, "split": self.split, "chunk": self.chunk,
                 "effector_in_prompt": self.effector_in_prompt, "history": self.history, "pool_shards": self.pool_shards,
                 "reuse": self.reuse, "shards": [list(s) for s in self.shards],
-                **({"plan": True} if self.plan else {})}  # absent when off: older states restore
+                **({"plan": self.plan} if self.plan else {})}  # absent when off: older states restore
 
     def state(self) -> dict:
         """The stream position as JSON-able data (taken between batches)."""

@@ -22,11 +22,12 @@ the arm, in REL_UNIT steps clipped to [-10, 10] (the action's integer tokens): t
 subtraction that turns "where is the block" and "where is the arm" into an action.
 
 With the plan option (model.vla.VLAConfig.plan), the action target starts with a chain of thought
-in RT-2's plan-then-act form (its section 4.4): the named block's offset from the arm, then the
-goal's offset from the block (tasks.goal_point), each as relative_answer integers, then the
-action: `bR bC gR gC X Y`. These are the quantities a policy on the true state acts on
-(model/state_bc.py); the model writes them first, so that the action is conditioned on which
-block and which goal it found. `action_part` keeps the action.
+in RT-2's plan-then-act form (its section 4.4), four integers, then the action:
+`bR bC gR gC X Y`. plan="relative": the named block's offset from the arm, then the goal's
+offset from the block (tasks.goal_point), as relative_answer integers; these are what a policy on
+the true state acts on (model/state_bc.py). plan="absolute": the block's and the goal's grid
+cells, as position_answer (the locate task's answers). The model writes them first, so that the
+action is conditioned on which block and which goal it found. `action_part` keeps the action.
 
 With the effector option, the action prompt carries the arm's grid cell as integers:
 `Q: the arm is at R C. what action should the robot take to <instr>? A:`.
@@ -48,7 +49,8 @@ POS_GRID = 50  # cells per board axis for the arm-position answer: 9 mm x 12 mm 
 MAX_TIMESTEPS = 40  # the timesteps task draws gaps of 1..MAX_TIMESTEPS steps
 YES, NO = "yes", "no"
 REL_UNIT = 0.03  # metres per step of the relative task's offsets: +-10 steps span +-30 cm
-PLAN_INTS = 4  # integers the plan option writes before the action: block - arm, goal - block
+PLAN_INTS = 4  # integers the plan option writes before the action: the block, then the goal
+PLANS = ("", "relative", "absolute")  # the plan option's values; "" is off
 
 
 def position_cell(xy: np.ndarray) -> tuple[int, int]:
@@ -90,13 +92,23 @@ def relative_answer(xy: np.ndarray, effector: np.ndarray) -> str:
     return f"{int(d[0])} {int(d[1])}"
 
 
-def plan_answer(block: np.ndarray, goal: np.ndarray, effector: np.ndarray) -> str:
-    """The plan option's chain of thought: block (2,), goal (2,), arm (2,) metres -> "bR bC gR gC",
-    relative_answer(block, arm) then relative_answer(goal, block)."""
-    return f"{relative_answer(block, effector)} {relative_answer(goal, block)}"
+def plan_answer(block: np.ndarray, goal: np.ndarray, effector: np.ndarray, plan: str = "relative") -> str:
+    """The plan option's chain of thought: block (2,), goal (2,), arm (2,) metres -> "bR bC gR gC".
+    relative: relative_answer(block, arm) then relative_answer(goal, block); absolute:
+    position_answer(block) then position_answer(goal)."""
+    if plan == "relative":
+        return f"{relative_answer(block, effector)} {relative_answer(goal, block)}"
+    if plan == "absolute":
+        return f"{position_answer(block)} {position_answer(goal)}"
+    raise ValueError(f"unknown plan {plan!r}: expected 'relative' or 'absolute'")
 
 
-def action_part(answer: str, plan: bool) -> str:
+def plan_values(plan: str) -> tuple[int, ...]:
+    """The integers a plan may contain: the action range (relative) or the grid (absolute)."""
+    return tuple(codec.VALUES) if plan == "relative" else tuple(range(POS_GRID))
+
+
+def action_part(answer: str, plan: str) -> str:
     """An action-task answer -> its "X Y ..." actions: drops the plan's PLAN_INTS leading integers."""
     if not plan:
         return answer

@@ -6,8 +6,8 @@ masked as keys and text positions count valid tokens only, so the result equals 
 uncached forward pass (`greedy_uncached`, the reference the tests compare against).
 
 Constraint (RT-2's): for an action prompt (data.prompts.is_action_prompt) the first n =
-`answer_ints(cfg)` steps (2k, plus the plan's 4 with cfg.plan) may only emit the integer tokens
--10..10 and step n only <eos>, so every action output parses with langtable.codec.parse (after
+`len(answer_slots(tok, cfg))` steps may only emit integer tokens (a plan's 4, with cfg.plan:
+its data.prompts.plan_values; then the 2k actions' -10..10) and step n only <eos>, so every action output parses with langtable.codec.parse (after
 data.prompts.action_part), trained or not. Masking the other logits to -inf is the
 whole mechanism. Other prompts decode the full vocabulary (never <pad>, <bos> or <unk>).
 """
@@ -41,22 +41,23 @@ def encode_prompts(tok: Tokenizer, texts: list[str], length: int | None = None):
     return out, lens, is_action
 
 
-def answer_ints(cfg: VLAConfig) -> int:
-    """Integers in an action answer: 2 per chunked action, plus the plan's with cfg.plan."""
-    return 2 * cfg.chunk + (prompts_lib.PLAN_INTS if cfg.plan else 0)
+def answer_slots(tok: Tokenizer, cfg: VLAConfig) -> list[np.ndarray]:
+    """The token ids allowed at each integer of an action answer: the plan's, then 2k actions'."""
+    plan = [tok.int_ids(prompts_lib.plan_values(cfg.plan))] * prompts_lib.PLAN_INTS if cfg.plan else []
+    return plan + [tok.action_ids] * (2 * cfg.chunk)
 
 
-def allowed_tokens(tok: Tokenizer, ints: int, steps: int) -> np.ndarray:
-    """(2, steps, V) bool: row 0 free text, row 1 the action grammar (`ints` integers, then eos)."""
+def allowed_tokens(tok: Tokenizer, slots: list[np.ndarray], steps: int) -> np.ndarray:
+    """(2, steps, V) bool: row 0 free text, row 1 the action grammar (the slots' integers, then eos)."""
     v = len(tok)
     free = np.ones(v, bool)
     free[[PAD_ID, BOS_ID, UNK_ID]] = False
     table = np.zeros((2, steps, v), bool)
     table[0] = free
     for t in range(steps):
-        if t < ints:
-            table[1, t, tok.action_ids] = True
-        elif t == ints:
+        if t < len(slots):
+            table[1, t, slots[t]] = True
+        elif t == len(slots):
             table[1, t, EOS_ID] = True
         else:
             table[1, t, PAD_ID] = True
@@ -147,8 +148,9 @@ class Decoder:
         self.params, self.cfg, self.tok = params, cfg, tok
         self.max_new = max_new
         self.prompt_len = prompt_len  # fixed padding avoids recompiling per batch
-        self.ints = answer_ints(cfg)
-        self.allowed = jnp.asarray(allowed_tokens(tok, self.ints, max(max_new, self.ints + 1)))
+        slots = answer_slots(tok, cfg)
+        self.ints = len(slots)
+        self.allowed = jnp.asarray(allowed_tokens(tok, slots, max(max_new, self.ints + 1)))
 
     def ids(self, frames, texts: list[str]) -> np.ndarray:
         prompt, lens, is_action = encode_prompts(self.tok, texts, self.prompt_len)

@@ -94,7 +94,11 @@ class Tokenizer:
         if missing:
             raise ValueError(f"tokenizer vocabulary lacks fallback characters {missing[:5]}")
         # The action grammar: the token of each value -10..10, in order.
-        self.action_ids = np.array([self.ids[SPACE + str(v)] for v in codec.VALUES], np.int32)
+        self.action_ids = self.int_ids(codec.VALUES)
+
+    def int_ids(self, values) -> np.ndarray:
+        """int32 ids of these integers' tokens (each is one token; KeyError names a missing one)."""
+        return np.array([self.ids[SPACE + str(int(v))] for v in values], np.int32)
 
     @classmethod
     def build(cls, texts: Iterable[str] | None = None) -> Tokenizer:

@@ -210,7 +210,7 @@ def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str
                 exact, l1 = _action_scores([answers[i]], [raw["target"][i]], cfg)
                 a["exact"] += exact
                 a["l1_bins"] += l1
-                if cfg.plan:  # how well it found the block and the goal, in REL_UNIT steps
+                if cfg.plan:  # how well it found the block and the goal (REL_UNIT steps or cells)
                     got, want = (np.array(s.split(" ")[:prompts.PLAN_INTS], np.int64)
                                  for s in (answers[i], raw["target"][i]))
                     a["plan_l1"].append(float(np.abs(got - want).mean()))

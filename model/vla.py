@@ -77,10 +77,11 @@ class VLAConfig:
     # on the first shipped policy (history on): its answers matched the previous step's label
     # (L1 0.95 bins) twice as well as the current one (1.90). True for checkpoints without it.
     history: bool = True
-    # The action target starts with a plan, "bR bC gR gC" (data.prompts.plan_answer: the named
-    # block from the arm, the goal from the block), then the action: a chain of thought that
-    # makes the model name the state a privileged-state policy acts on before it acts.
-    plan: bool = False
+    # "relative" or "absolute": the action target starts with a plan, "bR bC gR gC"
+    # (data.prompts.plan_answer: where the named block and the goal are), then the action: a
+    # chain of thought that makes the model name the state a privileged-state policy acts on
+    # before it acts. "" (off) for checkpoints without it.
+    plan: str = ""
 
     def __post_init__(self):
         h, w = self.image_size
@@ -97,6 +98,8 @@ class VLAConfig:
             raise ValueError(f"token grid {g} is not a multiple of token_merge {self.token_merge}")
         if self.width % self.heads or self.img_width % self.img_heads:
             raise ValueError("widths must be divisible by their head counts")
+        if self.plan not in ("", "relative", "absolute"):  # data.prompts.PLANS
+            raise ValueError(f"plan must be '', 'relative' or 'absolute', got {self.plan!r}")
         if not 1 <= self.execute <= self.chunk:
             raise ValueError(f"execute must lie in [1, chunk={self.chunk}], got {self.execute}")
 

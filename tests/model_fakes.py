@@ -14,12 +14,13 @@ from langtable import codec
 INSTR = ("push the red moon to the blue cube", "move the green star to the top left corner")
 
 
-def examples(chunk: int = 1, effector: bool = False, h: int = 96, w: int = 128, plan: bool = False):
+def examples(chunk: int = 1, effector: bool = False, h: int = 96, w: int = 128, plan: str = ""):
     rng = np.random.default_rng(0)
     eff = np.array([0.3, 0.1]) if effector else None
     acts = [codec.format_bins(rng.integers(-10, 11, size=(chunk, 2))) for _ in range(3)]
-    if plan:  # any "bR bC gR gC": the plan's integers share the action's range
-        acts = [f"{codec.format_bins(rng.integers(-10, 11, size=(2, 2)))} {a}" for a in acts]
+    if plan:  # any "bR bC gR gC" of the plan's integers
+        vals = np.array(prompts.plan_values(plan))
+        acts = [" ".join(map(str, rng.choice(vals, 4))) + f" {a}" for a in acts]
     rows = [
         ("action", prompts.action_prompt(INSTR[0], eff), acts[0]),
         ("action", prompts.action_prompt(INSTR[1], eff), acts[1]),
@@ -39,7 +40,7 @@ def examples(chunk: int = 1, effector: bool = False, h: int = 96, w: int = 128, 
 
 class FakeLoader:
     def __init__(self, batch_size: int = 8, seed: int = 0, chunk: int = 1, effector: bool = False,
-                 plan: bool = False):
+                 plan: str = ""):
         self.rows, self.frames = examples(chunk, effector, plan=plan)
         self.batch_size, self.seed, self.n = batch_size, seed, 0
 

@@ -13,6 +13,7 @@ from data.loader import CotrainLoader, is_val
 from langtable import codec
 from langtable.objects import ALL_OBJECTS
 from langtable.tasks import Task, goal_point
+from model.vla import preset
 
 ALL = {t: 1.0 for t in prompts.TASKS}
 
@@ -232,9 +233,10 @@ def test_relative_answer_is_the_clipped_offset_in_units():
     assert prompts.relative_answer(arm, arm) == "0 0"
 
 
-def test_plan_targets_name_the_block_and_the_goal_before_the_action(ds):
+@pytest.mark.parametrize("plan", ["relative", "absolute"])
+def test_plan_targets_name_the_block_and_the_goal_before_the_action(ds, plan):
     eps = _episodes()
-    loader = CotrainLoader(ds, {"action": 1.0}, batch_size=64, seed=2, history=False, plan=True, prefetch=False)
+    loader = CotrainLoader(ds, {"action": 1.0}, batch_size=64, seed=2, history=False, plan=plan, prefetch=False)
     b = next(loader)
     families = set()
     for f, p, y in zip(b["frames"], b["prompt"], b["target"], strict=True):
@@ -245,17 +247,21 @@ def test_plan_targets_name_the_block_and_the_goal_before_the_action(ds):
         xy = ep.poses[t, :, :2].astype(np.float64)
         block = xy[ep.names.index(task.block)]
         goal = goal_point(task, dict(zip(ep.names, xy, strict=True)))  # block2block: the target now
-        assert y.startswith(prompts.plan_answer(block, goal, ep.effector[t].astype(np.float64)) + " ")
-        np.testing.assert_array_equal(codec.parse(prompts.action_part(y, plan=True)), ep.action[t])
+        assert y.startswith(prompts.plan_answer(block, goal, ep.effector[t].astype(np.float64), plan) + " ")
+        np.testing.assert_array_equal(codec.parse(prompts.action_part(y, plan)), ep.action[t])
     assert families == {"block2block", "separate"}
-    assert loader.state()["config"]["plan"] is True
+    assert loader.state()["config"]["plan"] == plan
     assert "plan" not in CotrainLoader(ds, {"action": 1.0}, batch_size=8, seed=2, prefetch=False).state()["config"]
 
 
 def test_action_part_drops_the_plan_and_names_a_short_answer():
-    assert prompts.action_part("1 -2 3 4 5 -6", plan=True) == "5 -6"
-    assert prompts.action_part("5 -6", plan=False) == "5 -6"
+    assert prompts.action_part("1 -2 3 4 5 -6", "relative") == "5 -6"
+    assert prompts.action_part("5 -6", "") == "5 -6"
     with pytest.raises(ValueError, match="fewer than the 4 plan integers"):
-        prompts.action_part("1 2", plan=True)
+        prompts.action_part("1 2", "absolute")
     with pytest.raises(ValueError, match="malformed action"):  # a double space still fails to parse
-        codec.parse(prompts.action_part("1 2 3 4 5  6", plan=True))
+        codec.parse(prompts.action_part("1 2 3 4 5  6", "relative"))
+    with pytest.raises(ValueError, match="unknown plan 'polar'"):
+        prompts.plan_answer(np.zeros(2), np.zeros(2), np.zeros(2), "polar")
+    with pytest.raises(ValueError, match="plan must be"):
+        preset("tiny", plan="yes")

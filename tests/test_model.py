@@ -12,7 +12,7 @@ from langtable import codec
 from model.decode import (
     Decoder,
     allowed_tokens,
-    answer_ints,
+    answer_slots,
     encode_prompts,
     greedy,
     greedy_uncached,
@@ -140,7 +140,7 @@ def test_cached_decode_equals_uncached(tok, variant):
     frames = jnp.asarray(rng.integers(0, 256, (4, 2, 96, 128, 3), dtype=np.uint8))
     prompt, lens, is_action = encode_prompts(tok, texts, 28)
     steps = 7
-    allowed = jnp.asarray(allowed_tokens(tok, answer_ints(cfg), steps))
+    allowed = jnp.asarray(allowed_tokens(tok, answer_slots(tok, cfg), steps))
     args = (params, cfg, allowed, frames, jnp.asarray(prompt), jnp.asarray(lens),
             jnp.asarray(is_action), steps)
     cached = np.asarray(greedy(*args))
@@ -165,7 +165,7 @@ def test_fused_frames_one_token_set_that_sees_both_frames(tok):
     assert not np.allclose(out, swapped)  # the order of the frames (motion) is visible
 
 
-@pytest.mark.parametrize("chunk,plan", [(1, False), (4, False), (1, True)])
+@pytest.mark.parametrize("chunk,plan", [(1, ""), (4, ""), (1, "relative"), (2, "absolute")])
 def test_constrained_decoding_always_parses(tok, chunk, plan):
     """Untrained (random) weights: every action answer still parses; other tasks are free."""
     rng = np.random.default_rng(chunk)
@@ -179,7 +179,10 @@ def test_constrained_decoding_always_parses(tok, chunk, plan):
         dec = Decoder(_noisy_params(cfg, seed), cfg, tok, max_new=10, prompt_len=40)
         answers = dec(frames, texts)
         for answer in answers[:3]:
-            assert len(answer.split(" ")) == answer_ints(cfg)
+            words = answer.split(" ")
+            assert len(words) == len(answer_slots(tok, cfg))
+            if plan:  # the plan's integers come from its own range
+                assert {int(w) for w in words[:4]} <= set(prompts.plan_values(plan))
             assert codec.parse(prompts.action_part(answer, plan), chunk).size == 2 * chunk
         free.add(answers[3])
     assert not all(_parses(a, chunk) for a in free)  # the constraint, not luck, made them parse

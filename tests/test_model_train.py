@@ -290,19 +290,19 @@ def test_init_from_starts_a_new_run_from_parameters(run, tmp_path, tok):
 
 
 def test_plan_run_scores_the_action_and_the_plan_apart(tmp_path, tok):
-    """plan=True: held-out L1 is over the action part only, plan_l1 over the 4 plan integers."""
+    """With a plan, held-out L1 is over the action part only, plan_l1 over the 4 plan integers."""
     def make(split, seed):
-        return FakeLoader(8, seed, plan=True)
-    res = train(preset("tiny", plan=True), dataclasses.replace(TCFG, steps=4, eval_every=4), tmp_path,
+        return FakeLoader(8, seed, plan="absolute")
+    res = train(preset("tiny", plan="absolute"), dataclasses.replace(TCFG, steps=4, eval_every=4), tmp_path,
                 make, tok=tok, progress=False)
     act = res["val"]["action"]
-    assert 0 <= act["l1_bins"] <= 20 and 0 <= act["plan_l1"] <= 20
+    assert 0 <= act["l1_bins"] <= 20 and 0 <= act["plan_l1"] < prompts.POS_GRID
     pol = load_policy(tmp_path)
-    assert pol.cfg.plan
+    assert pol.cfg.plan == "absolute"
 
     class Fixed:  # the decoder's answers, as the grammar shapes them: the plan, then the action
         def __call__(self, frames, texts):
-            return ["1 2 -3 4 5 -6"] * len(texts)
+            return ["11 2 30 4 5 -6"] * len(texts)
     pol.decoder = Fixed()
     pol.reset(1)
     obs = {"rgb": np.zeros((1, 96, 128, 3), np.uint8), "effector": np.full((1, 2), 0.3),
