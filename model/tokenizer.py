@@ -80,6 +80,12 @@ def default_corpus() -> list[str]:
     return texts
 
 
+def integer_layout() -> tuple[int, tuple[int, ...]]:
+    """Where Tokenizer.build puts the integer tokens: (id of the first, the integers in id order).
+    The model's numeric embedding (model.vla.integer_features) reads token values from it."""
+    return len(SPECIALS), prompts.answer_integers()
+
+
 class Tokenizer:
     """Maps text <-> int32 ids. ids: 0 pad, 1 bos, 2 eos, 3 unk, then integers, words, chars."""
 
@@ -104,7 +110,7 @@ class Tokenizer:
     def build(cls, texts: Iterable[str] | None = None) -> Tokenizer:
         """Vocabulary from texts (default: `default_corpus()`), integers and fallback characters."""
         texts = default_corpus() if texts is None else list(texts)
-        ints = [SPACE + str(v) for v in prompts.answer_integers()]
+        ints = [SPACE + str(v) for v in integer_layout()[1]]
         words = sorted({w for t in texts for w in _words_of(t)} - {p[1:] for p in ints})
         pieces = list(SPECIALS) + ints + [SPACE + w for w in words]
         pieces += [c for c in (SPACE, *CHARS) if c not in pieces]

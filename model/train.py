@@ -42,6 +42,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -267,6 +268,11 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
+# Parameters that an option adds (VLAConfig.num_embed) and that may start from their init when
+# --init-from's source lacks them; any other mismatch is an error (a new layer is not a fit).
+OPTION_PARAMS = {"['num_proj']"}
+
+
 def _shapes(tree) -> dict[str, tuple[int, ...]]:
     return {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
@@ -283,16 +289,24 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     if init_from is not None and not (Path(out) / "config.json").exists():
         init_params_from, cfg_init, tok = ckpt_lib.load(init_from)
         # Only the parameters must fit: options that leave them alone (history, chunk,
-        # effector_in_prompt) may change between a run and the one it starts.
-        want = param_shapes(cfg.replace(vocab_size=len(tok)))
-        if _shapes(init_params_from) != _shapes(want):
+        # effector_in_prompt, plan) may change between a run and the one it starts, and
+        # parameters the source lacks (num_embed's projection) start from their init.
+        theirs_p = _shapes(init_params_from)
+        want = _shapes(param_shapes(cfg.replace(vocab_size=len(tok))))
+        fresh = sorted(set(want) - set(theirs_p))
+        if any(want.get(k) != v for k, v in theirs_p.items()) or not set(fresh) <= OPTION_PARAMS:
             theirs, ours = cfg_init.to_dict(), cfg.to_dict()
             diff = {k: (v, ours[k]) for k, v in theirs.items() if k != "vocab_size" and ours[k] != v}
             raise ValueError(f"--init-from {init_from}: its parameters do not fit the requested model "
                              f"(config fields that differ, theirs vs requested: {diff})")
+        if fresh:
+            base = flax.traverse_util.flatten_dict(init_params(cfg.replace(vocab_size=len(tok)), tcfg.seed))
+            base.update(flax.traverse_util.flatten_dict(init_params_from))
+            init_params_from = flax.traverse_util.unflatten_dict(base)
         is_run = (Path(init_from) / "ckpt").is_dir()  # a run folder: its latest step was loaded
         origin = {"path": str(init_from),
-                  "step": ckpt_lib.Checkpointer(init_from).latest_step() if is_run else None}
+                  "step": ckpt_lib.Checkpointer(init_from).latest_step() if is_run else None,
+                  **({"fresh": fresh} if fresh else {})}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     conf_path = out / "config.json"

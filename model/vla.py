@@ -82,6 +82,11 @@ class VLAConfig:
     # chain of thought that makes the model name the state a privileged-state policy acts on
     # before it acts. "" (off) for checkpoints without it.
     plan: str = ""
+    # Integer tokens' embeddings (tied: inputs and output logits) gain a learned projection of
+    # fixed features of their value (integer_features): "7" starts next to "6", so arithmetic
+    # on plan and action tokens need not be learned from 60 unrelated vectors. The projection
+    # starts at zero, so a run started from a checkpoint without it begins where that one was.
+    num_embed: bool = False
 
     def __post_init__(self):
         h, w = self.image_size
@@ -289,6 +294,22 @@ class ImageEncoder(nn.Module):
         return x.reshape(b, f * cfg.tokens_per_frame, cfg.width)
 
 
+NUM_PERIODS = (4, 8, 16, 32, 64)  # integer_features' sine/cosine periods, in integer steps
+
+
+def integer_features(vocab_size: int) -> np.ndarray:
+    """(vocab_size, 1 + 2 * len(NUM_PERIODS)) float32: for each integer token (the tokenizer's
+    integer_layout) its value / 10 and sin, cos of 2 pi value / period; zeros for other tokens."""
+    from model.tokenizer import integer_layout
+
+    first, values = integer_layout()
+    v = np.asarray(values, np.float64)[:, None]
+    ang = 2 * np.pi * v / np.asarray(NUM_PERIODS, np.float64)
+    out = np.zeros((vocab_size, 1 + 2 * len(NUM_PERIODS)), np.float32)
+    out[first:first + len(values)] = np.concatenate([v / 10, np.sin(ang), np.cos(ang)], axis=1)
+    return out
+
+
 class VLA(nn.Module):
     """The model. Methods: __call__ (training / uncached forward), prefill and step (decoding)."""
 
@@ -304,9 +325,23 @@ class VLA(nn.Module):
         self.text_pos = self.param("text_pos", nn.initializers.normal(std), (cfg.max_text_len, cfg.width))
         self.blocks = [Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)]
         self.ln_f = nn.LayerNorm()
+        if cfg.num_embed:
+            self.num_proj = self.param("num_proj", nn.initializers.zeros,
+                                       (1 + 2 * len(NUM_PERIODS), cfg.width))
+
+    def _table(self):
+        """The tied token embedding (V, width): learned rows, plus the numeric part."""
+        e = self.embed.embedding
+        if self.cfg.num_embed:
+            e = e + jnp.asarray(integer_features(self.cfg.vocab_size)) @ self.num_proj
+        return e
+
+    def _logits(self, h):
+        return h @ self._table().T if self.cfg.num_embed else self.embed.attend(h)
 
     def _text(self, tokens, pos):
-        x = self.embed(tokens) + jnp.take(self.text_pos, pos, axis=0)
+        tok = jnp.take(self._table(), tokens, axis=0) if self.cfg.num_embed else self.embed(tokens)
+        x = tok + jnp.take(self.text_pos, pos, axis=0)
         return x * math.sqrt(self.cfg.width) if self.cfg.scaled_embed else x
 
     def _run(self, frames, tokens, pos, mask_ar, valid):
@@ -325,7 +360,7 @@ class VLA(nn.Module):
     def __call__(self, frames, tokens, pos, mask_ar, valid):
         """frames uint8 (B, F, H, W, 3); tokens, pos, mask_ar, valid (B, L) -> logits (B, L, V)."""
         h, _ = self._run(frames, tokens, pos, mask_ar, valid)
-        return self.embed.attend(self.ln_f(h))
+        return self._logits(self.ln_f(h))
 
     def prefill(self, frames, tokens, pos, mask_ar, valid, cache_len: int):
         """Run the prefix; -> last-position logits (B, V) and per-layer (k, v) caches of
@@ -334,7 +369,7 @@ class VLA(nn.Module):
         s0 = kvs[0][0].shape[1]
         pad = [(0, 0), (0, cache_len - s0), (0, 0), (0, 0)]
         caches = [(jnp.pad(k, pad), jnp.pad(v, pad)) for k, v in kvs]
-        return self.embed.attend(self.ln_f(h[:, -1])), caches
+        return self._logits(self.ln_f(h[:, -1])), caches
 
     def step(self, token, pos, caches, key_valid, index):
         """One autoregressive token: token, pos (B,) int; key_valid (B, cache_len) bool with
@@ -345,7 +380,7 @@ class VLA(nn.Module):
         for blk, cache in zip(self.blocks, caches, strict=True):
             x, kv = blk(x, mask, cache=cache, index=index)
             new.append(kv)
-        return self.embed.attend(self.ln_f(x[:, 0])), new
+        return self._logits(self.ln_f(x[:, 0])), new
 
 
 def _init_fn(cfg: VLAConfig, key) -> dict:

@@ -129,7 +129,8 @@ def test_sincos_posemb_tells_every_cell_apart():
         sincos_2d(6, 8, 30)
 
 
-@pytest.mark.parametrize("variant", [{}, {"fuse_frames": True, "posemb": "sincos", "scaled_embed": True}])
+@pytest.mark.parametrize("variant", [{}, {"fuse_frames": True, "posemb": "sincos", "scaled_embed": True},
+                                     {"num_embed": True, "plan": "absolute"}])
 def test_cached_decode_equals_uncached(tok, variant):
     cfg = preset("tiny", vocab_size=len(tok), chunk=2, **variant)
     params = _noisy_params(cfg)
@@ -139,7 +140,8 @@ def test_cached_decode_equals_uncached(tok, variant):
              prompts.action_prompt("slide the star up", np.array([0.4, 0.1]))]
     frames = jnp.asarray(rng.integers(0, 256, (4, 2, 96, 128, 3), dtype=np.uint8))
     prompt, lens, is_action = encode_prompts(tok, texts, 28)
-    steps = 7
+    ints = len(answer_slots(tok, cfg))
+    steps = ints + 3
     allowed = jnp.asarray(allowed_tokens(tok, answer_slots(tok, cfg), steps))
     args = (params, cfg, allowed, frames, jnp.asarray(prompt), jnp.asarray(lens),
             jnp.asarray(is_action), steps)
@@ -147,7 +149,7 @@ def test_cached_decode_equals_uncached(tok, variant):
     ref = np.asarray(greedy_uncached(*args))
     np.testing.assert_array_equal(cached, ref)
     assert len(set(cached[1].tolist())) > 1  # the free-text rows made real choices
-    assert cached[0, 4] == EOS_ID and cached[0, 5] == PAD_ID  # 2k integers, <eos>, then pads
+    assert cached[0, ints] == EOS_ID and cached[0, ints + 1] == PAD_ID  # the integers, <eos>, then pads
 
 
 def test_fused_frames_one_token_set_that_sees_both_frames(tok):
@@ -194,3 +196,15 @@ def _parses(text, chunk):
         return True
     except ValueError:
         return False
+
+
+def test_integer_features_follow_the_tokenizer_layout(tok):
+    """integer_features reads token values from integer_layout: it must be where build put them."""
+    from model.tokenizer import integer_layout
+    from model.vla import integer_features
+    first, values = integer_layout()
+    np.testing.assert_array_equal(tok.int_ids(values), first + np.arange(len(values)))
+    f = integer_features(len(tok))
+    np.testing.assert_allclose(f[tok.int_ids([7, -3])][:, 0], [0.7, -0.3], rtol=1e-6)
+    assert not f[: first].any() and not f[first + len(values):].any()  # words carry no value
+    assert len({tuple(r) for r in f[first:first + len(values)]}) == len(values)  # all distinct

@@ -287,6 +287,13 @@ def test_init_from_starts_a_new_run_from_parameters(run, tmp_path, tok):
           tmp_path / "nohist", _factory(), progress=False, init_from=src)
     model = json.loads((tmp_path / "nohist" / "config.json").read_text())["model"]
     assert model["history"] is False and model["chunk"] == 2
+    # a parameter the source lacks starts from its init (num_embed's projection: zeros)
+    num = train(preset("tiny", num_embed=True), dataclasses.replace(TCFG, steps=0, eval_batches=0),
+                tmp_path / "num", _factory(), progress=False, init_from=src)
+    assert not np.any(np.asarray(num["params"]["num_proj"]))
+    np.testing.assert_array_equal(num["params"]["embed"]["embedding"], res["params"]["embed"]["embedding"])
+    conf = json.loads((tmp_path / "num" / "config.json").read_text())
+    assert conf["init_from"]["fresh"] == ["['num_proj']"]
 
 
 def test_plan_run_scores_the_action_and_the_plan_apart(tmp_path, tok):
