@@ -40,6 +40,7 @@ from __future__ import annotations
 import numpy as np
 
 from langtable import board, codec
+from langtable.tasks import Task, goal_point
 
 TASKS = ("action", "instruction", "position", "timesteps", "success", "locate", "relative")
 # RT-2 weights robot data at about half of each batch; the four other RT-2 tasks share the rest.
@@ -101,6 +102,13 @@ def plan_answer(block: np.ndarray, goal: np.ndarray, effector: np.ndarray, plan:
     if plan == "absolute":
         return f"{position_answer(block)} {position_answer(goal)}"
     raise ValueError(f"unknown plan {plan!r}: expected 'relative' or 'absolute'")
+
+
+def true_plan(task: Task, positions: dict[str, np.ndarray], effector: np.ndarray, plan: str) -> str:
+    """plan_answer of a scene: the task's named block (the arm when it fell) and its goal
+    (tasks.goal_point), as the loader writes it for a stored frame."""
+    block = np.asarray(positions.get(task.block, effector), np.float64)
+    return plan_answer(block, np.asarray(goal_point(task, positions), np.float64), np.asarray(effector, np.float64), plan)
 
 
 def plan_values(plan: str) -> tuple[int, ...]:

@@ -237,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--execute", type=int, default=None, metavar="N",
                    help="checkpoint policies: actions of each decoded chunk to run before asking again "
                         "(default: the checkpoint's own; 1..chunk)")
+    p.add_argument("--true-plan", action="store_true",
+                   help="checkpoints trained with a plan: hand the decoder the scene's true plan, so "
+                        "that it writes only the action (success given perfect perception)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -265,7 +268,8 @@ def policy_kwargs(args: argparse.Namespace) -> dict:
         return {"noise": args.oracle_noise, "seed": args.policy_seed}
     if args.policy == "random":
         return {"seed": args.policy_seed}
-    return {} if args.execute is None else {"execute": args.execute}
+    kw = {} if args.execute is None else {"execute": args.execute}
+    return {**kw, "true_plan": True} if args.true_plan else kw
 
 
 def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print) -> dict:

@@ -64,10 +64,12 @@ def allowed_tokens(tok: Tokenizer, slots: list[np.ndarray], steps: int) -> np.nd
     return table
 
 
-def _pick(logits, allowed_t, is_action, done):
-    """Greedy token under the per-example constraint; <pad> once a row has emitted <eos>."""
+def _pick(logits, allowed_t, is_action, done, forced_t):
+    """Greedy token under the per-example constraint, or the forced token where forced_t >= 0;
+    <pad> once a row has emitted <eos>."""
     allow = jnp.where(is_action[:, None], allowed_t[1], allowed_t[0])
     tok = jnp.argmax(jnp.where(allow, logits, -jnp.inf), axis=-1).astype(jnp.int32)
+    tok = jnp.where(forced_t >= 0, forced_t, tok)
     tok = jnp.where(done, PAD_ID, tok)
     return tok, done | (tok == EOS_ID)
 
@@ -83,21 +85,23 @@ def _prefix(prompt, lens):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "steps"))
-def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int):
+def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int, forced=None):
     """KV-cached greedy decode -> int32 (B, steps) tokens (<pad> after <eos>).
 
     frames uint8 (B, F, H, W, 3); prompt int32 (B, P); lens (B,); is_action bool (B,);
-    allowed (2, >=steps, V) from `allowed_tokens`.
+    allowed (2, >=steps, V) from `allowed_tokens`; forced int32 (B, steps) or None: a token id
+    to emit instead of choosing (a teacher-forced answer prefix), -1 where the model chooses.
     """
     model = VLA(cfg)
     b = prompt.shape[0]
+    forced = jnp.full((b, steps), -1, jnp.int32) if forced is None else forced
     tokens, pos, mask_ar, valid = _prefix(prompt, lens)
     s0 = cfg.image_tokens + tokens.shape[1]
     logits, caches = model.apply({"params": params}, frames, tokens, pos, mask_ar, valid,
                                  s0 + steps, method=VLA.prefill)
     key_valid = jnp.concatenate([jnp.ones((b, cfg.image_tokens), bool), valid,
                                  jnp.zeros((b, steps), bool)], axis=1)
-    tok, done = _pick(logits, allowed[:, 0], is_action, jnp.zeros(b, bool))
+    tok, done = _pick(logits, allowed[:, 0], is_action, jnp.zeros(b, bool), forced[:, 0])
     out = jnp.zeros((b, steps), jnp.int32).at[:, 0].set(tok)
 
     def body(t, carry):  # feed token t-1, pick token t
@@ -105,7 +109,7 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
         key_valid = key_valid.at[:, s0 + t - 1].set(True)
         logits, caches = model.apply({"params": params}, out[:, t - 1], lens + t, caches,
                                      key_valid, s0 + t - 1, method=VLA.step)
-        tok, done = _pick(logits, allowed[:, t], is_action, done)
+        tok, done = _pick(logits, allowed[:, t], is_action, done, forced[:, t])
         return out.at[:, t].set(tok), caches, key_valid, done
 
     out, *_ = jax.lax.fori_loop(1, steps, body, (out, caches, key_valid, done))
@@ -118,7 +122,8 @@ def _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, t):
     return jax.lax.dynamic_index_in_dim(logits, t, axis=1, keepdims=False)
 
 
-def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int):
+def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int,
+                    forced=None):
     """Reference decode without a cache: the full forward pass at every step, over the
     sequence [prompt padded; <bos>; generated so far; not-yet-valid slots]."""
     b, p = prompt.shape
@@ -129,10 +134,11 @@ def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_ac
     mask_ar = jnp.concatenate([mask_ar, jnp.ones_like(grow)], axis=1)
     valid = jnp.concatenate([valid, jnp.zeros((b, steps), bool)], axis=1)
     done = jnp.zeros(b, bool)
+    forced = jnp.full((b, steps), -1, jnp.int32) if forced is None else jnp.asarray(forced)
     out = []
     for t in range(steps):
         logits = _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, p + t)
-        tok, done = _pick(logits, allowed[:, t], jnp.asarray(is_action), done)
+        tok, done = _pick(logits, allowed[:, t], jnp.asarray(is_action), done, forced[:, t])
         out.append(tok)
         if t + 1 < steps:
             tokens = tokens.at[:, p + 1 + t].set(tok)
@@ -152,7 +158,8 @@ class Decoder:
         self.ints = len(slots)
         self.allowed = jnp.asarray(allowed_tokens(tok, slots, max(max_new, self.ints + 1)))
 
-    def ids(self, frames, texts: list[str]) -> np.ndarray:
+    def ids(self, frames, texts: list[str], forced: list[str] | None = None) -> np.ndarray:
+        """forced: per prompt, an answer prefix to emit as given (teacher forcing), or None."""
         prompt, lens, is_action = encode_prompts(self.tok, texts, self.prompt_len)
         # The grammar fixes an action answer's length: its integers, the forced eos left implied.
         steps = self.ints if is_action.all() else self.max_new
@@ -160,9 +167,15 @@ class Decoder:
             i = int(lens.argmax())
             raise ValueError(f"prompt of {lens[i]} tokens plus {steps} answer tokens exceeds "
                              f"max_text_len={self.cfg.max_text_len}: {texts[i]!r}")
+        force = np.full((len(texts), steps), -1, np.int32)
+        for i, prefix in enumerate(forced or []):
+            ids = self.tok.encode(prefix) if prefix else []
+            if len(ids) > steps:
+                raise ValueError(f"forced prefix {prefix!r} is longer than the {steps} answer tokens")
+            force[i, :len(ids)] = ids
         return np.asarray(greedy(self.params, self.cfg, self.allowed, jnp.asarray(frames),
                                  jnp.asarray(prompt), jnp.asarray(lens), jnp.asarray(is_action),
-                                 steps))
+                                 steps, jnp.asarray(force)))
 
-    def __call__(self, frames, texts: list[str]) -> list[str]:
-        return [self.tok.decode(row) for row in self.ids(frames, texts)]
+    def __call__(self, frames, texts: list[str], forced: list[str] | None = None) -> list[str]:
+        return [self.tok.decode(row) for row in self.ids(frames, texts, forced)]

@@ -22,6 +22,8 @@ import numpy as np
 
 from data import prompts
 from langtable import codec
+from langtable.env import positions
+from langtable.tasks import Task
 from model import checkpoint as ckpt_lib
 from model.decode import Decoder
 from model.tokenizer import Tokenizer
@@ -33,8 +35,14 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
 
 
 class VLAPolicy:
-    def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, prompt_len: int = PROMPT_LEN):
+    def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, prompt_len: int = PROMPT_LEN,
+                 true_plan: bool = False):
+        if true_plan and not cfg.plan:
+            raise ValueError("true_plan needs a checkpoint trained with a plan (VLAConfig.plan)")
         self.cfg, self.tok = cfg, tok
+        # A diagnostic: the decoder is handed the scene's true plan (from the env state) and
+        # writes only the action, so success measures the action given perfect perception.
+        self.true_plan = self.needs_states = bool(true_plan)
         self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len)
         self.reset(1)
 
@@ -64,8 +72,14 @@ class VLAPolicy:
                                for i in range(n)])
             texts = [prompts.action_prompt(instr[i], eff[i] if self.cfg.effector_in_prompt else None)
                      for i in range(n)]
+            forced = None
+            if self.true_plan:
+                if states is None:
+                    raise ValueError("true_plan needs the scene states (states=None given)")
+                forced = [prompts.true_plan(Task.from_dict(s["task"]), positions(s), s["effector"], self.cfg.plan)
+                          if s is not None else None for s in states]
             # Decode every env (one compiled batch shape); keep the answers of those that asked.
-            answers = self.decoder(frames, texts)
+            answers = self.decoder(frames, texts, forced)
             for i in need:
                 self.last_answers[i] = answers[i]
                 chunk = codec.decode(prompts.action_part(answers[i], self.cfg.plan), self.cfg.chunk).reshape(-1, 2)
@@ -76,11 +90,12 @@ class VLAPolicy:
         return np.stack([self.queue[i].pop(0) for i in range(n)]).astype(np.float64)
 
 
-def load_policy(path: str | Path, step: int | None = None, execute: int | None = None) -> VLAPolicy:
+def load_policy(path: str | Path, step: int | None = None, execute: int | None = None,
+                true_plan: bool = False) -> VLAPolicy:
     """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem.
     execute: actions of each decoded chunk to run before asking again (default: the
-    checkpoint's; at most its chunk)."""
+    checkpoint's; at most its chunk). true_plan: force the scene's true plan (a diagnostic)."""
     params, cfg, tok = ckpt_lib.load(path, step)
     if execute is not None:
         cfg = cfg.replace(execute=int(execute))  # VLAConfig checks 1 <= execute <= chunk
-    return VLAPolicy(params, cfg, tok)
+    return VLAPolicy(params, cfg, tok, true_plan=true_plan)

@@ -13,6 +13,11 @@ Features (`features`, 8 + 2 * NEIGHBOURS floats, metres x FEATURE_SCALE): the ar
 (centred on the board), its target minus its position, the named block minus the arm, the goal
 point (tasks.goal_point) minus the block, and the NEIGHBOURS objects nearest the block, relative
 to it (zeros past the last). Output: logits (2, 21) over codec bins; greedy.
+
+`--features plan_relative` / `plan_absolute` instead feed only the four integers of the VLA's
+plan option (data.prompts.plan_answer), / 10; plan_absolute adds the arm's grid cell (the VLA
+sees the arm). They measure whether a plan carries enough to act on: if the MLP succeeds from
+those integers, a plan model that fails knew where things were and still did not act on them.
 Saved as params.npz (arrays only, no pickle) + state_bc.json (config, data, held-out figures).
 """
 
@@ -32,13 +37,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from data import store
+from data import prompts, store
 from data.loader import is_val
 from langtable import board, codec
 from langtable.env import positions
 from langtable.tasks import Task, goal_point
 
 NEIGHBOURS = 7
+FEATURE_KINDS = ("full", "plan_relative", "plan_absolute")
 FEATURE_SCALE = 10.0  # metres -> about unit scale
 CONFIG_FILE, PARAMS_FILE = "state_bc.json", "params.npz"
 
@@ -51,26 +57,36 @@ class StateBCConfig:
     lr: float = 2e-3  # peak, cosine-decayed to 0 over `steps`
     weight_decay: float = 1e-4
     seed: int = 0
+    features: str = "full"  # FEATURE_KINDS
 
 
-def features(effector: np.ndarray, target: np.ndarray, pos: dict[str, np.ndarray], task: Task) -> np.ndarray:
+def features(effector: np.ndarray, target: np.ndarray, pos: dict[str, np.ndarray], task: Task,
+             kind: str = "full") -> np.ndarray:
     """float32 (8 + 2 * NEIGHBOURS,) from the arm (2,), its target (2,), the on-table object
-    centres {name: (2,)} (metres) and the task."""
+    centres {name: (2,)} (metres) and the task; (4,) for plan_relative, (6,) for plan_absolute."""
     p = pos.get(task.block, effector)  # the block fell: the episode is over anyway
     g = np.asarray(goal_point(task, pos), np.float64)
+    if kind != "full":
+        if kind not in FEATURE_KINDS:
+            raise ValueError(f"unknown state-BC features {kind!r}: expected one of {FEATURE_KINDS}")
+        plan = kind.removeprefix("plan_")
+        v = [int(x) for x in prompts.plan_answer(p, g, effector, plan).split(" ")]
+        if plan == "absolute":
+            v += list(prompts.position_cell(effector))
+        return np.asarray(v, np.float32) / 10.0
     near = sorted((n for n in pos if n != task.block), key=lambda n: float(np.linalg.norm(pos[n] - p)))
     rel = [pos[n] - p for n in near[:NEIGHBOURS]] + [np.zeros(2)] * max(NEIGHBOURS - len(near), 0)
     f = np.concatenate([effector - board.CENTER, target - effector, p - effector, g - p, *rel])
     return (f * FEATURE_SCALE).astype(np.float32)
 
 
-def state_features(state: dict) -> np.ndarray:
+def state_features(state: dict, kind: str = "full") -> np.ndarray:
     """features() of an env.get_state() dict."""
     return features(np.asarray(state["effector"], np.float64), np.asarray(state["effector_target"], np.float64),
-                    positions(state), Task.from_dict(state["task"]))
+                    positions(state), Task.from_dict(state["task"]), kind)
 
 
-def dataset_features(root: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def dataset_features(root: str | Path, kind: str = "full") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every step of the solved episodes of a dataset -> (X (N, D) float32, bins (N, 2) int64,
     is_val (N,) bool). Poses, arm and target come from the stored per-frame arrays."""
     man = store.load_manifest(root)
@@ -87,7 +103,7 @@ def dataset_features(root: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarr
                 xy = a["poses"][fa + t, :len(names), :2].astype(np.float64)
                 pos = {n: xy[i] for i, n in enumerate(names) if not np.isnan(xy[i, 0])}
                 xs.append(features(a["effector"][fa + t].astype(np.float64),
-                                   a["effector_target"][fa + t].astype(np.float64), pos, task))
+                                   a["effector_target"][fa + t].astype(np.float64), pos, task, kind))
             ys.append(a["action"][sa:sb].astype(np.int64))
             vs.append(np.full(sb - sa, is_val(m["index"])))
     if not xs:
@@ -170,6 +186,7 @@ class StateBCPolicy:
         except (OSError, ValueError, KeyError) as e:
             raise ValueError(f"{path}: not a readable state-BC policy ({type(e).__name__}: {e})") from e
         self.config = {"kind": "state_bc", **self.meta.get("config", {})}
+        self.kind = self.config.get("features", "full")  # saves before the option: full
 
     def reset(self, n: int) -> None:
         pass
@@ -178,7 +195,8 @@ class StateBCPolicy:
         if states is None:
             raise ValueError("the state-BC policy needs the scene states (states=None given)")
         dim = self.params[0][0].shape[0]
-        x = np.stack([state_features(s) if s is not None else np.zeros(dim, np.float32) for s in states])
+        x = np.stack([state_features(s, self.kind) if s is not None else np.zeros(dim, np.float32)
+                      for s in states])
         return codec.from_bins(predict(self.params, x))
 
 
@@ -188,11 +206,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="output folder (params.npz + state_bc.json)")
     p.add_argument("--steps", type=int, default=StateBCConfig.steps)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--features", default="full", choices=FEATURE_KINDS,
+                   help="full: the true state; plan_*: only the VLA plan option's integers")
     a = p.parse_args(argv)
-    cfg = StateBCConfig(steps=a.steps, seed=a.seed)
+    cfg = StateBCConfig(steps=a.steps, seed=a.seed, features=a.features)
     t0 = time.perf_counter()
     try:
-        x, bins, val = dataset_features(a.data)
+        x, bins, val = dataset_features(a.data, a.features)
     except (ValueError, OSError, RuntimeError) as e:
         p.error(str(e))
     print(f"{len(x)} steps ({val.sum()} held out) in {time.perf_counter() - t0:.0f} s")
@@ -206,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
                 "exact": float((pred == bins[val]).all(1).mean()), "steps": int(val.sum())}
     meta = {"config": dataclasses.asdict(cfg), "data": str(a.data),
             "data_fingerprint": store.load_manifest(a.data)["fingerprint"], "train_minutes": minutes,
-            "held_out": held, "features": features.__doc__.split("\n")[0]}
+            "held_out": held}
     save(a.out, params, meta)
     print(f"trained {cfg.steps} steps in {minutes:.1f} min; held out: {held}; wrote {a.out}")
     return 0

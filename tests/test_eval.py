@@ -250,3 +250,9 @@ def test_killed_run_resumes_to_the_same_results(tmp_path):
     assert run.main([*argv, "--out", str(tmp_path / "clean")]) == 0
     clean = json.loads((tmp_path / "clean" / "results.json").read_text())
     assert resumed["episodes"] == clean["episodes"]
+
+
+def test_true_plan_flag_reaches_the_checkpoint_policy():
+    args = run.build_parser().parse_args(["--policy", "ckpt", "--out", "x", "--true-plan", "--execute", "1"])
+    assert run.policy_kwargs(args) == {"execute": 1, "true_plan": True}
+    assert "true_plan" not in run.policy_kwargs(run.build_parser().parse_args(["--policy", "ckpt", "--out", "x"]))

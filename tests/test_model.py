@@ -208,3 +208,24 @@ def test_integer_features_follow_the_tokenizer_layout(tok):
     np.testing.assert_allclose(f[tok.int_ids([7, -3])][:, 0], [0.7, -0.3], rtol=1e-6)
     assert not f[: first].any() and not f[first + len(values):].any()  # words carry no value
     assert len({tuple(r) for r in f[first:first + len(values)]}) == len(values)  # all distinct
+
+
+def test_forced_prefix_is_emitted_and_the_rest_decoded(tok):
+    """Teacher forcing at decode time (eval --true-plan): the forced integers come out as given,
+    the action after them still obeys the grammar, and cached equals uncached."""
+    cfg = preset("tiny", vocab_size=len(tok), plan="relative")
+    params = _noisy_params(cfg)
+    dec = Decoder(params, cfg, tok, prompt_len=40)
+    frames = np.random.default_rng(0).integers(0, 256, (2, 2, 96, 128, 3), dtype=np.uint8)
+    texts = [prompts.action_prompt("push the red moon to the blue cube")] * 2
+    out = dec(frames, texts, forced=["3 -4 10 0", None])
+    assert out[0].startswith("3 -4 10 0 ") and len(out[0].split(" ")) == 6
+    assert codec.parse(prompts.action_part(out[1], "relative")).shape == (2,)
+    prompt, lens, is_action = encode_prompts(tok, texts, 40)
+    force = np.full((2, 6), -1, np.int32)
+    force[0, :4] = tok.encode("3 -4 10 0")
+    args = (params, cfg, dec.allowed, jnp.asarray(frames), jnp.asarray(prompt), jnp.asarray(lens),
+            jnp.asarray(is_action), 6, jnp.asarray(force))
+    np.testing.assert_array_equal(np.asarray(greedy(*args)), np.asarray(greedy_uncached(*args)))
+    with pytest.raises(ValueError, match="longer than the 6 answer tokens"):
+        dec(frames, texts, forced=["1 2 3 4 5 6 7", None])

@@ -315,3 +315,28 @@ def test_plan_run_scores_the_action_and_the_plan_apart(tmp_path, tok):
     obs = {"rgb": np.zeros((1, 96, 128, 3), np.uint8), "effector": np.full((1, 2), 0.3),
            "instruction": ["push the red moon to the blue cube"]}
     np.testing.assert_array_equal(pol(obs)[0], codec.decode("5 -6"))
+
+
+def test_true_plan_policy_hands_the_decoder_the_scene_plan(tok):
+    gym = pytest.importorskip("gymnasium")
+    import langtable  # noqa: F401  (registers the env id)
+    from langtable.env import positions
+    from langtable.tasks import Task
+
+    cfg = preset("tiny", vocab_size=len(tok), plan="relative")
+    params = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, np.float32), param_shapes(cfg))
+    with pytest.raises(ValueError, match="trained with a plan"):
+        VLAPolicy(params, cfg.replace(plan=""), tok, true_plan=True)
+    pol = VLAPolicy(params, cfg, tok, true_plan=True)
+    assert pol.needs_states
+    env = gym.make("langtable/LanguageTable-v0", task="block2block", blocks="block4", max_steps=5)
+    obs, _ = env.reset(seed=3)
+    pol.reset(1)
+    batch = {k: (obs[k][None] if k != "instruction" else [obs[k]]) for k in obs}
+    state = env.unwrapped.get_state()
+    pol(batch, [state])
+    want = prompts.true_plan(Task.from_dict(state["task"]), positions(state), state["effector"], "relative")
+    assert pol.last_answers[0].startswith(want + " ")
+    with pytest.raises(ValueError, match="needs the scene states"):
+        pol(batch, None)
+    env.close()

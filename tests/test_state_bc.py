@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from data import generate as gen
+from data import prompts
 from eval import policies
 from eval.rollout import EnvConfig, episode_specs, rollout
 from langtable import codec
@@ -63,3 +64,26 @@ def test_a_broken_save_is_a_clear_error(tmp_path):
     (tmp_path / state_bc.CONFIG_FILE).write_text("{}")
     with pytest.raises(ValueError, match="not a readable state-BC policy"):
         policies.make_policy(str(tmp_path))
+
+
+def test_plan_features_are_the_plan_integers(data, tmp_path):
+    task = Task(family="block2block", block="red_moon", instruction="push the red moon to the blue cube",
+                goal=(0.4, 0.1), target="blue_cube", target_start=(0.4, 0.1))
+    pos = {"red_moon": np.array([0.3, 0.0]), "blue_cube": np.array([0.4, 0.1])}
+    arm = np.array([0.36, -0.06])
+    rel = state_bc.features(arm, arm, pos, task, "plan_relative")
+    np.testing.assert_allclose(rel * 10, [-2, 2, 3, 3])  # block - arm, goal - block, in 3 cm steps
+    ab = state_bc.features(arm, arm, pos, task, "plan_absolute")
+    assert ab.shape == (6,)
+    want = prompts.plan_answer(pos["red_moon"], pos["blue_cube"], arm, "absolute").split(" ")
+    np.testing.assert_allclose(ab * 10, [*map(int, want), *prompts.position_cell(arm)])
+    with pytest.raises(ValueError, match="unknown state-BC features"):
+        state_bc.features(arm, arm, pos, task, "pixels")
+    x, bins, _ = state_bc.dataset_features(data, "plan_relative")
+    assert x.shape[1] == 4
+    cfg = state_bc.StateBCConfig(steps=50, batch=64, features="plan_relative")
+    state_bc.save(tmp_path / "p", state_bc.train(cfg, x, bins, log=None), {"config": {"features": "plan_relative"}})
+    pol = policies.make_policy(str(tmp_path / "p"))
+    res = list(rollout(pol, episode_specs(["separate"], 1, 1), EnvConfig(blocks="block4", max_steps=3, obs_size=(24, 32)),
+                       num_envs=1, progress=False))
+    assert pol.kind == "plan_relative" and len(res) == 1
