@@ -200,10 +200,10 @@ class _CountingDecoder:
     def __init__(self, inner):
         self.inner, self.calls = inner, 0
 
-    def __call__(self, frames, texts):
+    def __call__(self, frames, texts, forced=None):
         self.calls += 1
         self.frames = frames
-        return self.inner(frames, texts)
+        return self.inner(frames, texts, forced)
 
 
 def test_policy_chunks_and_previous_frame(tok):
@@ -308,7 +308,7 @@ def test_plan_run_scores_the_action_and_the_plan_apart(tmp_path, tok):
     assert pol.cfg.plan == "absolute"
 
     class Fixed:  # the decoder's answers, as the grammar shapes them: the plan, then the action
-        def __call__(self, frames, texts):
+        def __call__(self, frames, texts, forced=None):
             return ["11 2 30 4 5 -6"] * len(texts)
     pol.decoder = Fixed()
     pol.reset(1)
