@@ -208,8 +208,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--features", default="full", choices=FEATURE_KINDS,
                    help="full: the true state; plan_*: only the VLA plan option's integers")
+    p.add_argument("--hidden", default=",".join(map(str, StateBCConfig.hidden)),
+                   help="hidden widths, comma-separated (a capacity probe)")
     a = p.parse_args(argv)
-    cfg = StateBCConfig(steps=a.steps, seed=a.seed, features=a.features)
+    try:
+        hidden = tuple(int(h) for h in a.hidden.split(","))
+        if not hidden or min(hidden) < 1:
+            raise ValueError
+    except ValueError:
+        p.error(f"--hidden must be positive integers separated by commas, got {a.hidden!r}")
+    cfg = StateBCConfig(steps=a.steps, seed=a.seed, features=a.features, hidden=hidden)
     t0 = time.perf_counter()
     try:
         x, bins, val = dataset_features(a.data, a.features)

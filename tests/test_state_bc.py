@@ -87,3 +87,9 @@ def test_plan_features_are_the_plan_integers(data, tmp_path):
     res = list(rollout(pol, episode_specs(["separate"], 1, 1), EnvConfig(blocks="block4", max_steps=3, obs_size=(24, 32)),
                        num_envs=1, progress=False))
     assert pol.kind == "plan_relative" and len(res) == 1
+
+
+def test_hidden_widths_are_checked(capsys):
+    with pytest.raises(SystemExit):
+        state_bc.main(["--data", "x", "--out", "y", "--hidden", "64,zero"])
+    assert "--hidden must be positive integers" in capsys.readouterr().err
