@@ -12,6 +12,13 @@ oracle's labels, as L1 in bins per axis:
 - `without_history`: frames (t, t) against the label of step t;
 - `repeat_previous_label`, `answer_zero`: what answering the previous label, or "0 0", scores.
 
+For a checkpoint trained with a plan (model.vla.VLAConfig.plan), the decoder is also handed
+each step's true plan (data.prompts.true_plan of the stored scene, a forced answer prefix):
+
+- `true_plan`: the action written after the true plan, real frames;
+- `true_plan_blank_frames`: the same with all-zero frames. Near `answer_zero` or worse, the
+  action does not read the plan: it comes from the pixels alone.
+
 A policy that sees the previous frame and scores better against the previous label than the
 current one reads the last action off the motion between the frames and repeats it: the copycat
 shortcut (model.vla.VLAConfig.history). It looks good offline and drifts in closed loop.
@@ -29,20 +36,31 @@ import numpy as np
 from data import prompts, store
 from data.loader import is_val
 from langtable import codec
-from langtable.tasks import parse_families
+from langtable.tasks import Task, parse_families
 
 BATCH = 64  # one compiled decoder shape: episodes are cut into padded batches of this size
 
 
-def _answers(decoder, frames: np.ndarray, texts: list[str], cfg) -> np.ndarray:
-    """frames (n, 2, H, W, 3), n prompts -> bins (n, 2) of the first action of each answer."""
+def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[str] | None = None) -> np.ndarray:
+    """frames (n, 2, H, W, 3), n prompts (and forced answer prefixes) -> bins (n, 2) of the
+    first action of each answer."""
     out = []
     for a in range(0, len(texts), BATCH):
         f, t = frames[a:a + BATCH], texts[a:a + BATCH]
         pad = BATCH - len(t)
         f = np.concatenate([f, np.repeat(f[-1:], pad, 0)]) if pad else f
-        out += decoder(f, t + [t[-1]] * pad)[:len(t)]
+        if forced is None:
+            out += decoder(f, t + [t[-1]] * pad)[:len(t)]
+        else:
+            fo = forced[a:a + BATCH]
+            out += decoder(f, t + [t[-1]] * pad, fo + [fo[-1]] * pad)[:len(t)]
     return np.stack([codec.parse(prompts.action_part(s, cfg.plan), cfg.chunk).reshape(-1, 2)[0] for s in out])
+
+
+def _positions(ep: store.Episode, t: int) -> dict[str, np.ndarray]:
+    """The on-table object centres (metres) of a stored episode at frame t."""
+    xy = ep.poses[t, :len(ep.names), :2].astype(np.float64)
+    return {name: xy[i] for i, name in enumerate(ep.names) if not np.isnan(xy[i, 0])}
 
 
 def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]) -> dict:
@@ -50,7 +68,7 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
     cfg, dec = policy.cfg, policy.decoder
     man = store.load_manifest(data)
     err = {k: [] for k in ("as_trained", "vs_previous_label", "without_history", "repeat_previous_label",
-                           "answer_zero")}
+                           "answer_zero", *(("true_plan", "true_plan_blank_frames") if cfg.plan else ()))}
     used = 0
     for k in sorted(int(k) for k in man["shards"]):
         if used >= episodes:
@@ -77,6 +95,13 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
                                                   _answers(dec, np.stack([cur, cur], 1), texts, cfg)) - lab))
             err["repeat_previous_label"].append(np.abs(lab[:-1] - lab[1:]))
             err["answer_zero"].append(np.abs(lab))
+            if cfg.plan:
+                plans = [prompts.true_plan(Task.from_dict(meta["task"]), _positions(ep, t),
+                                           ep.effector[t].astype(np.float64), cfg.plan) for t in range(n)]
+                shown = np.stack([prev if cfg.history else cur, cur], 1)
+                err["true_plan"].append(np.abs(_answers(dec, shown, texts, cfg, plans) - lab))
+                err["true_plan_blank_frames"].append(
+                    np.abs(_answers(dec, np.zeros_like(shown), texts, cfg, plans) - lab))
             used += 1
     if used == 0:
         raise ValueError(f"{data}: no solved validation episodes of {list(families)}")

@@ -64,3 +64,35 @@ def test_only_solved_validation_episodes_of_the_families(ds):
     assert res["steps"] == sum(e.length for e in want)
     with pytest.raises(ValueError, match="no solved validation episodes"):
         offline.agreement(_policy(True), ds, 5, ("block2absolutelocation",))
+
+
+class PlanEchoDecoder:
+    """Ignores the frames; answers the forced plan, then its first two integers as the action."""
+
+    def __init__(self):
+        self.forced = []
+
+    def __call__(self, frames, texts, forced=None):
+        if forced is None:  # its own plan: nothing known
+            return ["0 0 0 0 0 0"] * len(texts)
+        assert len(forced) == len(texts)
+        self.forced += forced
+        return [f"{p} {' '.join(p.split(' ')[:2])}" for p in forced]
+
+
+def test_plan_checkpoints_are_handed_the_true_plan(ds):
+    from data import prompts
+    from langtable.tasks import Task
+
+    dec = PlanEchoDecoder()
+    pol = SimpleNamespace(cfg=preset("tiny", history=False, plan="relative"), decoder=dec)
+    res = offline.agreement(pol, ds, 3, ("block2block", "separate"))
+    assert res["true_plan"] == res["true_plan_blank_frames"]  # it never looked at the frames
+    assert res["as_trained"] == pytest.approx(res["answer_zero"])
+    eps = [e for e in (synthetic_episode(i) for i in range(200))
+           if is_val(e.index) and e.success and e.length >= 2][:3]
+    ep = eps[0]
+    xy = ep.poses[0, :, :2].astype(np.float64)
+    want = prompts.true_plan(Task.from_dict(ep.task), dict(zip(ep.names, xy, strict=True)),
+                             ep.effector[0].astype(np.float64), "relative")
+    assert dec.forced[0] == want
