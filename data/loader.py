@@ -48,7 +48,7 @@ import numpy as np
 from data import prompts, store
 from langtable import codec
 from langtable.objects import ALL_OBJECTS
-from langtable.tasks import Task, goal_point
+from langtable.tasks import Task
 
 VAL_EVERY = 20
 SPLITS = ("train", "val")
@@ -92,8 +92,8 @@ class Pool:
     instructions: list[str]  # (E,)
     obj_xy: np.ndarray  # float32 (F, K, 2) object centres, metres, NaN when fallen or absent
     phrases: list[list[str]]  # (E,) each object's full name ("red moon"), in obj_xy's order
-    ep_block: np.ndarray  # int64 (E,) the named block's index into obj_xy
-    goal_xy: np.ndarray  # float32 (F, 2) metres: langtable.tasks.goal_point at frame f
+    names: list[list[str]]  # (E,) the object names, in obj_xy's order
+    tasks: list[Task]  # (E,)
 
     @property
     def num_frames(self) -> int:
@@ -104,7 +104,7 @@ def _empty_pool(hw: tuple[int, int]) -> Pool:
     z = np.zeros(0, np.int64)
     return Pool(np.zeros((0, *hw, 3), np.uint8), np.zeros((0, 2), np.float32), np.zeros(0, bool), z, z,
                 np.zeros((0, 2), np.int8), z, z, z, z, np.zeros(0, bool), np.zeros(0, bool), [],
-                np.zeros((0, 0, 2), np.float32), [], z, np.zeros((0, 2), np.float32))
+                np.zeros((0, 0, 2), np.float32), [], [], [])
 
 
 def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc=None) -> Pool:
@@ -147,13 +147,8 @@ def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc
     pool.ep_actionable = pool.ep_solved | relabelled
     pool.instructions = [sh.episodes_meta[e]["instruction"] for sh, e in sel]
     pool.phrases = [[ALL_OBJECTS[n].phrase for n in ns] for ns in names]
-    tasks = [Task.from_dict(sh.episodes_meta[e]["task"]) for sh, e in sel]
-    pool.ep_block = np.array([ns.index(t.block) for t, ns in zip(tasks, names, strict=True)], np.int64)
-    pool.goal_xy = np.empty((n_frames, 2), np.float32)
-    for task, ns, f0, n in zip(tasks, names, ep_frame0, lens + 1, strict=True):
-        for f in range(f0, f0 + n):  # the goal moves with the target block in two families
-            xy = pool.obj_xy[f, :len(ns)].astype(np.float64)
-            pool.goal_xy[f] = goal_point(task, {m: xy[i] for i, m in enumerate(ns) if not np.isnan(xy[i, 0])})
+    pool.names = names
+    pool.tasks = [Task.from_dict(sh.episodes_meta[e]["task"]) for sh, e in sel]
     return pool
 
 
@@ -403,11 +398,9 @@ class CotrainLoader:
             if take < self.chunk:
                 bins = np.concatenate([bins, np.zeros((self.chunk - take, 2), bins.dtype)])
             answer = action_text(bins)
-            if self.plan:
-                eff_t = pool.effector[fb].astype(np.float64)
-                block = pool.obj_xy[fb, pool.ep_block[ep]].astype(np.float64)
-                block = eff_t if np.isnan(block[0]) else block  # fell (a relabelled episode)
-                answer = f"{prompts.plan_answer(block, pool.goal_xy[fb].astype(np.float64), eff_t, self.plan)} {answer}"
+            if self.plan:  # the closed-loop twin is model.policy's --true-plan: one function
+                scene = store.object_positions(pool.obj_xy[fb], pool.names[ep])
+                answer = f"{prompts.true_plan(pool.tasks[ep], scene, pool.effector[fb], self.plan)} {answer}"
             return prompts.action_prompt(instr, eff), answer
         if name == "instruction":
             return prompts.instruction_prompt(), instr

@@ -107,6 +107,13 @@ class Episode:
 # ----------------------------------------------------------------------------- frames
 
 
+def object_positions(xy: np.ndarray, names: list[str]) -> dict[str, np.ndarray]:
+    """One frame's stored poses (K, >=2) -> {name: centre (2,) float64 metres} of the on-table
+    objects (fallen ones are NaN in the store and left out), as env.positions gives them live."""
+    xy = np.asarray(xy)[:len(names), :2].astype(np.float64)
+    return {n: xy[i] for i, n in enumerate(names) if not np.isnan(xy[i, 0])}
+
+
 def encode_frame(rgb: np.ndarray) -> np.ndarray:
     """RGB uint8 (H, W, 3) -> compressed bytes as uint8 (n,)."""
     rgb = np.ascontiguousarray(rgb, dtype=np.uint8)

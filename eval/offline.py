@@ -57,12 +57,6 @@ def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[st
     return np.stack([codec.parse(prompts.action_part(s, cfg.plan), cfg.chunk).reshape(-1, 2)[0] for s in out])
 
 
-def _positions(ep: store.Episode, t: int) -> dict[str, np.ndarray]:
-    """The on-table object centres (metres) of a stored episode at frame t."""
-    xy = ep.poses[t, :len(ep.names), :2].astype(np.float64)
-    return {name: xy[i] for i, name in enumerate(ep.names) if not np.isnan(xy[i, 0])}
-
-
 def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]) -> dict:
     """The figures of the module docstring, over `episodes` held-out episodes of `families`."""
     cfg, dec = policy.cfg, policy.decoder
@@ -96,7 +90,7 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
             err["repeat_previous_label"].append(np.abs(lab[:-1] - lab[1:]))
             err["answer_zero"].append(np.abs(lab))
             if cfg.plan:
-                plans = [prompts.true_plan(Task.from_dict(meta["task"]), _positions(ep, t),
+                plans = [prompts.true_plan(Task.from_dict(meta["task"]), store.object_positions(ep.poses[t], ep.names),
                                            ep.effector[t].astype(np.float64), cfg.plan) for t in range(n)]
                 shown = np.stack([prev if cfg.history else cur, cur], 1)
                 err["true_plan"].append(np.abs(_answers(dec, shown, texts, cfg, plans) - lab))

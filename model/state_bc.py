@@ -64,16 +64,16 @@ def features(effector: np.ndarray, target: np.ndarray, pos: dict[str, np.ndarray
              kind: str = "full") -> np.ndarray:
     """float32 (8 + 2 * NEIGHBOURS,) from the arm (2,), its target (2,), the on-table object
     centres {name: (2,)} (metres) and the task; (4,) for plan_relative, (6,) for plan_absolute."""
-    p = pos.get(task.block, effector)  # the block fell: the episode is over anyway
-    g = np.asarray(goal_point(task, pos), np.float64)
     if kind != "full":
         if kind not in FEATURE_KINDS:
             raise ValueError(f"unknown state-BC features {kind!r}: expected one of {FEATURE_KINDS}")
         plan = kind.removeprefix("plan_")
-        v = [int(x) for x in prompts.plan_answer(p, g, effector, plan).split(" ")]
+        v = [int(x) for x in prompts.true_plan(task, pos, effector, plan).split(" ")]
         if plan == "absolute":
             v += list(prompts.position_cell(effector))
         return np.asarray(v, np.float32) / 10.0
+    p = pos.get(task.block, effector)  # the block fell: the episode is over anyway
+    g = np.asarray(goal_point(task, pos), np.float64)
     near = sorted((n for n in pos if n != task.block), key=lambda n: float(np.linalg.norm(pos[n] - p)))
     rel = [pos[n] - p for n in near[:NEIGHBOURS]] + [np.zeros(2)] * max(NEIGHBOURS - len(near), 0)
     f = np.concatenate([effector - board.CENTER, target - effector, p - effector, g - p, *rel])
@@ -100,10 +100,9 @@ def dataset_features(root: str | Path, kind: str = "full") -> tuple[np.ndarray, 
             (fa, _), (sa, sb) = sh.frame_range(e), sh.step_range(e)
             task, names = Task.from_dict(m["task"]), m["names"]
             for t in range(sb - sa):
-                xy = a["poses"][fa + t, :len(names), :2].astype(np.float64)
-                pos = {n: xy[i] for i, n in enumerate(names) if not np.isnan(xy[i, 0])}
                 xs.append(features(a["effector"][fa + t].astype(np.float64),
-                                   a["effector_target"][fa + t].astype(np.float64), pos, task, kind))
+                                   a["effector_target"][fa + t].astype(np.float64),
+                                   store.object_positions(a["poses"][fa + t], names), task, kind))
             ys.append(a["action"][sa:sb].astype(np.int64))
             vs.append(np.full(sb - sa, is_val(m["index"])))
     if not xs:
