@@ -1,22 +1,30 @@
 """`langtable bench-model`: training throughput, MFU and action latency of a preset.
 
-    langtable bench-model [--config small --batch 128 --steps 20 --iters 200 --set FIELD=VALUE]
+    langtable bench-model [--config small --batch 128 --steps 20 --iters 200 --cpu-devices 0
+                           --set FIELD=VALUE]
 
 Prints, all measured in this run on this machine:
-- the float32 matmul ceiling: a (1024 x 2048) @ (2048 x 2048) matmul through JAX, GFLOP/s
-  (best of 10, measured before and after the training timing; the higher is used);
+- the float32 matmul ceiling: a (1024 x 2048) @ (2048 x 2048) matmul through JAX, GFLOP/s,
+  best of 10, taken as the best of three runtimes: one device threading over every core (in a
+  child process), the training's devices with the rows sharded over them, and one of those
+  devices alone; measured before and after the training timing. The highest is used, so MFU is
+  never flattered by a runtime that happens to multiply slowly;
 - training examples/s (batch / median step time, host-side tokenisation included) on
-  synthetic action-task batches (random frames, real prompts), the
+  synthetic action-task batches (random frames, real prompts), run as `langtable train` runs
+  (data parallel over --cpu-devices single-threaded devices, model.train.start_cpu_devices), the
   model's train MFLOP/example (3 x the analytic forward matmul FLOPs, model.vla.train_mflop)
   and XLA's own FLOP count of the compiled step, and MFU = achieved model FLOP/s / ceiling;
 - action latency at batch 1 (p50, p99 over --iters calls of the constrained greedy decoder,
-  frames to "X Y") and actions/s at batch 32.
+  frames to "X Y") and actions/s at batch 32, in a child process with JAX's default runtime,
+  the one `langtable eval` and the policy use.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 import time
 
@@ -28,18 +36,31 @@ from data import prompts
 from langtable import codec
 from model.decode import Decoder
 from model.tokenizer import Tokenizer
-from model.train import make_mesh, make_step, parse_overrides, to_device
+from model.train import (
+    ONE_THREAD_FLAGS,
+    cpu_devices,
+    make_mesh,
+    make_step,
+    parse_overrides,
+    start_cpu_devices,
+    to_device,
+)
 from model.vla import init_params, param_count, preset, train_mflop
 
 INSTRUCTIONS = ("push the red moon to the blue cube", "move the green star to the top left corner",
                 "slide the yellow pentagon towards the left side of the board")
 
 
-def matmul_ceiling(reps: int = 10) -> float:
-    """Best-of-reps float32 GFLOP/s of a 1024 x 2048 x 2048 matmul through JAX."""
+def matmul_ceiling(reps: int = 10, mesh=None) -> float:
+    """Best-of-reps float32 GFLOP/s of a 1024 x 2048 x 2048 matmul through JAX (mesh: with
+    the rows sharded over its devices)."""
     m, k, n = 1024, 2048, 2048
     a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32)
     b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32)
+    if mesh is not None:
+        spec = jax.sharding.PartitionSpec
+        a = jax.device_put(a, jax.sharding.NamedSharding(mesh, spec("data")))
+        b = jax.device_put(b, jax.sharding.NamedSharding(mesh, spec()))
     f = jax.jit(jnp.matmul)
     f(a, b).block_until_ready()
     best = float("inf")
@@ -91,7 +112,8 @@ def bench_train(cfg, tok, batch: int, steps: int) -> dict:
     text_len = batches[0]["tokens"].shape[1]
     return {"batch": batch, "text_len": text_len, "examples_per_s": batch / dt,
             "train_mflop_per_example": train_mflop(cfg, text_len),
-            "xla_mflop_per_example": xla_flops / batch / 1e6}
+            # cost_analysis counts one device's program: its share of the batch
+            "xla_mflop_per_example": xla_flops * mesh.size / batch / 1e6}
 
 
 def bench_latency(cfg, tok, iters: int) -> dict:
@@ -119,39 +141,70 @@ def bench_latency(cfg, tok, iters: int) -> dict:
             "actions_per_s_b32": 32 * cfg.chunk * n / dt, "decodes_per_s_b32": 32 * n / dt}
 
 
+def default_runtime(args: list[str]) -> dict:
+    """Run `python -m model.bench ARGS` under JAX's default CPU runtime (one device, threaded
+    over every core: what langtable eval uses) -> its JSON line."""
+    env = dict(os.environ)
+    flags = env.get("XLA_FLAGS", "").replace(ONE_THREAD_FLAGS, "").strip()
+    if flags:
+        env["XLA_FLAGS"] = flags
+    else:
+        env.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-m", "model.bench", *args], env=env, check=True,
+                         capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="langtable bench-model", description=__doc__.split("\n")[0])
     ap.add_argument("--config", default="small")
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--steps", type=int, default=20, help="timed training steps")
     ap.add_argument("--iters", type=int, default=200, help="timed batch-1 decodes")
+    ap.add_argument("--cpu-devices", type=int, default=0,
+                    help="training devices, as langtable train (0: one per core; 1: one threaded device)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a model config field, as langtable train --set")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--part", choices=("all", "ceiling", "latency"), default="all",
+                    help=argparse.SUPPRESS)  # the child processes of default_runtime
     args = ap.parse_args(argv)
     tok = Tokenizer.build()
     try:
         cfg = preset(args.config, vocab_size=len(tok), **parse_overrides(args.set))
     except ValueError as e:
         ap.error(str(e))
-    before = matmul_ceiling()
+    child = ["--config", args.config, "--iters", str(args.iters), *sum((["--set", x] for x in args.set), [])]
+    if args.part == "ceiling":
+        print(json.dumps({"ceiling": matmul_ceiling()}))
+        return 0
+    if args.part == "latency":
+        print(json.dumps(bench_latency(cfg, tok, args.iters)))
+        return 0
+    threaded = default_runtime([*child, "--part", "ceiling"])["ceiling"]
+    ndev = start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
+    mesh = make_mesh()
+    before = max(matmul_ceiling(), matmul_ceiling(mesh=mesh))
     tr = bench_train(cfg, tok, args.batch, args.steps)
-    ceiling = max(before, matmul_ceiling())  # best of both: MFU is never flattered by a slow one
-    lat = bench_latency(cfg, tok, args.iters)
+    # best of every runtime and both times: MFU is never flattered by a slow ceiling
+    ceiling = max(threaded, before, matmul_ceiling(), matmul_ceiling(mesh=mesh))
+    lat = default_runtime([*child, "--part", "latency"])
     mfu = tr["examples_per_s"] * tr["train_mflop_per_example"] * 1e6 / (ceiling * 1e9)
     res = {"config": args.config, "overrides": args.set, "params": param_count(init_params(cfg)),
-           "devices": f"{len(jax.devices())} x {jax.devices()[0].platform}",
-           "matmul_ceiling_gflops": ceiling, **tr, "mfu": mfu, **lat}
+           "devices": f"{ndev} x {jax.devices()[0].platform}",
+           "matmul_ceiling_gflops": ceiling, "ceiling_threaded_gflops": threaded,
+           **tr, "mfu": mfu, **lat}
     if args.json:
         print(json.dumps(res))
         return 0
-    print(f"config {args.config} {' '.join(args.set)}: {res['params']:,} params on {res['devices']}")
-    print(f"matmul ceiling (f32 1024x2048x2048): {ceiling:.1f} GFLOP/s")
+    print(f"config {args.config} {' '.join(args.set)}: {res['params']:,} params; training on {res['devices']}")
+    print(f"matmul ceiling (f32 1024x2048x2048): {ceiling:.1f} GFLOP/s "
+          f"(one threaded device: {threaded:.1f})")
     print(f"training: batch {tr['batch']}, text length {tr['text_len']}: "
           f"{tr['examples_per_s']:.0f} examples/s; {tr['train_mflop_per_example']:.1f} train MFLOP/example "
           f"(XLA counts {tr['xla_mflop_per_example']:.1f}); MFU {100 * mfu:.1f}% of the ceiling")
-    print(f"action latency, batch 1: p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms; "
-          f"batch 32: {lat['actions_per_s_b32']:.0f} actions/s")
+    print(f"action latency, batch 1 (one threaded device): p50 {lat['p50_ms']:.2f} ms, "
+          f"p99 {lat['p99_ms']:.2f} ms; batch 32: {lat['actions_per_s_b32']:.0f} actions/s")
     return 0
 
 

@@ -35,6 +35,7 @@ import dataclasses
 import functools
 import json
 import math
+import os
 import sys
 import time
 from collections import defaultdict
@@ -161,6 +162,38 @@ def all_finite(tree) -> bool:
 @functools.lru_cache(maxsize=8)
 def make_eval_step(cfg: VLAConfig):
     return jax.jit(lambda params, batch: loss_fn(params, cfg, batch)[1])
+
+
+ONE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def cpu_devices(batch: int, requested: int = 0) -> int:
+    """XLA:CPU devices for a data-parallel run of `batch`: `requested`, or (0) one per core this
+    process may use, lowered until it divides the batch."""
+    n = max(1, requested or len(os.sched_getaffinity(0)))
+    while batch % n:
+        n -= 1
+    return n
+
+
+def start_cpu_devices(n: int) -> int:
+    """Before JAX's first operation: run XLA:CPU as n devices of one thread each, so a step is
+    data parallel over the cores (make_mesh) rather than threading each small op over them.
+
+    At width 64 most of a step is small ops, which split badly across threads: on the 2-core
+    machine one single-threaded device per core trains ~1.15x faster than one device using both
+    cores (`langtable bench-model --cpu-devices 1` against the default). Leaves JAX as it is
+    (and returns its device count) when n <= 1, when XLA_FLAGS already sets a host device
+    count, or when JAX has already started."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if n > 1 and "xla_force_host_platform_device_count" not in flags:
+        try:
+            jax.config.update("jax_num_cpu_devices", n)
+        except RuntimeError:  # backends already initialised (an in-process caller)
+            return len(jax.devices())
+        if "xla_cpu_multi_thread_eigen" not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} {ONE_THREAD_FLAGS}".strip()
+    return len(jax.devices())
 
 
 def make_mesh() -> Mesh:
@@ -467,9 +500,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-every", type=int, default=TrainConfig.eval_every)
     ap.add_argument("--eval-batches", type=int, default=TrainConfig.eval_batches)
     ap.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
+    ap.add_argument("--cpu-devices", type=int, default=0,
+                    help="on a CPU: data parallel over N single-threaded devices (0: one per core, "
+                         "lowered to divide --batch; 1: one device threading over every core)")
     ap.add_argument("--init-from", default=None,
                     help="start a new run from this run/export folder's parameters (fine-tuning, DAgger)")
     args = ap.parse_args(argv)
+    start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
     try:
         weights = parse_weights(args.weights)
         cfg = preset(args.config, **parse_overrides(args.set))

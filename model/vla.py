@@ -210,16 +210,22 @@ class Block(nn.Module):
         b, t, d = x.shape
         hd = d // self.heads
         h = nn.LayerNorm(use_scale=False, use_bias=False, name="ln1")(x)
-        qkv = Dense(3 * d, name="qkv")(h).reshape(b, t, 3, self.heads, hd)
-        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        # heads-major (3, B, heads, T, hd) in one transpose: both attention matmuls are then
+        # plain batched matmuls; with (B, T, heads, hd) operands XLA:CPU transposes around each
+        # of them, forward and backward (1.6x slower attention, measured)
+        qkv = Dense(3 * d, name="qkv")(h).reshape(b, t, 3, self.heads, hd).transpose(2, 0, 3, 1, 4)
+        q, k, v = qkv[0], qkv[1], qkv[2]
         if cache is not None:  # write this step's keys/values at `index`, attend over the cache
             ck, cv = cache
-            k = jax.lax.dynamic_update_slice(ck, k, (0, index, 0, 0))
-            v = jax.lax.dynamic_update_slice(cv, v, (0, index, 0, 0))
-        logits = jnp.einsum("bthd,bshd->bhts", q, k) / math.sqrt(hd)
+            k = jax.lax.dynamic_update_slice(ck, k, (0, 0, index, 0))
+            v = jax.lax.dynamic_update_slice(cv, v, (0, 0, index, 0))
+        logits = jnp.einsum("bhtd,bhsd->bhts", q, k) / math.sqrt(hd)
         logits = jnp.where(mask[:, None], logits, jnp.finfo(logits.dtype).min)
-        att = jnp.einsum("bhts,bshd->bthd", jax.nn.softmax(logits, axis=-1), v)
-        x = x + Dense(d, name="out")(att.reshape(b, t, d))
+        # softmax, normalised after the value matmul: one pass fewer over the (B, heads, T, S)
+        # logits, forward and backward (the max is a constant shift and needs no gradient)
+        e = jnp.exp(logits - jax.lax.stop_gradient(logits.max(-1, keepdims=True)))
+        att = jnp.einsum("bhts,bhsd->bhtd", e, v) / e.sum(-1, keepdims=True)
+        x = x + Dense(d, name="out")(att.transpose(0, 2, 1, 3).reshape(b, t, d))
         h = nn.LayerNorm(use_scale=False, use_bias=False, name="ln2")(x)
         h = Dense(self.mlp_ratio * d, name="fc1")(h)
         x = x + Dense(d, name="fc2")(nn.gelu(h))
@@ -364,10 +370,10 @@ class VLA(nn.Module):
 
     def prefill(self, frames, tokens, pos, mask_ar, valid, cache_len: int):
         """Run the prefix; -> last-position logits (B, V) and per-layer (k, v) caches of
-        length cache_len (B, cache_len, heads, head_dim), the prefix written at [0, S0)."""
+        length cache_len (B, heads, cache_len, head_dim), the prefix written at [0, S0)."""
         h, kvs = self._run(frames, tokens, pos, mask_ar, valid)
-        s0 = kvs[0][0].shape[1]
-        pad = [(0, 0), (0, cache_len - s0), (0, 0), (0, 0)]
+        s0 = kvs[0][0].shape[2]
+        pad = [(0, 0), (0, 0), (0, cache_len - s0), (0, 0)]
         caches = [(jnp.pad(k, pad), jnp.pad(v, pad)) for k, v in kvs]
         return self._logits(self.ln_f(h[:, -1])), caches
 

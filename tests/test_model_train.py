@@ -340,3 +340,33 @@ def test_true_plan_policy_hands_the_decoder_the_scene_plan(tok):
     with pytest.raises(ValueError, match="needs the scene states"):
         pol(batch, None)
     env.close()
+
+
+def test_cpu_devices_divide_the_batch():
+    from model.train import cpu_devices
+
+    assert cpu_devices(64, 2) == 2
+    assert cpu_devices(63, 2) == 1  # an odd batch cannot be split over two devices
+    assert cpu_devices(96, 5) == 4
+    assert 1 <= cpu_devices(128) <= 128
+
+
+_CPU_DEVICES_SCRIPT = """
+import os, sys
+from model.train import ONE_THREAD_FLAGS, start_cpu_devices
+n = start_cpu_devices(int(sys.argv[1]))
+print(n, ONE_THREAD_FLAGS in os.environ.get("XLA_FLAGS", ""))
+"""
+
+
+@pytest.mark.parametrize("flags,want,n", [("", "2 True", 2), ("", "1 False", 1),
+                                          ("--xla_force_host_platform_device_count=3", "3 False", 2)])
+def test_start_cpu_devices(flags, want, n):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env.update(JAX_PLATFORMS="cpu", **({"XLA_FLAGS": flags} if flags else {}))
+    root = str(Path(__file__).parents[1])
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", _CPU_DEVICES_SCRIPT, str(n)], env=env, cwd=root,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split("\n")[-2] == want  # a host device count set by the user is kept
