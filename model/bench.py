@@ -22,11 +22,15 @@ Prints, all measured in this run on this machine:
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
+import re
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -81,7 +85,47 @@ def synthetic_batch(batch: int, cfg, rng: np.random.Generator) -> dict:
             "task": ["action"] * batch}
 
 
-def bench_train(cfg, tok, batch: int, steps: int) -> dict:
+def op_category(op_name: str) -> str:
+    """An XLA op's metadata op_name -> "forward|backward <part>": the flax modules of the VLA it
+    came from, layer indices dropped ("backward ln1", "forward image/stem0"); a Block's own ops
+    (attention core, GELU, residual adds) and the VLA's methods' ops (masks, embeddings) by name."""
+    phase = "backward" if "transpose(jvp" in op_name else "forward"
+    parts = op_name.split("/")[:-1]
+    method = next((p for p in parts if p.startswith("VLA.")), None)
+    if method is None:
+        return f"{phase} loss and optimizer"
+    mods = [re.sub(r"_\d+$", "", p) for p in parts[parts.index(method) + 1:]
+            if re.fullmatch(r"[a-z_]+\d*(_\d+)?(\.[a-z_]+)?", p)]
+    if mods[:1] == ["blocks"]:
+        mods = mods[1:] or ["block: attention core, gelu, residuals"]
+    return f"{phase} {'/'.join(dict.fromkeys(mods)) or method}"
+
+
+def profile_step(step, hlo: str, params, opt_state, batch, lr, reps: int = 5) -> dict[str, float]:
+    """Milliseconds per training step by op_category, from a jax.profiler trace of `reps`
+    calls of the jitted `step` (hlo: its compiled text, which names each op's source). Host
+    CPU ops only: on a GPU the device's ops are traced under other names."""
+    names = {m.group(1): m.group(2) for m in
+             re.finditer(r"%([\w.\-]+) = [^\n]*?op_name=\"([^\"]+)\"", hlo)}
+    with tempfile.TemporaryDirectory() as d:
+        jax.profiler.start_trace(d, create_perfetto_trace=True)
+        for _ in range(reps):
+            params, opt_state, aux = step(params, opt_state, batch, lr)
+        jax.block_until_ready(aux)
+        jax.profiler.stop_trace()
+        trace = next(Path(d).rglob("*.trace.json.gz"))
+        events = json.loads(gzip.decompress(trace.read_bytes()))["traceEvents"]
+    ms: dict[str, float] = {}
+    for e in events:
+        if e.get("ph") == "X" and e.get("name") in names:
+            # a cross-device reduction's time includes waiting for the slowest device
+            c = ("gradient all-reduce (and waiting)" if e["name"].startswith("all-reduce")
+                 else op_category(names[e["name"]]))
+            ms[c] = ms.get(c, 0.0) + e["dur"] / 1e3 / reps
+    return dict(sorted(ms.items(), key=lambda kv: -kv[1]))
+
+
+def bench_train(cfg, tok, batch: int, steps: int, profile: bool = False) -> dict:
     mesh = make_mesh()
     step, opt = make_step(cfg, mesh)
     lr = jnp.float32(1e-4)
@@ -110,10 +154,12 @@ def bench_train(cfg, tok, batch: int, steps: int) -> dict:
     # the median step: the machine is shared, and a burst of someone else's work is not ours
     dt = float(np.median(times))
     text_len = batches[0]["tokens"].shape[1]
+    prof = profile_step(step, compiled.as_text(), params, opt_state, batches[0], lr) if profile else None
     return {"batch": batch, "text_len": text_len, "examples_per_s": batch / dt,
             "train_mflop_per_example": train_mflop(cfg, text_len),
             # cost_analysis counts one device's program: its share of the batch
-            "xla_mflop_per_example": xla_flops * mesh.size / batch / 1e6}
+            "xla_mflop_per_example": xla_flops * mesh.size / batch / 1e6,
+            **({"profile_ms": prof} if profile else {})}
 
 
 def bench_latency(cfg, tok, iters: int) -> dict:
@@ -165,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="training devices, as langtable train (0: one per core; 1: one threaded device)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a model config field, as langtable train --set")
+    ap.add_argument("--profile", action="store_true",
+                    help="also print where a training step's time goes, per model part (jax.profiler)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--part", choices=("all", "ceiling", "latency"), default="all",
                     help=argparse.SUPPRESS)  # the child processes of default_runtime
@@ -185,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     ndev = start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
     mesh = make_mesh()
     before = max(matmul_ceiling(), matmul_ceiling(mesh=mesh))
-    tr = bench_train(cfg, tok, args.batch, args.steps)
+    tr = bench_train(cfg, tok, args.batch, args.steps, profile=args.profile)
     # best of every runtime and both times: MFU is never flattered by a slow ceiling
     ceiling = max(threaded, before, matmul_ceiling(), matmul_ceiling(mesh=mesh))
     lat = default_runtime([*child, "--part", "latency"])
@@ -203,6 +251,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"training: batch {tr['batch']}, text length {tr['text_len']}: "
           f"{tr['examples_per_s']:.0f} examples/s; {tr['train_mflop_per_example']:.1f} train MFLOP/example "
           f"(XLA counts {tr['xla_mflop_per_example']:.1f}); MFU {100 * mfu:.1f}% of the ceiling")
+    if args.profile:
+        total = sum(tr["profile_ms"].values())
+        print(f"where a step's time goes ({total:.1f} ms of op time per step, summed over the "
+              f"{ndev} device(s); jax.profiler):")
+        for k, v in tr["profile_ms"].items():
+            if v >= 0.005 * total:
+                print(f"  {100 * v / total:5.1f}%  {v:7.1f} ms  {k}")
     print(f"action latency, batch 1 (one threaded device): p50 {lat['p50_ms']:.2f} ms, "
           f"p99 {lat['p99_ms']:.2f} ms; batch 32: {lat['actions_per_s_b32']:.0f} actions/s")
     return 0

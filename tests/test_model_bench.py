@@ -1,0 +1,28 @@
+"""langtable bench-model's profile: op names map to model parts, and a traced tiny step's time
+lands in the parts it runs (no timing thresholds: the figures themselves are the bench's)."""
+
+from model.bench import bench_train, op_category
+from model.tokenizer import Tokenizer
+from model.vla import preset
+
+
+def test_op_category_names_model_parts():
+    assert op_category("jit(step)/jvp(VLA)/VLA._run/image/stem0/stem0/dot_general") == "forward image/stem0"
+    assert op_category("jit(step)/transpose(jvp(VLA))/VLA._run/blocks_3/ln1/reduce_sum") == "backward ln1"
+    assert (op_category("jit(step)/jvp(VLA)/VLA._run/blocks_0/bhtd,bhsd->bhts/dot_general")
+            == "forward block: attention core, gelu, residuals")
+    assert op_category("jit(step)/jvp(VLA)/VLA._logits/embed.attend/dot_general") == "forward embed.attend"
+    assert op_category("jit(step)/jvp(VLA)/VLA._run/concatenate") == "forward VLA._run"
+    assert op_category("jit(step)/jvp()/reduce") == "forward loss and optimizer"
+
+
+def test_profiled_tiny_step_covers_the_model():
+    tok = Tokenizer.build()
+    cfg = preset("tiny", vocab_size=len(tok))
+    res = bench_train(cfg, tok, batch=4, steps=2, profile=True)
+    prof = res["profile_ms"]
+    assert res["examples_per_s"] > 0
+    for part in ("forward image/stem0", "backward image/stem0", "forward qkv", "backward fc1",
+                 "forward block: attention core, gelu, residuals"):
+        assert prof.get(part, 0) > 0, (part, sorted(prof))
+    assert all(v >= 0 for v in prof.values())
