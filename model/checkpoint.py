@@ -59,7 +59,7 @@ class Checkpointer:
 
     def restore(self, step: int, params_like, opt_like):
         """-> (params, opt_state, meta) with the structure of the given (abstract) trees."""
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, (params_like, opt_like))
+        abstract = _here((params_like, opt_like))
         try:
             r = self.mgr.restore(step, args=ocp.args.Composite(
                 params=ocp.args.StandardRestore(abstract[0]), opt=ocp.args.StandardRestore(abstract[1]),
@@ -70,7 +70,7 @@ class Checkpointer:
         return r["params"], r["opt"], r["meta"]
 
     def restore_params(self, step: int, params_like):
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, params_like)
+        abstract = _here(params_like)
         try:
             r = self.mgr.restore(step, args=ocp.args.Composite(
                 params=ocp.args.StandardRestore(abstract)))
@@ -81,6 +81,18 @@ class Checkpointer:
 
     def close(self) -> None:
         self.mgr.close()
+
+
+def _here(tree):
+    """Abstract restore targets placed on this process's devices: a leaf's own sharding, else
+    the first device. Without one Orbax would restore onto the devices the checkpoint was saved
+    from, and a run saved data parallel over 2 devices would not load on 1 (or on a GPU)."""
+    first = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+
+    def place(x):
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None) or first)
+
+    return jax.tree_util.tree_map(place, tree)
 
 
 def read_run_files(path: Path) -> tuple[VLAConfig, Tokenizer, dict]:

@@ -370,3 +370,36 @@ def test_start_cpu_devices(flags, want, n):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split("\n")[-2] == want  # a host device count set by the user is kept
+
+
+_SAVE_ON_TWO_SCRIPT = """
+import sys, jax, numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+from model import checkpoint
+from model.train import make_mesh, make_step
+from model.vla import init_params, preset
+cfg = preset("tiny", vocab_size=int(sys.argv[2]))
+mesh = make_mesh()
+assert mesh.size == 2
+_, opt = make_step(cfg, mesh)
+rep = NamedSharding(mesh, PartitionSpec())
+params = jax.device_put(init_params(cfg), rep)
+state = jax.device_put(jax.jit(opt.init)(params), rep)
+checkpoint.Checkpointer(sys.argv[1]).save(5, params, state, {"step": 5})
+np.save(sys.argv[1] + "/first_leaf.npy", np.asarray(jax.tree_util.tree_leaves(params)[0]))
+"""
+
+
+def test_checkpoint_saved_on_two_devices_restores_on_one(tmp_path, tok):
+    # a run trained data parallel (langtable train's CPU default) must export and load anywhere
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    root = str(Path(__file__).parents[1])
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", _SAVE_ON_TWO_SCRIPT, str(tmp_path), str(len(tok))],
+                       env=env, cwd=root, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    cfg = preset("tiny", vocab_size=len(tok))
+    assert len(jax.devices()) == 1
+    params = ckpt_lib.Checkpointer(tmp_path).restore_params(5, param_shapes(cfg))
+    np.testing.assert_array_equal(np.asarray(jax.tree_util.tree_leaves(params)[0]),
+                                  np.load(tmp_path / "first_leaf.npy"))
