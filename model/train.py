@@ -170,7 +170,9 @@ ONE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thre
 def cpu_devices(batch: int, requested: int = 0) -> int:
     """XLA:CPU devices for a data-parallel run of `batch`: `requested`, or (0) one per core this
     process may use, lowered until it divides the batch."""
-    n = max(1, requested or len(os.sched_getaffinity(0)))
+    # sched_getaffinity honours taskset and container limits; macOS has only cpu_count
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    n = max(1, requested or cores or 1)
     while batch % n:
         n -= 1
     return n
@@ -181,7 +183,7 @@ def start_cpu_devices(n: int) -> int:
     data parallel over the cores (make_mesh) rather than threading each small op over them.
 
     At width 64 most of a step is small ops, which split badly across threads: on the 2-core
-    machine one single-threaded device per core trains ~1.15x faster than one device using both
+    machine one single-threaded device per core trains 1.12-1.2x faster than one device using both
     cores (`langtable bench-model --cpu-devices 1` against the default). Leaves JAX as it is
     (and returns its device count) when n <= 1, when XLA_FLAGS already sets a host device
     count, or when JAX has already started."""
