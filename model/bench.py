@@ -154,12 +154,13 @@ def bench_train(cfg, tok, batch: int, steps: int, profile: bool = False) -> dict
     # the median step: the machine is shared, and a burst of someone else's work is not ours
     dt = float(np.median(times))
     text_len = batches[0]["tokens"].shape[1]
-    prof = profile_step(step, compiled.as_text(), params, opt_state, batches[0], lr) if profile else None
-    return {"batch": batch, "text_len": text_len, "examples_per_s": batch / dt,
-            "train_mflop_per_example": train_mflop(cfg, text_len),
-            # cost_analysis counts one device's program: its share of the batch
-            "xla_mflop_per_example": xla_flops * mesh.size / batch / 1e6,
-            **({"profile_ms": prof} if profile else {})}
+    res = {"batch": batch, "text_len": text_len, "examples_per_s": batch / dt,
+           "train_mflop_per_example": train_mflop(cfg, text_len),
+           # cost_analysis counts one device's program: its share of the batch
+           "xla_mflop_per_example": xla_flops * mesh.size / batch / 1e6}
+    if profile:
+        res["profile_ms"] = profile_step(step, compiled.as_text(), params, opt_state, batches[0], lr)
+    return res
 
 
 def bench_latency(cfg, tok, iters: int) -> dict:
@@ -232,10 +233,14 @@ def main(argv: list[str] | None = None) -> int:
     threaded = default_runtime([*child, "--part", "ceiling"])["ceiling"]
     ndev = start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
     mesh = make_mesh()
-    before = max(matmul_ceiling(), matmul_ceiling(mesh=mesh))
+
+    def here() -> float:  # this process's runtime: one device alone, and all of them sharded
+        return max(matmul_ceiling(), matmul_ceiling(mesh=mesh)) if mesh.size > 1 else matmul_ceiling()
+
+    before = here()
     tr = bench_train(cfg, tok, args.batch, args.steps, profile=args.profile)
     # best of every runtime and both times: MFU is never flattered by a slow ceiling
-    ceiling = max(threaded, before, matmul_ceiling(), matmul_ceiling(mesh=mesh))
+    ceiling = max(threaded, before, here())
     lat = default_runtime([*child, "--part", "latency"])
     mfu = tr["examples_per_s"] * tr["train_mflop_per_example"] * 1e6 / (ceiling * 1e9)
     res = {"config": args.config, "overrides": args.set, "params": param_count(init_params(cfg)),
