@@ -41,9 +41,10 @@ def write_json(path: Path, obj) -> None:
 class Checkpointer:
     """Orbax CheckpointManager over run_dir/ckpt, synchronous (a save is complete on return)."""
 
-    def __init__(self, run_dir: str | Path, max_to_keep: int = 3):
+    def __init__(self, run_dir: str | Path, max_to_keep: int = 3, keep_period: int | None = None):
+        """keep_period: checkpoints at multiples of it are never deleted (Orbax keep_period)."""
         self.dir = Path(run_dir).absolute() / "ckpt"
-        opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+        opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, keep_period=keep_period, create=True,
                                             enable_async_checkpointing=False)
         self.mgr = ocp.CheckpointManager(self.dir, options=opts,
                                          item_names=("params", "opt", "meta"))

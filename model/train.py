@@ -74,6 +74,7 @@ class TrainConfig:
     eval_every: int = 1000
     eval_batches: int = 4
     ckpt_every: int = 1000
+    keep_every: int = 0  # also keep every checkpoint whose step is a multiple of this (0: last 3 only)
     weights: tuple[tuple[str, float], ...] = tuple(DEFAULT_WEIGHTS.items())
 
 
@@ -365,7 +366,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     params = jax.device_put(init_params_from if init_params_from is not None
                             else init_params(cfg, tcfg.seed), rep)
     opt_state = jax.device_put(jax.jit(opt.init)(params), rep)  # eager init compiles per leaf
-    ck = ckpt_lib.Checkpointer(out)
+    ck = ckpt_lib.Checkpointer(out, keep_period=tcfg.keep_every or None)
     loader = make_loader("train", tcfg.seed)
     start = ck.latest_step() or 0
     if start:
@@ -502,6 +503,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-every", type=int, default=TrainConfig.eval_every)
     ap.add_argument("--eval-batches", type=int, default=TrainConfig.eval_batches)
     ap.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
+    ap.add_argument("--keep-every", type=int, default=TrainConfig.keep_every,
+                    help="besides the last 3 checkpoints, keep those at multiples of N steps "
+                         "(learning curves over a long run)")
     ap.add_argument("--cpu-devices", type=int, default=0,
                     help="on a CPU: data parallel over N single-threaded devices (0: one per core, "
                          "lowered to divide --batch; 1: one device threading over every core)")
@@ -517,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
                        seed=args.seed, log_every=args.log_every, eval_every=args.eval_every,
                        eval_batches=args.eval_batches, ckpt_every=args.ckpt_every,
-                       weights=tuple(weights.items()))
+                       keep_every=args.keep_every, weights=tuple(weights.items()))
     from data.loader import CotrainLoader
 
     def make_loader(split: str, seed: int):

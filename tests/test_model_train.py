@@ -403,3 +403,12 @@ def test_checkpoint_saved_on_two_devices_restores_on_one(tmp_path, tok):
     params = ckpt_lib.Checkpointer(tmp_path).restore_params(5, param_shapes(cfg))
     np.testing.assert_array_equal(np.asarray(jax.tree_util.tree_leaves(params)[0]),
                                   np.load(tmp_path / "first_leaf.npy"))
+
+
+def test_keep_every_keeps_snapshots_beside_the_last_three(tmp_path, tok):
+    tcfg = dataclasses.replace(TCFG, eval_batches=0, ckpt_every=1, keep_every=3)
+    train(preset("tiny"), tcfg, tmp_path / "keep", _factory(), tok=tok, progress=False)
+    assert sorted(ckpt_lib.Checkpointer(tmp_path / "keep").mgr.all_steps()) == [3, 6, 7, 8]
+    train(preset("tiny"), dataclasses.replace(tcfg, keep_every=0), tmp_path / "last3", _factory(),
+          tok=tok, progress=False)
+    assert sorted(ckpt_lib.Checkpointer(tmp_path / "last3").mgr.all_steps()) == [6, 7, 8]
