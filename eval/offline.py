@@ -49,11 +49,8 @@ def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[st
         f, t = frames[a:a + BATCH], texts[a:a + BATCH]
         pad = BATCH - len(t)
         f = np.concatenate([f, np.repeat(f[-1:], pad, 0)]) if pad else f
-        if forced is None:
-            out += decoder(f, t + [t[-1]] * pad)[:len(t)]
-        else:
-            fo = forced[a:a + BATCH]
-            out += decoder(f, t + [t[-1]] * pad, fo + [fo[-1]] * pad)[:len(t)]
+        fo = None if forced is None else forced[a:a + BATCH] + [forced[a:a + BATCH][-1]] * pad
+        out += decoder(f, t + [t[-1]] * pad, fo)[:len(t)]
     return np.stack([codec.parse(prompts.action_part(s, cfg.plan), cfg.chunk).reshape(-1, 2)[0] for s in out])
 
 

@@ -31,7 +31,8 @@ class CopycatDecoder:
             for t in range(ep.length):
                 self.moved[ep.frames[t].tobytes() + ep.frames[t + 1].tobytes()] = ep.action[t]
 
-    def __call__(self, frames, texts):
+    def __call__(self, frames, texts, forced=None):
+        assert forced is None  # a copycat policy has no plan to be handed
         assert len(texts) == offline.BATCH and frames.shape[0] == offline.BATCH  # one compiled shape
         return [codec.format_bins(self.moved.get(a.tobytes() + b.tobytes(), np.zeros(2, np.int64)))
                 for a, b in frames]
