@@ -72,7 +72,9 @@ def export_step(run: Path, step: int, folder: Path, out: Path) -> Path:
     return checkpoint.export(params, cfg, tok, out, dtype="float16", extra={"step": step})
 
 
-def plot(points: list[dict], path: Path, title: str) -> None:
+def plot(points: list[dict], path: Path, title: str, devices: str | None = None) -> None:
+    """devices: what trained (config.json's "devices", written by langtable train); runs made
+    before it was recorded get no hardware on the axis rather than a guess."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -83,7 +85,7 @@ def plot(points: list[dict], path: Path, title: str) -> None:
     for fam in points[0]["families"]:
         ax.plot(xs, [100 * p["families"][fam] for p in points], marker=".", lw=1, alpha=0.6, label=fam)
     ax.plot(xs, [100 * p["mean"] for p in points], marker="o", lw=2.5, color="black", label="mean")
-    ax.set_xlabel("training minutes (2-core CPU)")
+    ax.set_xlabel(f"training minutes ({devices})" if devices else "training minutes")
     ax.set_ylabel("closed-loop success %")
     ax.set_ylim(0, 100)
     ax.set_title(title, fontsize=9)
@@ -134,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     out = args.run / "curve"
     (out / "curve.json").write_text(json.dumps(points, indent=1))
     plot(points, out / "curve.png", f"{args.run.name}: {args.split}, {args.episodes} episodes x "
-         f"{args.seeds} seeds per family per checkpoint")
+         f"{args.seeds} seeds per family per checkpoint",
+         json.loads((args.run / "config.json").read_text()).get("devices"))
     print(f"wrote {out / 'curve.json'} and {out / 'curve.png'}")
     return 0
 

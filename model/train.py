@@ -168,6 +168,13 @@ def make_eval_step(cfg: VLAConfig):
 ONE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
+def device_summary() -> str:
+    """What trains, for the run's config.json and its plots: "2 x cpu (2 cores)"."""
+    devs = jax.devices()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{len(devs)} x {devs[0].platform}" + (f" ({cores} cores)" if devs[0].platform == "cpu" else "")
+
+
 def cpu_devices(batch: int, requested: int = 0) -> int:
     """XLA:CPU devices for a data-parallel run of `batch`: `requested`, or (0) one per core this
     process may use, lowered until it divides the batch."""
@@ -356,7 +363,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         cfg = cfg.replace(vocab_size=len(tok))
         tok.save(out / "tokenizer.json")
         ckpt_lib.write_json(conf_path, {"model": cfg.to_dict(), "train": dataclasses.asdict(tcfg),
-                                        "init_from": origin, **(provenance or {})})
+                                        "init_from": origin, "devices": device_summary(),
+                                        **(provenance or {})})
 
     mesh = make_mesh()
     rep = NamedSharding(mesh, PartitionSpec())
