@@ -155,8 +155,8 @@ PRESETS: dict[str, VLAConfig] = {
                       img_heads=1, mlp_ratio=2, max_text_len=48),
     # The CPU default: the two frames fused into one 6-channel image, 48 image tokens of 16 x 16
     # px (the hMLP stem resolves 4 and 8 px on the way; a block is ~8 px) at fixed sin-cos
-    # positions, width 64, 4 layers, MLP ratio 2: 84 train MFLOP per example at 24 text tokens,
-    # 95 at 32 (history off: the stem reads frame t once; 88 and 99 with history on). The first shipped policy used token_merge=2 and two token sets (12 per frame,
+    # positions, width 64, 4 layers, MLP ratio 2: 88 train MFLOP per example at 24 text tokens,
+    # 99 at 32. The first shipped policy used token_merge=2 and two token sets (12 per frame,
     # learned positions): 67-76 MFLOP, and it learned nothing in 30 CPU-minutes.
     "small": VLAConfig(patch=16, conv_channels=(16, 32), img_width=64, token_merge=1,
                        fuse_frames=True, posemb="sincos", width=64, layers=4, heads=2, mlp_ratio=2,
@@ -255,27 +255,6 @@ def _space_to_depth(x, s):
     return x.reshape(n, h // s, w // s, s * s * c)
 
 
-class SummedCopiesDense(nn.Module):
-    """The fused stem's first Dense for `copies` identical frames (history=False shows frame t
-    twice): its (s*s*3*copies, c) kernel, the same parameter as Dense's, summed over the copies
-    and applied to one frame's (N, s*s*3) patches. Exact for identical frames (the matmul is
-    linear), and it halves the input work: fusing, space-to-depth and the first matmul were
-    about a sixth of a `small` training step (`langtable bench-model --profile`)."""
-
-    features: int
-    copies: int
-
-    @nn.compact
-    def __call__(self, x):
-        n = x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (n * self.copies, self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        # fused channel order per pixel is (frame, rgb): kernel rows are (pixel, frame, rgb)
-        k = kernel.reshape(-1, self.copies, 3, self.features).sum(1).reshape(n, self.features)
-        y = x.reshape(-1, n) @ k + bias
-        return y.reshape(*x.shape[:-1], self.features)
-
-
 class ImageEncoder(nn.Module):
     """uint8 frames (B, F, H, W, 3) -> image tokens (B, cfg.image_tokens, width): F x
     tokens_per_frame, or tokens_per_frame with fuse_frames (the F frames enter the stem as one
@@ -290,11 +269,7 @@ class ImageEncoder(nn.Module):
         if (hh, ww) != tuple(cfg.image_size) or f != cfg.frames:
             raise ValueError(f"frames {frames.shape} do not match config image_size "
                              f"{cfg.image_size} x {cfg.frames} frames")
-        copies = cfg.fuse_frames and not cfg.history
-        if copies:  # the F frames are F copies of frame t: read it once (SummedCopiesDense)
-            x = frames[:, -1:]
-            f = 1
-        elif cfg.fuse_frames:  # early fusion: one (H, W, 3F) image; motion is then a pixel feature
+        if cfg.fuse_frames:  # early fusion: one (H, W, 3F) image; motion is then a pixel feature
             x = frames.transpose(0, 2, 3, 1, 4).reshape(b, 1, hh, ww, 3 * f)
             f = 1
         else:
@@ -302,8 +277,7 @@ class ImageEncoder(nn.Module):
         x = x.reshape(b * f, hh, ww, -1).astype(jnp.float32) / 127.5 - 1.0
         widths = (cfg.img_width,) if cfg.stem == "patch" else (*cfg.conv_channels, cfg.img_width)
         for i, (s, c) in enumerate(zip(cfg.stem_strides, widths, strict=True)):
-            dense = SummedCopiesDense(c, cfg.frames, name=f"stem{i}") if copies and i == 0 else Dense(c, name=f"stem{i}")
-            x = dense(_space_to_depth(x, s))
+            x = Dense(c, name=f"stem{i}")(_space_to_depth(x, s))
             if i < len(widths) - 1:
                 x = nn.gelu(x)
         gh, gw = cfg.grid
@@ -455,8 +429,6 @@ def flops(cfg: VLAConfig, text_len: int, vocab_size: int | None = None) -> float
     v = vocab_size or cfg.vocab_size
     h, w = cfg.image_size
     total, cin, pix = 0.0, 3 * cfg.frames // cfg.token_sets, h * w
-    if cfg.fuse_frames and not cfg.history:
-        cin = 3  # SummedCopiesDense reads frame t once
     widths = (cfg.img_width,) if cfg.stem == "patch" else (*cfg.conv_channels, cfg.img_width)
     for s, c in zip(cfg.stem_strides, widths, strict=True):
         pix //= s * s

@@ -167,30 +167,6 @@ def test_fused_frames_one_token_set_that_sees_both_frames(tok):
     assert not np.allclose(out, swapped)  # the order of the frames (motion) is visible
 
 
-def test_history_off_reads_frame_t_once_with_the_same_parameters(tok):
-    """history=False with fused frames: the stem sums its kernel over the two copies of frame t
-    (SummedCopiesDense) instead of fusing a copy. Same parameters, same init, same outputs and
-    gradients as the fused path on (t, t)."""
-    from model.vla import ImageEncoder
-    copies, fused = (preset("tiny", vocab_size=len(tok), fuse_frames=True, history=h) for h in (False, True))
-    rng = np.random.default_rng(1)
-    cur = rng.integers(0, 256, (3, 1, 96, 128, 3), dtype=np.uint8)
-    frames = jnp.asarray(np.concatenate([cur, cur], 1))
-    params = ImageEncoder(copies).init(jax.random.PRNGKey(0), frames)
-    ref_params = ImageEncoder(fused).init(jax.random.PRNGKey(0), frames)
-    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(ref_params), strict=True):
-        np.testing.assert_array_equal(a, b)
-
-    def out(cfg, p):
-        return ImageEncoder(cfg).apply(p, frames)
-
-    np.testing.assert_allclose(out(copies, params), out(fused, params), rtol=1e-5, atol=1e-5)
-    g, g_ref = (jax.grad(lambda p, c=c: jnp.sum(out(c, p) ** 2))(params) for c in (copies, fused))
-    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_ref), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
-    assert flops(copies, 24) < flops(fused, 24)  # counts the frame it reads once
-
-
 @pytest.mark.parametrize("chunk,plan", [(1, ""), (4, ""), (1, "relative"), (2, "absolute")])
 def test_constrained_decoding_always_parses(tok, chunk, plan):
     """Untrained (random) weights: every action answer still parses; other tasks are free."""
