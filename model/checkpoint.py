@@ -42,7 +42,8 @@ class Checkpointer:
     """Orbax CheckpointManager over run_dir/ckpt, synchronous (a save is complete on return)."""
 
     def __init__(self, run_dir: str | Path, max_to_keep: int = 3, keep_period: int | None = None):
-        """keep_period: checkpoints at multiples of it are never deleted (Orbax keep_period)."""
+        """keep_period: saves at multiples of it are not deleted by later saves that use the same
+        keep_period (Orbax keep_period); langtable train keeps a run's value across resumes."""
         self.dir = Path(run_dir).absolute() / "ckpt"
         opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, keep_period=keep_period, create=True,
                                             enable_async_checkpointing=False)

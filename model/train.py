@@ -328,6 +328,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     tokenizer) start a new run, e.g. a DAgger round on relabelled data; the optimizer and the
     data stream start fresh. provenance: extra facts for config.json (the data, the command).
     Returns a summary dict (final step, last metrics)."""
+    if tcfg.keep_every % tcfg.ckpt_every:
+        raise ValueError(f"keep_every={tcfg.keep_every} must be a multiple of ckpt_every={tcfg.ckpt_every}")
     init_params_from, origin = None, None
     if init_from is not None and not (Path(out) / "config.json").exists():
         init_params_from, cfg_init, tok = ckpt_lib.load(init_from)
@@ -358,6 +360,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         if cfg_saved.replace(vocab_size=0) != cfg.replace(vocab_size=0):
             raise ValueError(f"{out} holds a run with a different model config; use a new --out")
         cfg = cfg_saved
+        # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots
+        tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or conf.get("train", {}).get("keep_every", 0))
     else:
         tok = tok or Tokenizer.build()
         cfg = cfg.replace(vocab_size=len(tok))

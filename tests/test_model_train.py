@@ -411,6 +411,14 @@ def test_keep_every_keeps_snapshots_beside_the_last_three(tmp_path, tok):
     tcfg = dataclasses.replace(TCFG, eval_batches=0, ckpt_every=1, keep_every=3)
     train(preset("tiny"), tcfg, tmp_path / "keep", _factory(), tok=tok, progress=False)
     assert sorted(ckpt_lib.Checkpointer(tmp_path / "keep").mgr.all_steps()) == [3, 6, 7, 8]
+    # extended without repeating --keep-every: the run's own keep_every still protects 3 and 6
+    train(preset("tiny"), dataclasses.replace(tcfg, steps=10, keep_every=0), tmp_path / "keep", _factory(),
+          tok=tok, progress=False)
+    assert sorted(ckpt_lib.Checkpointer(tmp_path / "keep").mgr.all_steps()) == [3, 6, 8, 9, 10]
+    with pytest.raises(ValueError, match="multiple of ckpt_every"):
+        train(preset("tiny"), dataclasses.replace(tcfg, ckpt_every=2), tmp_path / "odd", _factory(),
+              tok=tok, progress=False)
+    assert not (tmp_path / "odd").exists()  # refused before anything was written
     train(preset("tiny"), dataclasses.replace(tcfg, keep_every=0), tmp_path / "last3", _factory(),
           tok=tok, progress=False)
     assert sorted(ckpt_lib.Checkpointer(tmp_path / "last3").mgr.all_steps()) == [6, 7, 8]
