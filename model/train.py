@@ -168,19 +168,25 @@ def make_eval_step(cfg: VLAConfig):
 ONE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
+def usable_cores() -> int:
+    """Cores this process may use: sched_getaffinity honours taskset and container limits;
+    macOS has only cpu_count."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def device_summary() -> str:
-    """What trains, for the run's config.json and its plots: "2 x cpu (2 cores)"."""
+    """What trains, for the run's config.json and its plots: "2 x cpu, 2 cores" or
+    "1 x NVIDIA H100 80GB HBM3"."""
     devs = jax.devices()
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"{len(devs)} x {devs[0].platform}" + (f" ({cores} cores)" if devs[0].platform == "cpu" else "")
+    if devs[0].platform == "cpu":
+        return f"{len(devs)} x cpu, {usable_cores()} cores"
+    return f"{len(devs)} x {devs[0].device_kind}"
 
 
 def cpu_devices(batch: int, requested: int = 0) -> int:
     """XLA:CPU devices for a data-parallel run of `batch`: `requested`, or (0) one per core this
     process may use, lowered until it divides the batch."""
-    # sched_getaffinity honours taskset and container limits; macOS has only cpu_count
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    n = max(1, requested or cores or 1)
+    n = max(1, requested or usable_cores())
     while batch % n:
         n -= 1
     return n
