@@ -47,10 +47,13 @@ def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[st
     out = []
     for a in range(0, len(texts), BATCH):
         f, t = frames[a:a + BATCH], texts[a:a + BATCH]
-        pad = BATCH - len(t)
+        pad = BATCH - len(t)  # the last batch repeats its last row: one compiled shape
+
+        def padded(xs, pad=pad):
+            return xs + [xs[-1]] * pad
+
         f = np.concatenate([f, np.repeat(f[-1:], pad, 0)]) if pad else f
-        fo = None if forced is None else forced[a:a + BATCH] + [forced[a:a + BATCH][-1]] * pad
-        out += decoder(f, t + [t[-1]] * pad, fo)[:len(t)]
+        out += decoder(f, padded(t), None if forced is None else padded(forced[a:a + BATCH]))[:len(t)]
     return np.stack([codec.parse(prompts.action_part(s, cfg.plan), cfg.chunk).reshape(-1, 2)[0] for s in out])
 
 
