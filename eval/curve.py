@@ -3,9 +3,9 @@
     python -m eval.curve runs/train/NAME --episodes 10 [--seeds 1] [--split seen]
 
 Checkpoints are the run's Orbax steps in RUN/ckpt/<step> and any copies kept in
-RUN/snapshots/<step> (train keeps the last 3, and with --keep-every N every N-th step). Each one is exported (float16, as it
-would ship) to RUN/curve/step_<N>/policy and evaluated with `langtable eval` (same scenes for
-every step) into RUN/curve/step_<N>/eval. Training minutes come from the run's metrics.jsonl
+RUN/snapshots/<step> (train keeps the last 3, and with --keep-every N every N-th step). Each
+one is exported (float16, as it would ship) to RUN/curve/step_<N>/policy and evaluated with
+`langtable eval` (same scenes for every step) into RUN/curve/step_<N>/eval. Training minutes come from the run's metrics.jsonl
 (steps x batch / logged examples per second). Writes RUN/curve/curve.json and curve.png.
 """
 

@@ -41,6 +41,10 @@ from langtable.tasks import Task, parse_families
 BATCH = 64  # one compiled decoder shape: episodes are cut into padded batches of this size
 
 
+def _pad(xs: list[str], n: int) -> list[str]:
+    return xs + [xs[-1]] * n
+
+
 def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[str] | None = None) -> np.ndarray:
     """frames (n, 2, H, W, 3), n prompts (and forced answer prefixes) -> bins (n, 2) of the
     first action of each answer."""
@@ -48,12 +52,9 @@ def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[st
     for a in range(0, len(texts), BATCH):
         f, t = frames[a:a + BATCH], texts[a:a + BATCH]
         pad = BATCH - len(t)  # the last batch repeats its last row: one compiled shape
-
-        def padded(xs, pad=pad):
-            return xs + [xs[-1]] * pad
-
         f = np.concatenate([f, np.repeat(f[-1:], pad, 0)]) if pad else f
-        out += decoder(f, padded(t), None if forced is None else padded(forced[a:a + BATCH]))[:len(t)]
+        fo = None if forced is None else _pad(forced[a:a + BATCH], pad)
+        out += decoder(f, _pad(t, pad), fo)[:len(t)]
     return np.stack([codec.parse(prompts.action_part(s, cfg.plan), cfg.chunk).reshape(-1, 2)[0] for s in out])
 
 
