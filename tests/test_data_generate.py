@@ -4,12 +4,10 @@ args mismatch, failed episodes, DAgger relabelling, inspect."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -42,19 +40,31 @@ def _shas(root: Path) -> dict:
     return {k: e["sha256"] for k, e in store.load_manifest(root)["shards"].items()}
 
 
+# Runs the generator with store.add_shards wrapped: right after the first shard enters the
+# manifest, the generator SIGKILLs its own process group (itself and its workers). The kill is
+# real and lands at the same point every time, however fast or slow the machine is.
+KILL_AFTER_FIRST_SHARD = """
+import os, signal, sys
+from data import generate, store
+commit = store.add_shards
+def commit_then_die(*a, **k):
+    out = commit(*a, **k)
+    os.killpg(0, signal.SIGKILL)
+    return out
+store.add_shards = commit_then_die
+sys.exit(generate.main(sys.argv[1:]))
+"""
+
+
 def test_resume_after_kill_matches_uninterrupted_run(tmp_path, reference):
     out = tmp_path / "ds"
-    proc = subprocess.Popen([sys.executable, "-m", "data.generate", "--out", str(out), "--workers", "2", *CLI],
+    proc = subprocess.Popen([sys.executable, "-c", KILL_AFTER_FIRST_SHARD, "--out", str(out), "--workers", "2", *CLI],
                             cwd=REPO, start_new_session=True, stderr=subprocess.PIPE)
-    deadline = time.time() + 60
-    while not list((out / store.SHARD_DIR).glob("shard-*.npz")) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.02)
-    os.killpg(proc.pid, signal.SIGKILL)  # the generator and its workers, mid-run
-    proc.wait()
-    err = proc.stderr.read().decode()[-2000:]
-    proc.stderr.close()
+    err = proc.communicate(timeout=120)[1].decode()[-2000:]
+    assert proc.returncode == -signal.SIGKILL, err
     done = sorted(p.name for p in (out / store.SHARD_DIR).glob("shard-*.npz"))
     assert 1 <= len(done) < 4, (done, err)  # interrupted after the first shard landed
+    assert store.load_manifest(out)["counts"]["shards_done"] == 1  # the other worker's may be unlisted
     assert gen.main(["--out", str(out), "--workers", "1", *CLI]) == 0
     assert _shas(out) == _shas(reference)
     for k in range(4):

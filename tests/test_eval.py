@@ -221,29 +221,36 @@ def test_checkpoint_policy_end_to_end(tmp_path):
     assert len(read_video(out / "videos" / "separate_s0_e000.mp4")) == 4 + 10
 
 
+# Runs `langtable eval` with EpisodeLog.append wrapped: right after the second finished episode
+# is logged, the process SIGKILLs itself, so the kill lands at the same point on any machine.
+KILL_AFTER_TWO_EPISODES = """
+import os, signal, sys
+from eval import run
+append, logged = run.EpisodeLog.append, []
+def append_then_die(self, record):
+    append(self, record)
+    logged.append(1)
+    if len(logged) == 2:
+        os.killpg(0, signal.SIGKILL)
+run.EpisodeLog.append = append_then_die
+sys.exit(run.main(sys.argv[1:]))
+"""
+
+
 def test_killed_run_resumes_to_the_same_results(tmp_path):
-    """SIGKILL a real `langtable eval` midway, rerun with --resume: the same episodes result."""
-    import os
+    """SIGKILL a real `langtable eval` after two episodes, rerun with --resume: the same results."""
     import signal
     import subprocess
     import sys
-    import time
 
     argv = ["--policy", "random", "--tasks", ",".join(FAMS), "--episodes", "3", "--seeds", "1",
             "--max-steps", "120", "--num-envs", "1", "--no-progress"]
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "eval.run", *argv, "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    log = out / "episodes.jsonl"
-    deadline = time.time() + 60
-    while time.time() < deadline and proc.poll() is None:
-        if log.exists() and log.read_bytes().count(b"\n") >= 2:
-            os.kill(proc.pid, signal.SIGKILL)
-            break
-        time.sleep(0.01)
-    proc.wait()
-    finished = log.read_bytes().count(b"\n")
-    assert proc.returncode == -signal.SIGKILL and 2 <= finished < 6, "run was not killed midway"
+    proc = subprocess.Popen([sys.executable, "-c", KILL_AFTER_TWO_EPISODES, *argv, "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc.wait(timeout=120)
+    finished = (out / "episodes.jsonl").read_bytes().count(b"\n")
+    assert proc.returncode == -signal.SIGKILL and finished == 2, "run was not killed after two episodes"
     assert run.main([*argv, "--out", str(out), "--resume"]) == 0
     resumed = json.loads((out / "results.json").read_text())
     assert resumed["throughput"]["episodes_run"] == 6 - finished
