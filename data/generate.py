@@ -35,6 +35,7 @@ from data import store
 from langtable import codec, provenance, tasks
 from langtable.env import positions
 from langtable.oracle import Oracle
+from langtable.progress import progress_bar
 
 DEFAULT_SHARD_SIZE = 100
 MAX_STEPS = 200
@@ -310,8 +311,6 @@ def parse_size(text: str) -> tuple[int, int]:
 def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | None = None,
              progress: bool = True) -> dict:
     """Generate the missing shards of `shards` (default all); returns the final manifest."""
-    from tqdm import tqdm
-
     root = Path(root)
     if cfg.relabel_with:  # fail fast on a bad policy spec, before any manifest or worker
         importlib.import_module("eval.policies").make_policy(cfg.relabel_with)
@@ -324,7 +323,7 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
     args = cfg.to_args()
     code = code_version()  # recorded per shard: a resumed run may span commits
     total = sum(b - a for a, b in (store.shard_range(args, k) for k in todo))
-    bar = tqdm(total=total, unit="ep", desc=f"generate {root.name}", disable=not progress, smoothing=0.1)
+    bar = progress_bar(total, f"generate {root.name}", progress, unit="ep", smoothing=0.1)
     t0 = time.perf_counter()
     if todo and workers <= 1:
         roller = Roller(cfg)

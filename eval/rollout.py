@@ -25,6 +25,7 @@ import numpy as np
 from eval.policies import reset_policy, reset_slots
 from langtable import codec
 from langtable.env import EnvConfig
+from langtable.progress import progress_bar
 
 SPLITS: dict[str, dict[str, Any]] = {
     "seen": {"instruction_split": "train", "odd_objects": False},
@@ -204,8 +205,6 @@ class BatchRollout:
 
     def run(self, episodes: list[EpisodeSpec]) -> Iterator[EpisodeResult]:
         """Yield each episode's result as it ends (not in input order)."""
-        from tqdm import tqdm
-
         queue = list(episodes)[::-1]  # pop() from the end takes them in order
         n = min(self.num_envs, len(queue))
         self.stats = RolloutStats()
@@ -214,7 +213,7 @@ class BatchRollout:
         while len(self._slots) < n:
             self._slots.append(_Slot())
         slots = self._slots[:n]
-        bar = tqdm(total=len(queue), desc=self.desc, disable=not self.progress, mininterval=1.0, leave=False)
+        bar = progress_bar(len(queue), self.desc, self.progress, leave=False)
         successes = 0
         t0 = time.perf_counter()
         try:

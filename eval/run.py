@@ -42,6 +42,7 @@ from eval.rollout import (
     split_config,
 )
 from langtable import provenance
+from langtable.progress import progress_bar
 
 SCHEMA = "langtable.eval/1"
 CONFIG_KEYS = ("policy", "split", "env", "policy_kw")  # must match on --resume
@@ -175,8 +176,6 @@ def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: Ro
         return
     import multiprocessing as mp
 
-    from tqdm import tqdm
-
     ctx = mp.get_context("spawn")  # no fork: JAX and the env's state must not be shared
     queue = ctx.Queue()
     k = -(-len(todo) // workers)  # contiguous chunks keep a family together in a batch
@@ -184,7 +183,7 @@ def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: Ro
     procs = [ctx.Process(target=_worker, args=(job, c, queue), daemon=True) for c in chunks]
     for p in procs:
         p.start()
-    bar = tqdm(total=len(todo), desc=desc, disable=not progress, mininterval=1.0, leave=False)
+    bar = progress_bar(len(todo), desc, progress, leave=False)
     running = len(procs)
     try:
         while running:

@@ -52,6 +52,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from data import prompts
 from langtable import codec
+from langtable.progress import progress_bar
 from model import checkpoint as ckpt_lib
 from model.decode import Decoder
 from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, Tokenizer
@@ -426,9 +427,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         state = loader.state() if hasattr(loader, "state") else None
         ck.save(step, params, opt_state, {"step": step, "loader": state})
 
-    from tqdm import tqdm
-
-    bar = tqdm(total=tcfg.steps, initial=start, disable=not progress, desc="train", unit="step")
+    bar = progress_bar(tcfg.steps, "train", progress, initial=start, unit="step")
     sums: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(4))  # loss, correct, count, n
     t0, seen, last_val = time.perf_counter(), 0, {}
     it = iter(loader)
