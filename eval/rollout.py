@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from eval.failures import PushTracker
 from eval.policies import reset_policy, reset_slots
 from langtable import codec
 from langtable.env import EnvConfig
@@ -96,6 +97,9 @@ class EpisodeResult:
     fallen: list[str]
     scene_sha: str  # digest of the initial scene: equal for every policy on the same episode
     final_sha: str  # digest of the final scene
+    pushes: int = 0  # steps that moved the named block >= 1 cm (eval/failures.py)
+    push_angle: float | None = None  # their median angle to the goal direction, degrees
+    other_pushes: int = 0  # steps that moved another object >= 1 cm
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -146,6 +150,7 @@ class _Slot:
     scene: str = ""
     recorder: EpisodeRecorder | None = None
     frame: np.ndarray | None = None  # pending frame of the recorder
+    pushes: PushTracker | None = None
     envs: dict[str, Any] = field(default_factory=dict)  # family -> this slot's env
 
 
@@ -200,6 +205,7 @@ class BatchRollout:
         slot.env, slot.spec, slot.obs, slot.steps = env, spec, obs, 0
         slot.instruction = str(obs["instruction"])
         slot.scene = state_sha(env.unwrapped.get_state())
+        slot.pushes = PushTracker(env.unwrapped.task)
         slot.recorder = self.recorder(spec, slot.instruction) if self.recorder is not None else None
         slot.frame = env.unwrapped.render() if slot.recorder is not None else None
 
@@ -252,7 +258,9 @@ class BatchRollout:
                     a = actions[i]
                     if slot.recorder is not None:
                         slot.recorder.step(slot.frame, codec.encode(a), slot.steps)
+                    before = slot.env.unwrapped.positions()
                     obs_i, _, terminated, truncated, info = slot.env.step(a)
+                    slot.pushes.step(before, slot.env.unwrapped.positions())
                     slot.obs, slot.steps = obs_i, slot.steps + 1
                     self.stats.env_steps += 1
                     if slot.recorder is not None:
@@ -283,7 +291,7 @@ class BatchRollout:
             family=spec.family, seed=spec.seed, episode=spec.episode, env_seed=spec.env_seed,
             instruction=slot.instruction, success=bool(info["success"]), steps=slot.steps,
             fallen=[str(x) for x in info.get("fallen", [])], scene_sha=slot.scene,
-            final_sha=state_sha(slot.env.unwrapped.get_state()),
+            final_sha=state_sha(slot.env.unwrapped.get_state()), **slot.pushes.record(),
         )
 
 

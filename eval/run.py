@@ -30,7 +30,7 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from eval import metrics
+from eval import failures, metrics
 from eval.policies import SPECS, check_checkpoint, make_policy, policy_config
 from eval.rollout import (
     SPLITS,
@@ -321,6 +321,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
 
     episodes = [done[s.key] for s in specs]
     summary = metrics.summarize(episodes, families, range(args.seeds))
+    failed = failures.failure_summary(episodes, families)
     videos = []
     if filmed:
         videos = write_videos(out, [filmed[k] for k in filmed if video_path(out, filmed[k]).exists()], log=log)
@@ -340,6 +341,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "summary": summary["families"],
         "overall": summary["overall"],
+        "failures": failed,
         "throughput": {**stats.to_dict(), "num_envs": args.num_envs, "workers": args.workers,
                        "episodes_run": len(todo), "total_s": wall},
         "videos": videos,
@@ -348,7 +350,8 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     _write_json(out / "results.json", results)
     title = (f"**{args.policy}**, split `{args.split}`, {args.blocks}, {args.episodes} episodes x "
              f"{args.seeds} seeds per family, max {args.max_steps} steps")
-    table = metrics.markdown_table(summary, title)
+    table = (metrics.markdown_table(summary, title) + "\n\nHow the failures failed (eval/failures.py):\n\n"
+             + failures.markdown_failures(failed))
     (out / "table.md").write_text(table + "\n")
     from eval.plot import plot_success
 

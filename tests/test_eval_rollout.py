@@ -15,6 +15,7 @@ import pytest
 from eval import rollout as R
 from eval.metrics import markdown_table, summarize, wilson
 from eval.policies import RandomPolicy, reset_policy
+from langtable.tasks import Task
 
 
 class FakeEnv:
@@ -40,6 +41,13 @@ class FakeEnv:
         terminated = self.t >= self.length and self.total[0] > 0
         truncated = not terminated and self.t >= min(self.length, self.max_steps)
         return self._obs(), float(terminated), terminated, truncated, {"success": terminated, "fallen": []}
+
+    @property
+    def task(self):  # the block moves with the effector; its goal is far along +x
+        return Task("block2absolutelocation", "red_moon", self.family, goal=(9.0, 0.0))
+
+    def positions(self):
+        return {"red_moon": self.pos + self.total}
 
     def get_state(self):
         return {"objects": [], "effector": (self.pos + self.total).tolist(), "task": {"seed": self.seed}, "step": self.t}

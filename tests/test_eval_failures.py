@@ -1,0 +1,80 @@
+"""eval/failures.py: push angles from object positions, failure modes, and their record in a
+real evaluation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from eval import failures, run
+from langtable.tasks import Task
+
+B2B = Task("block2block", "red_moon", "push the red moon to the blue cube", goal=(0.4, 0.1),
+           target="blue_cube", target_start=(0.4, 0.1))
+ABS = Task("block2absolutelocation", "red_moon", "push the red moon to the top left", goal=(0.2, -0.2))
+
+
+def _pos(block, target=(0.4, 0.1), other=(0.5, -0.2)):
+    return {"red_moon": np.array(block, float), "blue_cube": np.array(target, float),
+            "green_star": np.array(other, float)}
+
+
+def test_push_angle_is_measured_against_the_goal_direction():
+    before = _pos((0.3, 0.1))
+    toward, other = failures.step_push(B2B, before, _pos((0.32, 0.1)))  # +x: straight at the target
+    assert toward == pytest.approx(0.0, abs=1e-6) and not other
+    away, _ = failures.step_push(B2B, before, _pos((0.28, 0.1)))
+    assert away == pytest.approx(180.0)
+    side, _ = failures.step_push(B2B, before, _pos((0.3, 0.12)))
+    assert side == pytest.approx(90.0)
+    # the location families aim at the fixed goal, not at an object
+    diag, _ = failures.step_push(ABS, _pos((0.3, -0.1)), _pos((0.29, -0.11)))
+    assert diag == pytest.approx(0.0, abs=1e-6)
+
+
+def test_small_moves_falls_and_other_objects():
+    before = _pos((0.3, 0.1))
+    assert failures.step_push(B2B, before, _pos((0.305, 0.1)))[0] is None  # under MIN_MOVE_M
+    fell = _pos((0.3, 0.1))
+    del fell["red_moon"]
+    assert failures.step_push(B2B, before, fell) == (None, False)  # gone: not a push
+    angle, other = failures.step_push(B2B, before, _pos((0.3, 0.1), other=(0.5, -0.23)))
+    assert angle is None and other
+
+
+def test_tracker_and_modes():
+    t = failures.PushTracker(B2B)
+    for dx in (0.02, 0.02, -0.02):  # twice toward the target, once away: median 0 degrees
+        t.step(_pos((0.3, 0.1)), _pos((0.3 + dx, 0.1)))
+    rec = t.record()
+    assert rec == {"pushes": 3, "push_angle": 0.0, "other_pushes": 0}
+    base = {"family": "block2block", "success": False, "fallen": []}
+    assert failures.failure_mode({**base, "success": True, **rec}) == "success"
+    assert failures.failure_mode({**base, **rec}) == "right_way"
+    assert failures.failure_mode({**base, "pushes": 4, "push_angle": 120.0, "other_pushes": 0}) == "wrong_way"
+    assert failures.failure_mode({**base, "pushes": 0, "push_angle": None, "other_pushes": 2}) == "never_pushed"
+    assert failures.failure_mode(base) == "unrecorded"  # a record from before push tracking
+    eps = [{**base, "pushes": 4, "push_angle": 120.0, "fallen": ["red_moon"]},
+           {**base, "pushes": 0, "push_angle": None},
+           {**base, "success": True, "pushes": 5, "push_angle": 10.0},
+           {**base, "family": "separate"}]
+    s = failures.failure_summary(eps, ["block2block", "separate"])
+    assert s["block2block"] == {"episodes": 3, "failures": 2, "never_pushed": 1, "wrong_way": 1, "right_way": 0,
+                                "unrecorded": 0, "fell": 1, "push_angle_success": 10.0, "push_angle_failure": 120.0}
+    assert s["all"]["failures"] == 3 and s["all"]["unrecorded"] == 1
+    table = failures.markdown_failures(s)
+    assert "| block2block | 2 of 3 | 1 (50%) | 1 (50%) | 0 (0%) | 1 (50%) | 10° / 120° |" in table
+    assert "before push tracking" in table
+
+
+def test_evaluation_records_pushes_and_the_oracle_pushes_toward_the_goal(tmp_path):
+    argv = ["--policy", "oracle", "--tasks", "block2block,separate", "--episodes", "2", "--seeds", "1",
+            "--blocks", "block4", "--max-steps", "120", "--num-envs", "2", "--no-progress", "--out", str(tmp_path)]
+    assert run.main(argv) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    for e in res["episodes"]:
+        assert e["success"] and e["pushes"] > 0 and e["push_angle"] < failures.WRONG_WAY_DEG, e
+    assert res["failures"]["all"]["failures"] == 0
+    assert "How the failures failed" in (tmp_path / "table.md").read_text()
