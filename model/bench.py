@@ -75,6 +75,30 @@ def matmul_ceiling(reps: int = 10, mesh=None) -> float:
     return 2 * m * k * n / best / 1e9
 
 
+def block_dense_shapes(cfg, rows: int) -> dict[str, tuple[int, int, int]]:
+    """The (m, k, n) of a transformer block's four dense matmuls over `rows` token rows."""
+    w, h = cfg.width, cfg.mlp_ratio * cfg.width
+    return {"qkv": (rows, w, 3 * w), "out": (rows, w, w), "fc1": (rows, w, h), "fc2": (rows, h, w)}
+
+
+def dense_gflops(cfg, rows: int, reps: int = 10) -> dict[str, float]:
+    """Best-of-reps float32 GFLOP/s of each block dense matmul alone, on the default device:
+    what the matmul kernel gives at the model's shapes, to set beside the step's own rate."""
+    out = {}
+    for name, (m, k, n) in block_dense_shapes(cfg, rows).items():
+        a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32)
+        b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32)
+        f = jax.jit(jnp.matmul)
+        f(a, b).block_until_ready()
+        best = float("inf")
+        for _ in range(reps):
+            t = time.perf_counter()
+            f(a, b).block_until_ready()
+            best = min(best, time.perf_counter() - t)
+        out[name] = 2 * m * k * n / best / 1e9
+    return out
+
+
 def synthetic_batch(batch: int, cfg, rng: np.random.Generator) -> dict:
     h, w = cfg.image_size
     instr = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(batch)]
@@ -241,12 +265,15 @@ def main(argv: list[str] | None = None) -> int:
     tr = bench_train(cfg, tok, args.batch, args.steps, profile=args.profile)
     # best of every runtime and both times: MFU is never flattered by a slow ceiling
     ceiling = max(threaded, before, here())
+    rows = args.batch // ndev * (cfg.image_tokens + tr["text_len"])  # one device's token rows
+    one_device, dense = matmul_ceiling(), dense_gflops(cfg, rows)
     lat = default_runtime([*child, "--part", "latency"])
     mfu = tr["examples_per_s"] * tr["train_mflop_per_example"] * 1e6 / (ceiling * 1e9)
     res = {"config": args.config, "overrides": args.set, "params": param_count(init_params(cfg)),
            "devices": f"{ndev} x {jax.devices()[0].platform}",
            "matmul_ceiling_gflops": ceiling, "ceiling_threaded_gflops": threaded,
-           **tr, "mfu": mfu, **lat}
+           **tr, "mfu": mfu, "dense_rows": rows, "dense_gflops": dense,
+           "one_device_ceiling_gflops": one_device, **lat}
     if args.json:
         print(json.dumps(res))
         return 0
@@ -256,6 +283,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"training: batch {tr['batch']}, text length {tr['text_len']}: "
           f"{tr['examples_per_s']:.0f} examples/s; {tr['train_mflop_per_example']:.1f} train MFLOP/example "
           f"(XLA counts {tr['xla_mflop_per_example']:.1f}); MFU {100 * mfu:.1f}% of the ceiling")
+    print(f"the blocks' dense matmuls alone, one device, {rows} rows: "
+          + ", ".join(f"{k} {v:.0f}" for k, v in dense.items())
+          + f" GFLOP/s (that device's 1024x2048x2048 ceiling: {one_device:.0f})")
     if args.profile:
         total = sum(tr["profile_ms"].values())
         print(f"where a step's time goes ({total:.1f} ms of op time per step, summed over the "

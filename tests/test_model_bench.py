@@ -26,3 +26,13 @@ def test_profiled_tiny_step_covers_the_model():
                  "forward block: attention core, gelu, residuals"):
         assert prof.get(part, 0) > 0, (part, sorted(prof))
     assert all(v >= 0 for v in prof.values())
+
+
+def test_block_dense_shapes_follow_the_config():
+    from model.bench import block_dense_shapes, dense_gflops
+
+    cfg = preset("small", vocab_size=100)
+    shapes = block_dense_shapes(cfg, rows=5120)
+    assert shapes == {"qkv": (5120, 64, 192), "out": (5120, 64, 64), "fc1": (5120, 64, 128), "fc2": (5120, 128, 64)}
+    rates = dense_gflops(preset("tiny", vocab_size=100), rows=16, reps=1)
+    assert set(rates) == set(shapes) and all(v > 0 for v in rates.values())
