@@ -87,25 +87,27 @@ def _fell(episode: dict) -> bool:
     return not episode["success"] and bool(episode.get("fallen"))
 
 
+def _median_angle(episodes: list[dict]) -> float | None:
+    a = [e["push_angle"] for e in episodes if e.get("push_angle") is not None]
+    return float(np.median(a)) if a else None
+
+
 def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
     """Per family and "all": episodes, failures, the count of each mode (and "unrecorded"),
     failures that ended with an object off the board ("fell"), and the median push angle of
     successful and of failed episodes (degrees; None without pushes)."""
-    out = {}
     fams = list(families)
-    for name, eps in [(f, [e for e in episodes if e["family"] == f]) for f in fams] + [("all", [e for e in episodes if e["family"] in fams])]:
+    groups = [(f, [e for e in episodes if e["family"] == f]) for f in fams]
+    groups.append(("all", [e for e in episodes if e["family"] in fams]))
+    out = {}
+    for name, eps in groups:
         fails = [e for e in eps if not e["success"]]
         modes = [failure_mode(e) for e in fails]
-
-        def median_angle(group):
-            a = [e["push_angle"] for e in group if e.get("push_angle") is not None]
-            return float(np.median(a)) if a else None
-
         out[name] = {"episodes": len(eps), "failures": len(fails),
                      **{m: modes.count(m) for m in (*MODES, "unrecorded")},
                      "fell": sum(_fell(e) for e in fails),
-                     "push_angle_success": median_angle([e for e in eps if e["success"]]),
-                     "push_angle_failure": median_angle(fails)}
+                     "push_angle_success": _median_angle([e for e in eps if e["success"]]),
+                     "push_angle_failure": _median_angle(fails)}
     return out
 
 
