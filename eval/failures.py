@@ -10,6 +10,8 @@ too. An episode record then carries
     pushes        steps that pushed the named block (int)
     push_angle    median push angle in degrees (None: it was never pushed)
     other_pushes  steps that moved another object (int)
+    lost          the named or the reference object fell off the board (bool; the env then
+                  ends the episode as a failure)
 
 and each failed episode falls in one of three modes:
 
@@ -17,8 +19,8 @@ and each failed episode falls in one of three modes:
     wrong_way     its median push angle exceeds WRONG_WAY_DEG: found, pushed the wrong way
     right_way     pushed roughly toward the goal, and still failed (overshot, stalled, fell)
 
-Fallen (the named or the reference object fell off the board; the episode ends) and timed out
-are reported beside the modes. Records written before these fields existed have mode
+How many failures lost the named or the reference object is reported beside the modes (for
+records written before these fields existed, any fallen object counts). Such records have mode
 "unrecorded".
 """
 
@@ -60,16 +62,18 @@ class PushTracker:
         self.task = task
         self.angles: list[float] = []
         self.other = 0
+        self.lost = False
 
     def step(self, before: dict[str, np.ndarray], after: dict[str, np.ndarray]) -> None:
         angle, other = step_push(self.task, before, after)
         if angle is not None:
             self.angles.append(angle)
         self.other += other
+        self.lost |= any(n and n in before and n not in after for n in (self.task.block, self.task.target))
 
     def record(self) -> dict:
         median = float(np.median(self.angles)) if self.angles else None
-        return {"pushes": len(self.angles), "push_angle": median, "other_pushes": self.other}
+        return {"pushes": len(self.angles), "push_angle": median, "other_pushes": self.other, "lost": self.lost}
 
 
 def failure_mode(episode: dict) -> str:
@@ -83,8 +87,9 @@ def failure_mode(episode: dict) -> str:
     return "wrong_way" if episode["push_angle"] > WRONG_WAY_DEG else "right_way"
 
 
-def _fell(episode: dict) -> bool:
-    return not episode["success"] and bool(episode.get("fallen"))
+def _lost(episode: dict) -> bool:
+    """The named or reference object fell off (older records: any object fell)."""
+    return not episode["success"] and bool(episode.get("lost", episode.get("fallen")))
 
 
 def _median_angle(episodes: list[dict]) -> float | None:
@@ -94,7 +99,7 @@ def _median_angle(episodes: list[dict]) -> float | None:
 
 def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
     """Per family and "all": episodes, failures, the count of each mode (and "unrecorded"),
-    failures that ended with an object off the board ("fell"), and the median push angle of
+    failures that lost the named or the reference object ("fell"), and the median push angle of
     successful and of failed episodes (degrees; None without pushes)."""
     fams = list(families)
     groups = [(f, [e for e in episodes if e["family"] == f]) for f in fams]
@@ -105,7 +110,7 @@ def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
         modes = [failure_mode(e) for e in fails]
         out[name] = {"episodes": len(eps), "failures": len(fails),
                      **{m: modes.count(m) for m in (*MODES, "unrecorded")},
-                     "fell": sum(_fell(e) for e in fails),
+                     "fell": sum(_lost(e) for e in fails),
                      "push_angle_success": _median_angle([e for e in eps if e["success"]]),
                      "push_angle_failure": _median_angle(fails)}
     return out
@@ -121,7 +126,7 @@ def markdown_failures(summary: dict) -> str:
         return "n/a" if x is None else f"{x:.0f}°"
 
     rows = ["| family | failures | never pushed the named block | pushed it the wrong way "
-            f"(> {WRONG_WAY_DEG:.0f}°) | pushed it the right way | failures that fell off | "
+            f"(> {WRONG_WAY_DEG:.0f}°) | pushed it the right way | the named or reference object fell off | "
             "median push angle: successes / failures |",
             "|---|---|---|---|---|---|---|"]
     for name, v in summary.items():

@@ -100,6 +100,7 @@ class EpisodeResult:
     pushes: int = 0  # steps that moved the named block >= 1 cm (eval/failures.py)
     push_angle: float | None = None  # their median angle to the goal direction, degrees
     other_pushes: int = 0  # steps that moved another object >= 1 cm
+    lost: bool = False  # the named or the reference object fell off the board
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -24,4 +24,7 @@ def progress_bar(total: int, desc: str, enabled: bool = True, **kw):
     """A tqdm bar over `total` items, off when not `enabled`; kw go to tqdm (unit, initial, ...)."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, disable=not enabled, mininterval=redraw_interval(), **kw)
+    interval = redraw_interval()
+    # tqdm's monitor thread forces a redraw after maxinterval (10 s) without one: lift it too
+    return tqdm(total=total, desc=desc, disable=not enabled, mininterval=interval,
+                maxinterval=max(10.0, interval), **kw)

@@ -11,8 +11,11 @@ import pytest
 from eval import failures, run
 from langtable.tasks import Task
 
-B2B = Task("block2block", "red_moon", "push the red moon to the blue cube", goal=(0.4, 0.1),
-           target="blue_cube", target_start=(0.4, 0.1))
+# the target has moved since reset: block2block aims at its current centre, not at task.goal
+B2B = Task("block2block", "red_moon", "push the red moon to the blue cube", goal=(0.3, 0.3),
+           target="blue_cube", target_start=(0.3, 0.3))
+B2BREL = Task("block2blockrelativelocation", "red_moon", "push the red moon left of the blue cube",
+              goal=(0.3, 0.2), target="blue_cube", offset=(0.0, -0.1), target_start=(0.3, 0.3))
 ABS = Task("block2absolutelocation", "red_moon", "push the red moon to the top left", goal=(0.2, -0.2))
 
 
@@ -32,6 +35,12 @@ def test_push_angle_is_measured_against_the_goal_direction():
     # the location families aim at the fixed goal, not at an object
     diag, _ = failures.step_push(ABS, _pos((0.3, -0.1)), _pos((0.29, -0.11)))
     assert diag == pytest.approx(0.0, abs=1e-6)
+    # relative to a block: the target's current centre (0.4, 0.1) + offset (0, -0.1) = (0.4, 0.0)
+    rel, _ = failures.step_push(B2BREL, _pos((0.3, 0.0)), _pos((0.32, 0.0)))
+    assert rel == pytest.approx(0.0, abs=1e-6)
+    # the goal direction is read before the step: the target moving during it does not count
+    moved, other = failures.step_push(B2B, before, _pos((0.32, 0.1), target=(0.4, 0.3)))
+    assert moved == pytest.approx(0.0, abs=1e-6) and other
 
 
 def test_small_moves_falls_and_other_objects():
@@ -49,23 +58,32 @@ def test_tracker_and_modes():
     for dx in (0.02, 0.02, -0.02):  # twice toward the target, once away: median 0 degrees
         t.step(_pos((0.3, 0.1)), _pos((0.3 + dx, 0.1)))
     rec = t.record()
-    assert rec == {"pushes": 3, "push_angle": 0.0, "other_pushes": 0}
+    assert rec == {"pushes": 3, "push_angle": 0.0, "other_pushes": 0, "lost": False}
+    distractor_fell = _pos((0.3, 0.1))
+    del distractor_fell["green_star"]
+    t.step(_pos((0.3, 0.1)), distractor_fell)
+    assert not t.record()["lost"]
+    target_fell = _pos((0.3, 0.1))
+    del target_fell["blue_cube"]
+    t.step(_pos((0.3, 0.1)), target_fell)
+    assert t.record()["lost"]
     base = {"family": "block2block", "success": False, "fallen": []}
     assert failures.failure_mode({**base, "success": True, **rec}) == "success"
     assert failures.failure_mode({**base, **rec}) == "right_way"
     assert failures.failure_mode({**base, "pushes": 4, "push_angle": 120.0, "other_pushes": 0}) == "wrong_way"
     assert failures.failure_mode({**base, "pushes": 0, "push_angle": None, "other_pushes": 2}) == "never_pushed"
     assert failures.failure_mode(base) == "unrecorded"  # a record from before push tracking
-    eps = [{**base, "pushes": 4, "push_angle": 120.0, "fallen": ["red_moon"]},
+    eps = [{**base, "pushes": 4, "push_angle": 120.0, "fallen": ["red_moon"]},  # old record: any fall
+           {**base, "pushes": 2, "push_angle": 10.0, "fallen": ["green_star"], "lost": False},
            {**base, "pushes": 0, "push_angle": None},
            {**base, "success": True, "pushes": 5, "push_angle": 10.0},
            {**base, "family": "separate"}]
     s = failures.failure_summary(eps, ["block2block", "separate"])
-    assert s["block2block"] == {"episodes": 3, "failures": 2, "never_pushed": 1, "wrong_way": 1, "right_way": 0,
-                                "unrecorded": 0, "fell": 1, "push_angle_success": 10.0, "push_angle_failure": 120.0}
-    assert s["all"]["failures"] == 3 and s["all"]["unrecorded"] == 1
+    assert s["block2block"] == {"episodes": 4, "failures": 3, "never_pushed": 1, "wrong_way": 1, "right_way": 1,
+                                "unrecorded": 0, "fell": 1, "push_angle_success": 10.0, "push_angle_failure": 65.0}
+    assert s["all"]["failures"] == 4 and s["all"]["unrecorded"] == 1
     table = failures.markdown_failures(s)
-    assert "| block2block | 2 of 3 | 1 (50%) | 1 (50%) | 0 (0%) | 1 (50%) | 10° / 120° |" in table
+    assert "| block2block | 3 of 4 | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) | 10° / 65° |" in table
     assert "before push tracking" in table
 
 
