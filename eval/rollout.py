@@ -152,6 +152,7 @@ class _Slot:
     recorder: EpisodeRecorder | None = None
     frame: np.ndarray | None = None  # pending frame of the recorder
     pushes: PushTracker | None = None
+    positions: dict | None = None  # object centres after the last step (the next step's "before")
     envs: dict[str, Any] = field(default_factory=dict)  # family -> this slot's env
 
 
@@ -207,6 +208,7 @@ class BatchRollout:
         slot.instruction = str(obs["instruction"])
         slot.scene = state_sha(env.unwrapped.get_state())
         slot.pushes = PushTracker(env.unwrapped.task)
+        slot.positions = env.unwrapped.positions()
         slot.recorder = self.recorder(spec, slot.instruction) if self.recorder is not None else None
         slot.frame = env.unwrapped.render() if slot.recorder is not None else None
 
@@ -259,9 +261,9 @@ class BatchRollout:
                     a = actions[i]
                     if slot.recorder is not None:
                         slot.recorder.step(slot.frame, codec.encode(a), slot.steps)
-                    before = slot.env.unwrapped.positions()
                     obs_i, _, terminated, truncated, info = slot.env.step(a)
-                    slot.pushes.step(before, slot.env.unwrapped.positions())
+                    before, slot.positions = slot.positions, slot.env.unwrapped.positions()
+                    slot.pushes.step(before, slot.positions)
                     slot.obs, slot.steps = obs_i, slot.steps + 1
                     self.stats.env_steps += 1
                     if slot.recorder is not None:

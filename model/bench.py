@@ -55,10 +55,9 @@ INSTRUCTIONS = ("push the red moon to the blue cube", "move the green star to th
                 "slide the yellow pentagon towards the left side of the board")
 
 
-def matmul_ceiling(reps: int = 10, mesh=None) -> float:
-    """Best-of-reps float32 GFLOP/s of a 1024 x 2048 x 2048 matmul through JAX (mesh: with
-    the rows sharded over its devices)."""
-    m, k, n = 1024, 2048, 2048
+def matmul_gflops(m: int, k: int, n: int, reps: int = 10, mesh=None) -> float:
+    """Best-of-reps float32 GFLOP/s of an (m x k) @ (k x n) matmul through JAX (mesh: with the
+    rows sharded over its devices; else on the default device)."""
     a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32)
     b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32)
     if mesh is not None:
@@ -75,6 +74,11 @@ def matmul_ceiling(reps: int = 10, mesh=None) -> float:
     return 2 * m * k * n / best / 1e9
 
 
+def matmul_ceiling(reps: int = 10, mesh=None) -> float:
+    """The float32 ceiling: GFLOP/s of a 1024 x 2048 x 2048 matmul (matmul_gflops)."""
+    return matmul_gflops(1024, 2048, 2048, reps, mesh)
+
+
 def block_dense_shapes(cfg, rows: int) -> dict[str, tuple[int, int, int]]:
     """The (m, k, n) of a transformer block's four dense matmuls over `rows` token rows."""
     w, h = cfg.width, cfg.mlp_ratio * cfg.width
@@ -84,19 +88,7 @@ def block_dense_shapes(cfg, rows: int) -> dict[str, tuple[int, int, int]]:
 def dense_gflops(cfg, rows: int, reps: int = 10) -> dict[str, float]:
     """Best-of-reps float32 GFLOP/s of each block dense matmul alone, on the default device:
     what the matmul kernel gives at the model's shapes, to set beside the step's own rate."""
-    out = {}
-    for name, (m, k, n) in block_dense_shapes(cfg, rows).items():
-        a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32)
-        b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32)
-        f = jax.jit(jnp.matmul)
-        f(a, b).block_until_ready()
-        best = float("inf")
-        for _ in range(reps):
-            t = time.perf_counter()
-            f(a, b).block_until_ready()
-            best = min(best, time.perf_counter() - t)
-        out[name] = 2 * m * k * n / best / 1e9
-    return out
+    return {name: matmul_gflops(*shape, reps) for name, shape in block_dense_shapes(cfg, rows).items()}
 
 
 def synthetic_batch(batch: int, cfg, rng: np.random.Generator) -> dict:
