@@ -39,6 +39,7 @@ from langtable.progress import progress_bar
 
 DEFAULT_SHARD_SIZE = 100
 MAX_STEPS = 200
+RELABEL_SLOTS = 16  # relabel episodes stepped at once (one policy batch)
 
 
 @dataclass(frozen=True)
@@ -97,84 +98,138 @@ def _poses(state: dict, names: list[str]) -> np.ndarray:
     return out
 
 
+class _Trace:
+    """One episode as it is stepped: reset with its seeds, then its frames, labels and poses."""
+
+    def __init__(self, cfg: GenConfig, i: int, env):
+        self.i, self.env, self.seeds = i, env, episode_seeds(cfg.seed, i)
+        self.oracle = Oracle(noise=cfg.noise, seed=self.seeds["oracle"])
+        self.obs, _ = env.reset(seed=self.seeds["env"])
+        self.state = env.unwrapped.get_state()
+        self.initial = json.loads(json.dumps(self.state))
+        self.task = env.unwrapped.task
+        self.names = [o["name"] for o in self.state["objects"]]
+        self.frames, self.eff, self.tgt = [self.obs["rgb"]], [self.obs["effector"]], [self.obs["effector_target"]]
+        self.poses = [_poses(self.state, self.names)]
+        self.flags = [bool(tasks.is_success(self.task, positions(self.state)))]
+        self.labels: list = []
+        self.executed: list = []
+        self.done = False
+
+    def step(self, action: np.ndarray, label: np.ndarray, keep_executed: bool) -> None:
+        """Step the env with `action` (metres), storing `label` (bins) for the state it left."""
+        self.labels.append(label)
+        if keep_executed:  # executed != label: keep what was stepped, for replay
+            self.executed.append(action)
+        self.obs, _, terminated, truncated, info = self.env.step(action)
+        self.state = self.env.unwrapped.get_state()
+        self.frames.append(self.obs["rgb"])
+        self.eff.append(self.obs["effector"])
+        self.tgt.append(self.obs["effector_target"])
+        self.poses.append(_poses(self.state, self.names))
+        self.flags.append(bool(info["success"]))
+        self.done = terminated or truncated
+
+    def episode(self) -> store.Episode:
+        ex = self.executed
+        return store.Episode(
+            index=self.i, seed=self.seeds["env"], family=self.task.family, instruction=self.task.instruction,
+            success=bool(self.flags[-1]), frames=np.stack(self.frames),
+            action=np.array(self.labels, np.int8).reshape(-1, 2),
+            effector=np.array(self.eff, np.float32), effector_target=np.array(self.tgt, np.float32),
+            success_flags=np.array(self.flags), names=self.names, poses=np.stack(self.poses),
+            initial_state=self.initial, task=self.task.to_dict(),
+            executed=np.array(ex, np.float64).reshape(-1, 2) if ex else None,
+        )
+
+
 class Roller:
-    """One worker's envs (one per family), oracle and optional relabel policy."""
+    """One worker's envs, oracle and optional relabel policy.
+
+    Oracle episodes run one at a time. Relabel episodes run RELABEL_SLOTS at a time with one policy
+    call per step (see `relabel`); which episodes share a batch depends only on the shard's index
+    range, so the data does not depend on the worker count or on which process runs the shard.
+    """
 
     def __init__(self, cfg: GenConfig):
         import gymnasium as gym
 
         self.cfg = cfg
         self._gym = gym
-        self.envs: dict = {}
+        self.idle: dict[str, list] = {}  # family -> idle envs, reused across episodes (reset re-seeds)
         self.policy = None
         if cfg.relabel_with:
             # the one upward import of data/ (see module docstring)
             self.policies = importlib.import_module("eval.policies")
             self.policy = self.policies.make_policy(cfg.relabel_with)
 
-    def env(self, family: str):
-        if family not in self.envs:
-            self.envs[family] = self._gym.make(langtable.ENV_ID, **self.cfg.env_kwargs(family))
-        return self.envs[family]
+    def _trace(self, i: int) -> _Trace:
+        """Episode i, reset, on an idle env of its family (made when none is idle)."""
+        family = episode_family(self.cfg, i)
+        pool = self.idle.setdefault(family, [])
+        env = pool.pop() if pool else self._gym.make(langtable.ENV_ID, **self.cfg.env_kwargs(family))
+        return _Trace(self.cfg, i, env)
+
+    def _release(self, t: _Trace) -> store.Episode:
+        self.idle[t.task.family].append(t.env)
+        return t.episode()
 
     def rollout(self, i: int) -> store.Episode:
-        """Episode i: reset with its seed, step the oracle (or the relabel policy) to the end."""
-        cfg, seeds = self.cfg, episode_seeds(self.cfg.seed, i)
-        env = self.env(episode_family(cfg, i))
-        oracle = Oracle(noise=cfg.noise, seed=seeds["oracle"])
-        obs, _ = env.reset(seed=seeds["env"])
-        u = env.unwrapped
-        state = u.get_state()
-        initial = json.loads(json.dumps(state))
-        task = u.task
-        names = [o["name"] for o in state["objects"]]
-        frames, eff, tgt = [obs["rgb"]], [obs["effector"]], [obs["effector_target"]]
-        poses, flags = [_poses(state, names)], [bool(tasks.is_success(task, positions(state)))]
-        labels, executed = [], []
-        if self.policy is not None:
-            self.policies.reset_policy(self.policy, [seeds["policy"]])
-        done = False
-        while not done:
-            if self.policy is None:
-                bins, label = oracle.act_and_label(state)
-                action = codec.from_bins(bins)
-                if cfg.noise > 0:  # executed != label: keep what was stepped, for replay
-                    executed.append(action)
-            else:
-                label = oracle.label(state)
-                batch = {"rgb": obs["rgb"][None], "effector": obs["effector"][None],
-                         "effector_target": obs["effector_target"][None], "instruction": [obs["instruction"]]}
-                action = np.asarray(self.policy(batch, [state]), dtype=np.float64)[0]
-                executed.append(action)
-            labels.append(label)
-            obs, _, terminated, truncated, info = env.step(action)
-            state = u.get_state()
-            frames.append(obs["rgb"])
-            eff.append(obs["effector"])
-            tgt.append(obs["effector_target"])
-            poses.append(_poses(state, names))
-            flags.append(bool(info["success"]))
-            done = terminated or truncated
-        return store.Episode(
-            index=i, seed=seeds["env"], family=task.family, instruction=task.instruction,
-            success=bool(flags[-1]), frames=np.stack(frames), action=np.array(labels, np.int8).reshape(-1, 2),
-            effector=np.array(eff, np.float32), effector_target=np.array(tgt, np.float32),
-            success_flags=np.array(flags), names=names, poses=np.stack(poses), initial_state=initial,
-            task=task.to_dict(), executed=np.array(executed, np.float64).reshape(-1, 2) if executed else None,
-        )
+        """Oracle episode i: reset with its seed, step the oracle to the end."""
+        t = self._trace(i)
+        while not t.done:
+            bins, label = t.oracle.act_and_label(t.state)
+            t.step(codec.from_bins(bins), label, keep_executed=self.cfg.noise > 0)
+        return self._release(t)
+
+    def relabel(self, indices: range, tick=None) -> list[store.Episode]:
+        """Relabel episodes `indices`: the policy drives, the oracle labels each visited state.
+
+        RELABEL_SLOTS episodes run at once, one policy call per step for all of them; a slot
+        whose episode ends takes the next index (in order), so the batch stays full until the
+        shard's last episodes. Returns the episodes in index order."""
+        queue = list(indices)[::-1]
+        traces = [self._trace(queue.pop()) for _ in range(min(RELABEL_SLOTS, len(queue)))]
+        self.policies.reset_policy(self.policy, [t.seeds["policy"] for t in traces])
+        done: list[store.Episode] = []
+        while not all(t.done for t in traces):
+            # an ended episode with no index left to take keeps its last observation in the batch
+            # (a fixed batch shape) and is not stepped
+            batch = {"rgb": np.stack([t.obs["rgb"] for t in traces]),
+                     "effector": np.stack([t.obs["effector"] for t in traces]),
+                     "effector_target": np.stack([t.obs["effector_target"] for t in traces]),
+                     "instruction": [t.obs["instruction"] for t in traces]}
+            states = [None if t.done else t.state for t in traces]
+            actions = np.asarray(self.policy(batch, states), dtype=np.float64)
+            for j, (t, action) in enumerate(zip(traces, actions, strict=True)):
+                if t.done:
+                    continue
+                t.step(action, t.oracle.label(t.state), keep_executed=True)
+                if not t.done:
+                    continue
+                done.append(self._release(t))
+                if tick is not None:
+                    tick()
+                if queue:
+                    traces[j] = self._trace(queue.pop())
+                    self.policies.reset_slots(self.policy, [j], [traces[j].seeds["policy"]])
+        return sorted(done, key=lambda ep: ep.index)
 
     def shard(self, root: str, k: int, tick=None) -> dict:
         """Generate and write shard k; returns its manifest entry."""
         args = self.cfg.to_args()
         a, b = store.shard_range(args, k)
-        episodes = []
-        for i in range(a, b):
-            ep = self.rollout(i)
+        if self.policy is not None:
             # relabelled episodes are kept even when they fail: those states are DAgger's point
-            if ep.success or self.cfg.keep_failed or self.policy is not None:
-                episodes.append(ep)
-            if tick is not None:
-                tick()
+            episodes = self.relabel(range(a, b), tick)
+        else:
+            episodes = []
+            for i in range(a, b):
+                ep = self.rollout(i)
+                if ep.success or self.cfg.keep_failed:
+                    episodes.append(ep)
+                if tick is not None:
+                    tick()
         return store.write_shard(root, k, (a, b), episodes, store.fingerprint(args))
 
 

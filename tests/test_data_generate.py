@@ -142,6 +142,22 @@ def test_relabel_with_random_stores_oracle_labels(tmp_path):
     env.close()
 
 
+def test_relabel_in_batches_matches_one_episode_at_a_time(tmp_path, monkeypatch):
+    # episodes that share policy batches (3 slots, refilled) must each be the episode they would be alone
+    base = dict(episodes=5, tasks=("block2block", "separate"), blocks="block4", obs_size=(24, 32), max_steps=6,
+                keep_failed=True, relabel_with="random")
+    monkeypatch.setattr(gen, "RELABEL_SLOTS", 3)
+    gen.generate(tmp_path / "wave", gen.GenConfig(**base, shard_size=5), progress=False, workers=1)
+    gen.generate(tmp_path / "solo", gen.GenConfig(**base, shard_size=1), progress=False, workers=1)
+    wave = store.read_shard(tmp_path / "wave", 0)
+    assert [wave.episode(i).index for i in range(5)] == list(range(5))
+    for i in range(5):
+        a, b = wave.episode(i), store.read_shard(tmp_path / "solo", i).episode(0)
+        assert a.index == b.index == i and a.family == b.family
+        for field in ("frames", "action", "executed", "effector", "poses", "success_flags"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+
+
 def test_inspect_writes_its_outputs(reference, tmp_path):
     from data import inspect
 
