@@ -1,0 +1,36 @@
+"""data/recover.py: replaying a stored episode to a step and letting the oracle finish from there."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+import langtable
+from data import generate as gen
+from data import recover, store
+
+SMALL = dict(tasks=("block2block", "separate"), blocks="block4", obs_size=(24, 32), shard_size=2)
+
+
+def test_oracle_data_is_recoverable_from_its_first_and_last_step(tmp_path):
+    cfg = gen.GenConfig(episodes=4, seed=3, max_steps=200, **SMALL)
+    gen.generate(tmp_path, cfg, progress=False)
+    ep = store.read_shard(tmp_path, 0).episode(0)
+    assert ep.success
+    env = gym.make(langtable.ENV_ID, **cfg.env_kwargs(ep.family))
+    assert recover.oracle_finishes(env, ep, 0, 200)
+    assert recover.oracle_finishes(env, ep, ep.length, 1)  # the replay reaches the solved state
+    assert not recover.oracle_finishes(env, ep, 0, 1)  # one step from the start is not enough
+    env.close()
+    r = recover.recovery(tmp_path, episodes=4)
+    assert r["succeeded"]["episodes"] == 4 and r["succeeded"]["oracle_success"] == 1.0
+    assert r["failed"]["episodes"] == 0 and r["frames_in_failed_episodes"] == 0.0
+
+
+def test_failed_random_rollouts_are_counted_and_checked(tmp_path):
+    cfg = gen.GenConfig(episodes=4, seed=4, max_steps=5, keep_failed=True, relabel_with="random", **SMALL)
+    gen.generate(tmp_path, cfg, progress=False)
+    r = recover.recovery(tmp_path, episodes=3, steps=200)
+    assert r["failed"]["episodes"] == 3  # random pushes for 5 steps solve nothing here
+    assert r["frames_in_failed_episodes"] == 1.0
+    assert 0.0 < r["failed"]["oracle_success"] <= 1.0  # the oracle finishes from such states
+    assert set(r["failed"]["per_family"]) <= set(SMALL["tasks"])
