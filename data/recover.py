@@ -8,8 +8,10 @@ for at most `--steps` steps and records whether the task is solved. Successful e
 checked from step 0, a sanity row: it should match the oracle's own success rate.
 
 Prints a JSON object: per kind ("failed", "succeeded") the episodes checked, the oracle's
-success fraction from there, per family; and the fraction of the dataset's frames (all
-episodes, from the shard metadata) that belong to failed episodes.
+success fraction from there, per family; and, over all episodes (from the shards' small
+arrays), the fraction of frames that belong to failed episodes and how often consecutive
+labels reverse (cosine < 0), per kind: labels that flip back and forth along a trajectory are
+hard to fit from one frame.
 """
 
 from __future__ import annotations
@@ -48,6 +50,24 @@ def oracle_finishes(env, ep: store.Episode, t: int, steps: int) -> bool:
     return False
 
 
+def label_reversals(lengths: np.ndarray, success: np.ndarray, action: np.ndarray) -> dict[str, float | None]:
+    """Per kind, the fraction of consecutive label pairs (within an episode) whose cosine is < 0.
+
+    lengths (E,) steps per episode, success (E,) bool, action (sum(lengths), 2) bins in episode
+    order (data.inspect.scan's arrays). A zero label counts as no reversal."""
+    a = action.astype(np.float64)
+    same_ep = np.ones(max(len(a) - 1, 0), bool)
+    ends = np.cumsum(lengths)[:-1]  # the pair (last step of one episode, first of the next)
+    same_ep[ends[ends <= len(same_ep)] - 1] = False
+    reversed_ = np.sum(a[:-1] * a[1:], axis=1) < 0
+    ok = np.repeat(success, lengths)[:-1]
+    out: dict[str, float | None] = {}
+    for kind, mask in (("failed", ~ok), ("succeeded", ok)):
+        m = same_ep & mask
+        out[kind] = float(reversed_[m].mean()) if m.any() else None
+    return out
+
+
 def recovery(root: str | Path, episodes: int = 150, steps: int = 200, seed: int = 0) -> dict:
     """Check up to `episodes` failed and `episodes` successful episodes (shards in a seeded order)."""
     import gymnasium as gym
@@ -78,7 +98,8 @@ def recovery(root: str | Path, episodes: int = 150, steps: int = 200, seed: int 
         env.close()
     s = scan(root, manifest)
     out: dict = {"dataset": str(root), "frames_in_failed_episodes":
-                 float((s["length"][~s["success"]] + 1).sum() / max((s["length"] + 1).sum(), 1))}
+                 float((s["length"][~s["success"]] + 1).sum() / max((s["length"] + 1).sum(), 1)),
+                 "label_reversals": label_reversals(s["length"], s["success"], s["action"])}
     for kind, rows in found.items():
         fams = sorted({f for f, _ in rows})
         out[kind] = {"episodes": len(rows),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 
 import langtable
 from data import generate as gen
@@ -34,3 +35,13 @@ def test_failed_random_rollouts_are_counted_and_checked(tmp_path):
     assert r["frames_in_failed_episodes"] == 1.0
     assert 0.0 < r["failed"]["oracle_success"] <= 1.0  # the oracle finishes from such states
     assert set(r["failed"]["per_family"]) <= set(SMALL["tasks"])
+
+
+def test_label_reversals_count_pairs_within_episodes_only():
+    # episode 0 (failed): right, left, left -> 1 reversal in 2 pairs; episode 1 (succeeded): left, right
+    # -> 1 in 1. The pair across the episode boundary (left, left) is not counted either way.
+    action = np.array([[1, 0], [-1, 0], [-1, 0], [-1, 0], [1, 0]])
+    r = recover.label_reversals(np.array([3, 2]), np.array([False, True]), action)
+    assert r == {"failed": 0.5, "succeeded": 1.0}
+    r = recover.label_reversals(np.array([2, 3]), np.array([True, True]), np.array([[1, 0], [1, 0], [-1, 0], [0, 0], [1, 0]]))
+    assert r == {"failed": None, "succeeded": 0.0}  # the boundary pair reverses but is skipped; zero is no reversal
