@@ -12,7 +12,10 @@ when complete; the manifest is updated under a file lock after every shard.
 --relabel-with POLICY (DAgger): POLICY ("random" or a checkpoint path) drives the env and the
 oracle's action for each visited state is stored as the label. The policy is loaded through
 `eval.policies.make_policy`, imported lazily here: this is data/'s one upward import, used only on
-this CLI path (the library modules of data/ never import eval/ or model/).
+this CLI path (the library modules of data/ never import eval/ or model/). With
+--relabel-beta B (DAgger's mixture policy), at each step the oracle's own label is executed
+instead of the policy's action with probability B (seeded per episode), so the rollouts stay
+nearer the oracle's states; the label stored is the oracle's either way.
 """
 
 from __future__ import annotations
@@ -56,18 +59,28 @@ class GenConfig:
     max_steps: int = MAX_STEPS
     relabel_with: str | None = None
     shard_size: int = DEFAULT_SHARD_SIZE
+    relabel_beta: float = 0.0  # probability that a relabel step executes the oracle's label
+
+    def __post_init__(self):
+        if not 0.0 <= self.relabel_beta <= 1.0:
+            raise ValueError(f"relabel_beta must be in [0, 1], got {self.relabel_beta}")
+        if self.relabel_beta > 0 and not self.relabel_with:
+            raise ValueError("relabel_beta needs relabel_with (a policy to mix with the oracle)")
 
     def to_args(self) -> dict:
         return {"episodes": self.episodes, "tasks": list(self.tasks), "blocks": self.blocks,
                 "seed": self.seed, "keep_failed": self.keep_failed, "noise": float(self.noise),
                 "obs_size": list(self.obs_size), "max_steps": self.max_steps,
-                "relabel_with": self.relabel_with, "shard_size": self.shard_size}
+                "relabel_with": self.relabel_with, "shard_size": self.shard_size,
+                # only when set: datasets made before the option keep their manifests' args
+                **({"relabel_beta": float(self.relabel_beta)} if self.relabel_beta else {})}
 
     @staticmethod
     def from_args(a: dict) -> GenConfig:
         return GenConfig(episodes=a["episodes"], tasks=tuple(a["tasks"]), blocks=a["blocks"], seed=a["seed"],
                          keep_failed=a["keep_failed"], noise=a["noise"], obs_size=tuple(a["obs_size"]),
-                         max_steps=a["max_steps"], relabel_with=a["relabel_with"], shard_size=a["shard_size"])
+                         max_steps=a["max_steps"], relabel_with=a["relabel_with"], shard_size=a["shard_size"],
+                         relabel_beta=a.get("relabel_beta", 0.0))
 
     def env_kwargs(self, family: str) -> dict:
         return {"task": family, "blocks": self.blocks, "obs_size": tuple(self.obs_size),
@@ -78,7 +91,7 @@ def episode_seeds(seed: int, i: int) -> dict[str, int]:
     """The per-episode seeds of episode i (64-bit, independent streams)."""
     def draw(j: int) -> int:
         return int(np.random.SeedSequence(seed, spawn_key=(i, j)).generate_state(1, np.uint64)[0])
-    return {"env": draw(0), "oracle": draw(1), "family": draw(2), "policy": draw(3)}
+    return {"env": draw(0), "oracle": draw(1), "family": draw(2), "policy": draw(3), "beta": draw(4)}
 
 
 def episode_family(cfg: GenConfig, i: int) -> str:
@@ -115,6 +128,7 @@ class _Trace:
         self.labels: list = []
         self.executed: list = []
         self.done = False
+        self.beta_rng = np.random.default_rng(self.seeds["beta"])  # relabel_beta's draws
 
     def step(self, action: np.ndarray, label: np.ndarray, keep_executed: bool) -> None:
         """Step the env with `action` (metres), storing `label` (bins) for the state it left."""
@@ -204,7 +218,10 @@ class Roller:
             for j, (t, action) in enumerate(zip(traces, actions, strict=True)):
                 if t.done:
                     continue
-                t.step(action, t.oracle.label(t.state), keep_executed=True)
+                label = t.oracle.label(t.state)
+                if self.cfg.relabel_beta > 0 and t.beta_rng.random() < self.cfg.relabel_beta:
+                    action = codec.from_bins(label)
+                t.step(action, label, keep_executed=True)
                 if not t.done:
                     continue
                 done.append(self._release(t))
@@ -430,6 +447,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shard-size", type=int, default=DEFAULT_SHARD_SIZE, help="episodes per shard")
     p.add_argument("--relabel-with", default=None,
                    help="DAgger: roll out this policy ('random' or a checkpoint) and store oracle labels")
+    p.add_argument("--relabel-beta", type=float, default=0.0,
+                   help="DAgger mixture: each step executes the oracle's label with this probability")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -441,7 +460,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--episodes, --shard-size and --workers must be positive")
         cfg = GenConfig(episodes=a.episodes, tasks=tasks.parse_families(a.tasks), blocks=a.blocks, seed=a.seed,
                         keep_failed=a.keep_failed, noise=a.noise, obs_size=parse_size(a.obs_size),
-                        max_steps=a.max_steps, relabel_with=a.relabel_with, shard_size=a.shard_size)
+                        max_steps=a.max_steps, relabel_with=a.relabel_with, shard_size=a.shard_size,
+                        relabel_beta=a.relabel_beta)
         generate(a.out, cfg, workers=a.workers, shards=a.shards, progress=not a.quiet)
     except (ValueError, store.ManifestError, store.CorruptShardError) as e:
         print(f"langtable generate: error: {e}", file=sys.stderr)

@@ -158,6 +158,31 @@ def test_relabel_in_batches_matches_one_episode_at_a_time(tmp_path, monkeypatch)
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
 
 
+def test_relabel_beta_mixes_oracle_steps_into_the_rollout(tmp_path):
+    base = dict(episodes=4, tasks=("block2block",), blocks="block4", obs_size=(24, 32), max_steps=10,
+                shard_size=4, keep_failed=True, relabel_with="random")
+    gen.generate(tmp_path / "b1", gen.GenConfig(**base, relabel_beta=1.0), progress=False)
+    gen.generate(tmp_path / "b5", gen.GenConfig(**base, relabel_beta=0.5), progress=False)
+    oracle_steps = []
+    for name in ("b1", "b5"):
+        shard = store.read_shard(tmp_path / name, 0)
+        eps = [shard.episode(i) for i in range(len(shard.episodes_meta))]
+        same = np.concatenate([np.all(codec.from_bins(ep.action.astype(np.int64)) == ep.executed, axis=1) for ep in eps])
+        oracle_steps.append(same.mean())
+    assert oracle_steps[0] == 1.0  # beta 1: every step executes the oracle's label
+    assert 0.2 < oracle_steps[1] < 0.9  # beta 0.5: a mixture (a random action rarely equals the label)
+    m = store.load_manifest(tmp_path / "b5")
+    assert m["args"]["relabel_beta"] == 0.5 and "--relabel-beta 0.5" in store.generate_command(m["args"], "d")
+    assert "relabel_beta" not in gen.GenConfig(**base).to_args()  # older manifests' args stay as they were
+
+
+def test_bad_relabel_beta_is_refused(capsys):
+    assert gen.main(["--out", "unused", "--episodes", "2", "--relabel-beta", "0.5"]) == 2
+    assert "relabel_beta needs relabel_with" in capsys.readouterr().err
+    assert gen.main(["--out", "unused", "--episodes", "2", "--relabel-with", "random", "--relabel-beta", "1.5"]) == 2
+    assert "relabel_beta must be in [0, 1]" in capsys.readouterr().err
+
+
 def test_inspect_writes_its_outputs(reference, tmp_path):
     from data import inspect
 
