@@ -28,6 +28,7 @@ import os
 import queue
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -100,7 +101,7 @@ def episode_family(cfg: GenConfig, i: int) -> str:
     return cfg.tasks[int(rng.integers(len(cfg.tasks)))]
 
 
-def _poses(state: dict, names: list[str]) -> np.ndarray:
+def object_poses(state: dict, names: list[str]) -> np.ndarray:
     """(len(names), 3) float32 (x, y, angle); NaN for objects no longer on the table."""
     out = np.full((len(names), 3), np.nan, np.float32)
     where = {o["name"]: o for o in state["objects"]}
@@ -123,7 +124,7 @@ class _Trace:
         self.task = env.unwrapped.task
         self.names = [o["name"] for o in self.state["objects"]]
         self.frames, self.eff, self.tgt = [self.obs["rgb"]], [self.obs["effector"]], [self.obs["effector_target"]]
-        self.poses = [_poses(self.state, self.names)]
+        self.poses = [object_poses(self.state, self.names)]
         self.flags = [bool(tasks.is_success(self.task, positions(self.state)))]
         self.labels: list = []
         self.executed: list = []
@@ -140,11 +141,12 @@ class _Trace:
         self.frames.append(self.obs["rgb"])
         self.eff.append(self.obs["effector"])
         self.tgt.append(self.obs["effector_target"])
-        self.poses.append(_poses(self.state, self.names))
+        self.poses.append(object_poses(self.state, self.names))
         self.flags.append(bool(info["success"]))
         self.done = terminated or truncated
 
     def episode(self) -> store.Episode:
+        """What was recorded, as the store's Episode."""
         ex = self.executed
         return store.Episode(
             index=self.i, seed=self.seeds["env"], family=self.task.family, instruction=self.task.instruction,
@@ -185,6 +187,7 @@ class Roller:
         return _Trace(self.cfg, i, env)
 
     def _release(self, t: _Trace) -> store.Episode:
+        """Return the ended episode's env to its family's pool; the episode, as stored."""
         self.idle[t.task.family].append(t.env)
         return t.episode()
 
@@ -196,12 +199,21 @@ class Roller:
             t.step(codec.from_bins(bins), label, keep_executed=self.cfg.noise > 0)
         return self._release(t)
 
-    def relabel(self, indices: range, tick=None) -> list[store.Episode]:
+    def relabel(self, indices: range, tick: Callable[[], None] | None = None) -> list[store.Episode]:
         """Relabel episodes `indices`: the policy drives, the oracle labels each visited state.
 
-        RELABEL_SLOTS episodes run at once, one policy call per step for all of them; a slot
-        whose episode ends takes the next index (in order), so the batch stays full until the
-        shard's last episodes. Returns the episodes in index order."""
+        RELABEL_SLOTS episodes run at once, one policy call per step for all of them. With a
+        policy that can reset one slot (reset_slots or reset_env), a slot whose episode ends
+        takes the next index (in order), so the batch stays full until the shard's last
+        episodes; otherwise they run in waves of RELABEL_SLOTS. Returns the episodes in index
+        order."""
+        p = self.policy
+        if not (callable(getattr(p, "reset_slots", None)) or callable(getattr(p, "reset_env", None))):
+            waves = [indices[a:a + RELABEL_SLOTS] for a in range(0, len(indices), RELABEL_SLOTS)]
+            return [ep for wave in waves for ep in self._relabel_batch(wave, tick)]
+        return self._relabel_batch(indices, tick)
+
+    def _relabel_batch(self, indices: range, tick: Callable[[], None] | None) -> list[store.Episode]:
         queue = list(indices)[::-1]
         traces = [self._trace(queue.pop()) for _ in range(min(RELABEL_SLOTS, len(queue)))]
         self.policies.reset_policy(self.policy, [t.seeds["policy"] for t in traces])
@@ -215,6 +227,8 @@ class Roller:
                      "instruction": [t.obs["instruction"] for t in traces]}
             states = [None if t.done else t.state for t in traces]
             actions = np.asarray(self.policy(batch, states), dtype=np.float64)
+            if actions.shape != (len(traces), 2):
+                raise ValueError(f"relabel policy returned actions of shape {actions.shape}, expected ({len(traces)}, 2)")
             for j, (t, action) in enumerate(zip(traces, actions, strict=True)):
                 if t.done:
                     continue
@@ -232,7 +246,7 @@ class Roller:
                     self.policies.reset_slots(self.policy, [j], [traces[j].seeds["policy"]])
         return sorted(done, key=lambda ep: ep.index)
 
-    def shard(self, root: str, k: int, tick=None) -> dict:
+    def shard(self, root: str, k: int, tick: Callable[[], None] | None = None) -> dict:
         """Generate and write shard k; returns its manifest entry."""
         args = self.cfg.to_args()
         a, b = store.shard_range(args, k)
@@ -448,7 +462,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--relabel-with", default=None,
                    help="DAgger: roll out this policy ('random' or a checkpoint) and store oracle labels")
     p.add_argument("--relabel-beta", type=float, default=0.0,
-                   help="DAgger mixture: each step executes the oracle's label with this probability")
+                   help="DAgger mixture: each step executes the oracle's clean label with this "
+                        "probability (--noise does not apply to relabel rollouts)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from data import store
-from data.generate import GenConfig
+from data.generate import GenConfig, object_poses
 from data.inspect import scan
 from langtable import codec
 from langtable.oracle import Oracle
@@ -36,10 +36,17 @@ def executed_actions(ep: store.Episode) -> np.ndarray:
 
 
 def oracle_finishes(env, ep: store.Episode, t: int, steps: int) -> bool:
-    """Replay `ep` to step t on `env`, then run the noise-free oracle for up to `steps` steps."""
+    """Replay `ep` to step t on `env`, then run the noise-free oracle for up to `steps` steps.
+
+    `env` must allow t + steps steps (its max_steps). Raises ValueError when the replay does not
+    reach the stored poses of step t (data made by other env code or config)."""
     env.reset(options={"state": ep.initial_state})
     for a in executed_actions(ep)[:t]:
         env.step(a)
+    reached = object_poses(env.unwrapped.get_state(), list(ep.names))
+    if not np.array_equal(reached, ep.poses[t], equal_nan=True):
+        raise ValueError(f"episode {ep.index}: replaying {t} steps does not reach the stored poses; "
+                         "the data was made by other env code or config")
     oracle = Oracle()
     for _ in range(steps):
         _, _, terminated, truncated, info = env.step(codec.from_bins(oracle.act(env.unwrapped.get_state())))
@@ -55,10 +62,14 @@ def label_reversals(lengths: np.ndarray, success: np.ndarray, action: np.ndarray
 
     lengths (E,) steps per episode, success (E,) bool, action (sum(lengths), 2) bins in episode
     order (data.inspect.scan's arrays). A zero label counts as no reversal."""
+    if int(np.sum(lengths)) != len(action) or len(lengths) != len(success):
+        raise ValueError(f"label_reversals: {len(lengths)} lengths summing to {int(np.sum(lengths))}, "
+                         f"{len(success)} success flags and {len(action)} actions do not match")
     a = action.astype(np.float64)
     same_ep = np.ones(max(len(a) - 1, 0), bool)
     ends = np.cumsum(lengths)[:-1]  # the pair (last step of one episode, first of the next)
-    same_ep[ends[ends <= len(same_ep)] - 1] = False
+    ends = ends[(ends > 0) & (ends < len(a))]  # empty episodes end nowhere
+    same_ep[ends - 1] = False
     reversed_ = np.sum(a[:-1] * a[1:], axis=1) < 0
     ok = np.repeat(success, lengths)[:-1]
     out: dict[str, float | None] = {}
@@ -82,11 +93,11 @@ def recovery(root: str | Path, episodes: int = 150, steps: int = 200, seed: int 
     envs: dict[str, object] = {}
     for k in rng.permutation(sorted(int(k) for k in manifest["shards"])):
         shard = store.read_shard(root, int(k))
-        for e in range(len(shard.episodes_meta)):
-            ep = shard.episode(e)
-            kind = "succeeded" if ep.success else "failed"
+        for e, meta in enumerate(shard.episodes_meta):
+            kind = "succeeded" if meta["success"] else "failed"
             if len(found[kind]) >= episodes:
-                continue
+                continue  # decode only the episodes that are checked
+            ep = shard.episode(e)
             if ep.family not in envs:  # no step limit of its own: the replay plus `steps` oracle steps
                 envs[ep.family] = gym.make(langtable.ENV_ID, **{**cfg.env_kwargs(ep.family),
                                                                 "max_steps": cfg.max_steps + steps})
@@ -116,9 +127,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     try:
+        if a.episodes < 1 or a.steps < 1:
+            raise ValueError("--episodes and --steps must be positive")
         print(json.dumps(recovery(a.dir, a.episodes, a.steps, a.seed), indent=1))
-    except (store.ManifestError, store.CorruptShardError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (ValueError, FileNotFoundError, store.ManifestError, store.CorruptShardError) as e:
+        print(f"python -m data.recover: error: {e}", file=sys.stderr)
         return 2
     return 0
 

@@ -144,14 +144,16 @@ def test_relabel_with_random_stores_oracle_labels(tmp_path):
 
 def test_relabel_in_batches_matches_one_episode_at_a_time(tmp_path, monkeypatch):
     # episodes that share policy batches (3 slots, refilled) must each be the episode they would be alone
-    base = dict(episodes=5, tasks=("block2block", "separate"), blocks="block4", obs_size=(24, 32), max_steps=6,
-                keep_failed=True, relabel_with="random")
+    # beta 0.8 lets the oracle finish some episodes early: ragged ends, so slots refill at different steps
+    base = dict(episodes=7, tasks=("block2block", "separate"), blocks="block4", obs_size=(24, 32), max_steps=40,
+                keep_failed=True, relabel_with="random", relabel_beta=0.8)
     monkeypatch.setattr(gen, "RELABEL_SLOTS", 3)
-    gen.generate(tmp_path / "wave", gen.GenConfig(**base, shard_size=5), progress=False, workers=1)
+    gen.generate(tmp_path / "wave", gen.GenConfig(**base, shard_size=7), progress=False, workers=1)
     gen.generate(tmp_path / "solo", gen.GenConfig(**base, shard_size=1), progress=False, workers=1)
     wave = store.read_shard(tmp_path / "wave", 0)
-    assert [wave.episode(i).index for i in range(5)] == list(range(5))
-    for i in range(5):
+    assert [wave.episode(i).index for i in range(7)] == list(range(7))
+    assert len({wave.episode(i).length for i in range(7)}) > 2  # the refills really are staggered
+    for i in range(7):
         a, b = wave.episode(i), store.read_shard(tmp_path / "solo", i).episode(0)
         assert a.index == b.index == i and a.family == b.family
         for field in ("frames", "action", "executed", "effector", "poses", "success_flags"):
@@ -176,10 +178,31 @@ def test_relabel_beta_mixes_oracle_steps_into_the_rollout(tmp_path):
     assert "relabel_beta" not in gen.GenConfig(**base).to_args()  # older manifests' args stay as they were
 
 
-def test_bad_relabel_beta_is_refused(capsys):
-    assert gen.main(["--out", "unused", "--episodes", "2", "--relabel-beta", "0.5"]) == 2
+def test_relabel_runs_waves_for_a_policy_that_cannot_reset_one_slot(tmp_path, monkeypatch):
+    from eval import policies
+
+    class WholeBatchOnly:  # like the state-BC policy: reset(n) and __call__, no reset_env / reset_slots
+        def reset(self, n):
+            self.n = n
+
+        def __call__(self, obs, states):
+            assert len(obs["instruction"]) == self.n
+            return np.full((self.n, 2), 0.01)
+
+    monkeypatch.setattr(policies, "make_policy", lambda spec, **kw: WholeBatchOnly())
+    monkeypatch.setattr(gen, "RELABEL_SLOTS", 2)
+    cfg = gen.GenConfig(episodes=5, tasks=("block2block",), blocks="block4", obs_size=(24, 32), max_steps=4,
+                        shard_size=5, keep_failed=True, relabel_with="stand-in")
+    m = gen.generate(tmp_path, cfg, progress=False, workers=1)
+    assert m["counts"]["episodes_stored"] == 5
+    shard = store.read_shard(tmp_path, 0)
+    assert all(np.all(shard.episode(i).executed == 0.01) for i in range(5))
+
+
+def test_bad_relabel_beta_is_refused(tmp_path, capsys):
+    assert gen.main(["--out", str(tmp_path / "d"), "--episodes", "2", "--relabel-beta", "0.5"]) == 2
     assert "relabel_beta needs relabel_with" in capsys.readouterr().err
-    assert gen.main(["--out", "unused", "--episodes", "2", "--relabel-with", "random", "--relabel-beta", "1.5"]) == 2
+    assert gen.main(["--out", str(tmp_path / "d"), "--episodes", "2", "--relabel-with", "random", "--relabel-beta", "1.5"]) == 2
     assert "relabel_beta must be in [0, 1]" in capsys.readouterr().err
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 import langtable
 from data import generate as gen
@@ -45,3 +46,17 @@ def test_label_reversals_count_pairs_within_episodes_only():
     assert r == {"failed": 0.5, "succeeded": 1.0}
     r = recover.label_reversals(np.array([2, 3]), np.array([True, True]), np.array([[1, 0], [1, 0], [-1, 0], [0, 0], [1, 0]]))
     assert r == {"failed": None, "succeeded": 0.0}  # the boundary pair reverses but is skipped; zero is no reversal
+
+
+def test_label_reversals_refuse_mismatched_arrays_and_skip_empty_episodes():
+    with pytest.raises(ValueError, match="do not match"):
+        recover.label_reversals(np.array([2]), np.array([True]), np.zeros((3, 2)))
+    r = recover.label_reversals(np.array([0, 2]), np.array([False, True]), np.array([[1, 0], [-1, 0]]))
+    assert r == {"failed": None, "succeeded": 1.0}
+
+
+def test_recover_cli_names_bad_arguments(tmp_path, capsys):
+    assert recover.main([str(tmp_path), "--episodes", "0"]) == 2
+    assert "--episodes and --steps must be positive" in capsys.readouterr().err
+    assert recover.main([str(tmp_path / "missing")]) == 2
+    assert "python -m data.recover: error:" in capsys.readouterr().err
