@@ -179,6 +179,13 @@ class Roller:
             self.policies = importlib.import_module("eval.policies")
             self.policy = self.policies.make_policy(cfg.relabel_with)
 
+    def close(self) -> None:
+        """Close the pooled envs (a worker process's are closed when it exits)."""
+        for pool in self.idle.values():
+            for env in pool:
+                env.close()
+        self.idle = {}
+
     def _trace(self, i: int) -> _Trace:
         """Episode i, reset, on an idle env of its family (made when none is idle)."""
         family = episode_family(self.cfg, i)
@@ -413,8 +420,11 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
     t0 = time.perf_counter()
     if todo and workers <= 1:
         roller = Roller(cfg)
-        for k in todo:
-            manifest = store.add_shards(root, {k: {**roller.shard(str(root), k, lambda: bar.update(1)), "code": code}})
+        try:
+            for k in todo:
+                manifest = store.add_shards(root, {k: {**roller.shard(str(root), k, lambda: bar.update(1)), "code": code}})
+        finally:
+            roller.close()
     elif todo:
         ctx = mp.get_context("spawn")  # clean workers: no inherited JAX/threads state
         ticks = ctx.Queue()
