@@ -214,8 +214,7 @@ class Roller:
         takes the next index (in order), so the batch stays full until the shard's last
         episodes; otherwise they run in waves of RELABEL_SLOTS. Returns the episodes in index
         order."""
-        p = self.policy
-        if not (callable(getattr(p, "reset_slots", None)) or callable(getattr(p, "reset_env", None))):
+        if not self.policies.can_reset_slots(self.policy):
             waves = [indices[a:a + RELABEL_SLOTS] for a in range(0, len(indices), RELABEL_SLOTS)]
             return [ep for wave in waves for ep in self._relabel_batch(wave, tick)]
         return self._relabel_batch(indices, tick)
@@ -228,14 +227,8 @@ class Roller:
         while not all(t.done for t in traces):
             # an ended episode with no index left to take keeps its last observation in the batch
             # (a fixed batch shape) and is not stepped
-            batch = {"rgb": np.stack([t.obs["rgb"] for t in traces]),
-                     "effector": np.stack([t.obs["effector"] for t in traces]),
-                     "effector_target": np.stack([t.obs["effector_target"] for t in traces]),
-                     "instruction": [t.obs["instruction"] for t in traces]}
             states = [None if t.done else t.state for t in traces]
-            actions = np.asarray(self.policy(batch, states), dtype=np.float64)
-            if actions.shape != (len(traces), 2):
-                raise ValueError(f"relabel policy returned actions of shape {actions.shape}, expected ({len(traces)}, 2)")
+            actions = self.policies.act(self.policy, self.policies.batch_obs([t.obs for t in traces]), states)
             for j, (t, action) in enumerate(zip(traces, actions, strict=True)):
                 if t.done:
                     continue

@@ -183,6 +183,32 @@ def _accepts_seeds(fn) -> bool:
         return False
 
 
+def batch_obs(obs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per-env observations -> the batched observation a Policy takes (rgb (n, H, W, 3) uint8,
+    effector and effector_target (n, 2) metres, instruction list[str])."""
+    return {
+        "rgb": np.stack([o["rgb"] for o in obs]),
+        "effector": np.stack([np.asarray(o["effector"]) for o in obs]),
+        "effector_target": np.stack([np.asarray(o["effector_target"]) for o in obs]),
+        "instruction": [str(o["instruction"]) for o in obs],
+    }
+
+
+def act(policy: Any, obs: dict[str, Any], states: list[dict | None] | None) -> np.ndarray:
+    """policy(obs, states) as (n, 2) float64 metres; ValueError naming the shape if it is not."""
+    actions = np.asarray(policy(obs, states), dtype=np.float64)
+    n = len(obs["instruction"])
+    if actions.shape != (n, 2):
+        raise ValueError(f"policy returned actions of shape {actions.shape}, expected ({n}, 2)")
+    return actions
+
+
+def can_reset_slots(policy: Any) -> bool:
+    """Whether `reset_slots` works on this policy (it has reset_slots or reset_env): one finished
+    env can then take a new episode while the others run on."""
+    return callable(getattr(policy, "reset_slots", None)) or callable(getattr(policy, "reset_env", None))
+
+
 def reset_slots(policy: Any, slots: list[int], seeds: list[int]) -> None:
     """Reset some batch slots: policy.reset_slots(slots, seeds), or reset_env(i) per slot."""
     if callable(getattr(policy, "reset_slots", None)):

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from eval.failures import PushTracker
-from eval.policies import reset_policy, reset_slots
+from eval.policies import act, batch_obs, can_reset_slots, reset_policy, reset_slots
 from langtable import codec
 from langtable.env import EnvConfig
 from langtable.progress import progress_bar
@@ -156,16 +156,6 @@ class _Slot:
     envs: dict[str, Any] = field(default_factory=dict)  # family -> this slot's env
 
 
-def _batch_obs(slots: list[_Slot]) -> dict[str, Any]:
-    obs = [s.obs for s in slots]
-    return {
-        "rgb": np.stack([o["rgb"] for o in obs]),
-        "effector": np.stack([np.asarray(o["effector"]) for o in obs]),
-        "effector_target": np.stack([np.asarray(o["effector_target"]) for o in obs]),
-        "instruction": [str(o["instruction"]) for o in obs],
-    }
-
-
 class BatchRollout:
     """Runs episodes through `num_envs` env slots with one policy call per step for the batch.
 
@@ -186,7 +176,7 @@ class BatchRollout:
         self.desc = desc
         self.stats = RolloutStats()
         self._needs_states = bool(getattr(policy, "needs_states", False))
-        self._continuous = callable(getattr(policy, "reset_slots", None)) or callable(getattr(policy, "reset_env", None))
+        self._continuous = can_reset_slots(policy)
         self._slots: list[_Slot] = []
 
     def close(self) -> None:
@@ -243,18 +233,16 @@ class BatchRollout:
                 active = [i for i, s in enumerate(slots) if s.spec is not None]
                 if not active:
                     break
-                obs = _batch_obs(slots)
+                obs = batch_obs([s.obs for s in slots])
                 states = None
                 if self._needs_states:  # an idle slot's state is None: a state policy need not act on it
                     states = [s.env.unwrapped.get_state() if s.spec is not None else None for s in slots]
                 tp = time.perf_counter()
-                actions = np.asarray(self.policy(obs, states), dtype=np.float64)
+                actions = act(self.policy, obs, states)
                 dt = time.perf_counter() - tp
                 self.stats.policy_s += dt
                 self.stats.first_call_s = dt if self.stats.policy_calls == 0 else self.stats.first_call_s
                 self.stats.policy_calls += 1
-                if actions.shape != (len(slots), 2):
-                    raise ValueError(f"policy returned actions of shape {actions.shape}, expected ({len(slots)}, 2)")
                 freed: list[int] = []
                 for i in active:
                     slot = slots[i]
