@@ -6,10 +6,12 @@ a few training steps can fit it; .state()/.restore() count batches, as the real 
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from data import prompts
 from langtable import codec
+from model.vla import VLAConfig, param_shapes
 
 INSTR = ("push the red moon to the blue cube", "move the green star to the top left corner")
 
@@ -57,3 +59,11 @@ class FakeLoader:
             self.n += 1
             yield {"frames": self.frames[idx], "prompt": [self.rows[i][1] for i in idx],
                    "target": [self.rows[i][2] for i in idx], "task": [self.rows[i][0] for i in idx]}
+
+
+def noisy_params(cfg: VLAConfig, seed: int = 0):
+    """Random parameters far from init (std 0.5): logits are varied, so greedy has real choices,
+    and biases and LayerNorm scales are not their zero / one init."""
+    rng = np.random.default_rng(seed)
+    return jax.tree_util.tree_map(lambda s: (0.5 * rng.standard_normal(s.shape)).astype(np.float32),
+                                  param_shapes(cfg))

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from model_fakes import noisy_params
 
 from data import prompts
 from langtable import codec
@@ -19,7 +20,7 @@ from model.decode import (
 )
 from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, UNK_ID, Tokenizer
 from model.train import encode_examples
-from model.vla import VLAConfig, attention_mask, flops, param_shapes, preset, train_mflop
+from model.vla import VLAConfig, attention_mask, flops, preset, train_mflop
 
 
 @pytest.fixture(scope="module")
@@ -27,12 +28,6 @@ def tok():
     return Tokenizer.build()
 
 
-def _noisy_params(cfg, seed=0):
-    """Random parameters far from init (std 0.5): logits are varied, so greedy has real choices."""
-    rng = np.random.default_rng(seed)
-    shapes = param_shapes(cfg)
-    return jax.tree_util.tree_map(lambda s: (0.5 * rng.standard_normal(s.shape)).astype(np.float32),
-                                  shapes)
 
 
 def test_tokenizer_round_trips(tok):
@@ -133,7 +128,7 @@ def test_sincos_posemb_tells_every_cell_apart():
                                      {"num_embed": True, "plan": "absolute"}])
 def test_cached_decode_equals_uncached(tok, variant):
     cfg = preset("tiny", vocab_size=len(tok), chunk=2, **variant)
-    params = _noisy_params(cfg)
+    params = noisy_params(cfg)
     rng = np.random.default_rng(0)
     texts = [prompts.action_prompt("push the red moon to the blue cube"),
              prompts.instruction_prompt(), prompts.position_prompt(),
@@ -178,7 +173,7 @@ def test_constrained_decoding_always_parses(tok, chunk, plan):
     frames = rng.integers(0, 256, (4, 2, 96, 128, 3), dtype=np.uint8)
     free = set()
     for seed in range(3):
-        dec = Decoder(_noisy_params(cfg, seed), cfg, tok, max_new=10, prompt_len=40)
+        dec = Decoder(noisy_params(cfg, seed), cfg, tok, max_new=10, prompt_len=40)
         answers = dec(frames, texts)
         for answer in answers[:3]:
             words = answer.split(" ")
@@ -214,7 +209,7 @@ def test_forced_prefix_is_emitted_and_the_rest_decoded(tok):
     """Teacher forcing at decode time (eval --true-plan): the forced integers come out as given,
     the action after them still obeys the grammar, and cached equals uncached."""
     cfg = preset("tiny", vocab_size=len(tok), plan="relative")
-    params = _noisy_params(cfg)
+    params = noisy_params(cfg)
     dec = Decoder(params, cfg, tok, prompt_len=40)
     frames = np.random.default_rng(0).integers(0, 256, (2, 2, 96, 128, 3), dtype=np.uint8)
     texts = [prompts.action_prompt("push the red moon to the blue cube")] * 2
