@@ -22,12 +22,22 @@ and each failed episode falls in one of three modes:
 How many failures lost the named or the reference object is reported beside the modes (for
 records written before these fields existed, any fallen object counts). Such records have mode
 "unrecorded".
+
+Where the arm starts matters to the oracle: its pre-push point is behind the block, so an arm
+that starts between the block and the goal must go round it. `approach_angle` measures that at
+reset (0 degrees: the arm is behind the block, on the push line; 180: in front of it), and
+`python -m eval.failures EVAL_DIR...` tabulates success against it per family. The scenes are
+rebuilt from each episode's env_seed and checked against its recorded scene_sha.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
+import sys
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 
@@ -138,3 +148,85 @@ def markdown_failures(summary: dict) -> str:
         rows.append("\n(some episodes were recorded before push tracking: they count as failures "
                     "but in no mode)")
     return "\n".join(rows)
+
+
+APPROACH_BINS = (0.0, 45.0, 90.0, 135.0, 180.0)  # degrees
+
+
+def approach_angle(task: Task, effector: np.ndarray, positions: dict[str, np.ndarray]) -> float | None:
+    """Degrees between (named block - arm) and (goal - block), from the arm (2,) and the object
+    centres {name: (2,)} in metres: 0 when the arm starts behind the block on its push line,
+    180 when it starts between the block and its goal. None when the block is off the board or
+    sits on the arm or the goal."""
+    b = positions.get(task.block)
+    if b is None:
+        return None
+    u, v = b - np.asarray(effector, np.float64), goal_point(task, positions) - b
+    nu, nv = np.hypot(*u), np.hypot(*v)
+    if nu == 0 or nv == 0:
+        return None
+    return math.degrees(math.acos(min(1.0, max(-1.0, float(u @ v / (nu * nv))))))
+
+
+def episode_approach_angles(results: dict) -> list[float | None]:
+    """The approach angle of every episode of a results.json (eval.run), in its order, from the
+    scenes rebuilt by env_seed; ValueError when a rebuilt scene is not the one evaluated."""
+    from eval.rollout import make_env, split_config, state_sha  # eval.rollout imports this module
+
+    cfg = split_config(results["split"], **{k: results["env"][k] for k in ("blocks", "max_steps")})
+    envs, out = {}, []
+    try:
+        for e in results["episodes"]:
+            f = e["family"]
+            if f not in envs:
+                envs[f] = make_env(f, cfg)
+            envs[f].reset(seed=e["env_seed"])
+            st = envs[f].unwrapped.get_state()
+            if state_sha(st) != e["scene_sha"]:
+                raise ValueError(f"{f} episode {e['episode']} (seed {e['seed']}): the rebuilt scene "
+                                 f"{state_sha(st)} is not the evaluated {e['scene_sha']} (another version?)")
+            pos = {o["name"]: np.array([o["x"], o["y"]]) for o in st["objects"]}
+            out.append(approach_angle(envs[f].unwrapped.task, np.array(st["effector"]), pos))
+    finally:
+        for env in envs.values():
+            env.close()
+    return out
+
+
+def approach_table(episodes: list[dict], angles: list[float | None], families: Iterable[str]) -> str:
+    """Markdown: success % (episodes) per family and "all", per APPROACH_BINS range."""
+    bins = list(zip(APPROACH_BINS[:-1], APPROACH_BINS[1:], strict=True))
+    head = " | ".join(f"{lo:.0f}-{hi:.0f}°" for lo, hi in bins)
+    rows = [f"| family | {head} |", "|---|" + "---|" * len(bins)]
+    for fam in [*families, "all"]:
+        cells = []
+        for lo, hi in bins:
+            ok = [e["success"] for e, a in zip(episodes, angles, strict=True)
+                  if a is not None and (fam == "all" or e["family"] == fam)
+                  and lo <= a and (a < hi or hi == APPROACH_BINS[-1])]
+            cells.append(f"{100 * np.mean(ok):.0f}% ({len(ok)})" if ok else "-")
+        rows.append(f"| {'**all**' if fam == 'all' else fam} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m eval.failures",
+                                 description="success against where the arm starts (the approach angle)")
+    ap.add_argument("evals", nargs="+", help="langtable eval --out folders")
+    args = ap.parse_args(argv)
+    for d in args.evals:
+        path = Path(d) / "results.json"
+        try:
+            res = json.loads(path.read_text())
+            angles = episode_approach_angles(res)
+        except (OSError, ValueError, KeyError) as e:
+            print(f"eval.failures: {path}: {e}", file=sys.stderr)
+            return 1
+        print(f"**{res['policy']['spec']}**, split `{res['split']}`: success % (episodes) by the approach "
+              "angle at reset (0° = arm behind the block, 180° = between the block and its goal)\n")
+        print(approach_table(res["episodes"], angles, res["families"]) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

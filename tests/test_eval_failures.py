@@ -96,3 +96,25 @@ def test_evaluation_records_pushes_and_the_oracle_pushes_toward_the_goal(tmp_pat
         assert e["success"] and e["pushes"] > 0 and e["push_angle"] < failures.WRONG_WAY_DEG, e
     assert res["failures"]["all"]["failures"] == 0
     assert "How the failures failed" in (tmp_path / "table.md").read_text()
+    # the approach angles come from the rebuilt scenes, which must be the evaluated ones
+    angles = failures.episode_approach_angles(res)
+    assert len(angles) == len(res["episodes"]) == 4 and all(0 <= a <= 180 for a in angles)
+    assert failures.main([str(tmp_path)]) == 0
+    bad = res["episodes"][-1]
+    bad["scene_sha"] = "0" * 16
+    with pytest.raises(ValueError, match=f"{bad['family']} episode {bad['episode']} .*is not the evaluated 0000"):
+        failures.episode_approach_angles(res)
+    assert failures.main([str(tmp_path / "missing")]) == 1
+
+
+def test_approach_angle_is_zero_behind_the_block_and_180_in_front():
+    pos = _pos((0.3, 0.1))  # block2block's goal is the blue cube at (0.4, 0.1): the push line is +x
+    assert failures.approach_angle(B2B, np.array([0.2, 0.1]), pos) == pytest.approx(0.0, abs=1e-6)
+    assert failures.approach_angle(B2B, np.array([0.45, 0.1]), pos) == pytest.approx(180.0, abs=1e-6)
+    assert failures.approach_angle(B2B, np.array([0.3, 0.0]), pos) == pytest.approx(90.0, abs=1e-6)
+    assert failures.approach_angle(ABS, np.array([0.3, 0.1]), pos) is None  # the arm is on the block
+    del pos["red_moon"]
+    assert failures.approach_angle(B2B, np.array([0.2, 0.1]), pos) is None  # fell off
+    eps = [{"family": "block2block", "success": s} for s in (True, False, True)]
+    table = failures.approach_table(eps, [10.0, 20.0, 180.0], ["block2block"])
+    assert "| block2block | 50% (2) | - | - | 100% (1) |" in table
