@@ -45,9 +45,9 @@ def _pad(xs: list[str], n: int) -> list[str]:
     return xs + [xs[-1]] * n
 
 
-def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[str] | None = None) -> np.ndarray:
-    """frames (n, 2, H, W, 3), n prompts (and forced answer prefixes) -> bins (n, 2) of the
-    first action of each answer."""
+def decode_batched(decoder, frames: np.ndarray, texts: list[str], forced: list[str] | None = None) -> list[str]:
+    """frames (n, 2, H, W, 3), n prompts (and forced answer prefixes) -> n answers, decoded in
+    padded batches of BATCH."""
     out = []
     for a in range(0, len(texts), BATCH):
         f, t = frames[a:a + BATCH], texts[a:a + BATCH]
@@ -55,6 +55,13 @@ def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[st
         f = np.concatenate([f, np.repeat(f[-1:], pad, 0)]) if pad else f
         fo = None if forced is None else _pad(forced[a:a + BATCH], pad)
         out += decoder(f, _pad(t, pad), fo)[:len(t)]
+    return out
+
+
+def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[str] | None = None) -> np.ndarray:
+    """frames (n, 2, H, W, 3), n prompts (and forced answer prefixes) -> bins (n, 2) of the
+    first action of each answer."""
+    out = decode_batched(decoder, frames, texts, forced)
     return np.stack([codec.parse(prompts.action_part(s, cfg.plan), cfg.chunk).reshape(-1, 2)[0] for s in out])
 
 
