@@ -48,18 +48,22 @@ WRONG_WAY_DEG = 60.0
 MODES = ("never_pushed", "wrong_way", "right_way")
 
 
+def _angle_deg(u: np.ndarray, v: np.ndarray) -> float | None:
+    """Degrees between two (2,) vectors; None when either is zero."""
+    nu, nv = np.hypot(*u), np.hypot(*v)
+    if nu == 0 or nv == 0:
+        return None
+    return math.degrees(math.acos(min(1.0, max(-1.0, float(u @ v / (nu * nv))))))
+
+
 def step_push(task: Task, before: dict[str, np.ndarray], after: dict[str, np.ndarray]) -> tuple[float | None, bool]:
     """One env step's (push angle in degrees or None, whether another object was pushed), from
     the on-table object centres {name: (2,) metres} before and after it. An object that fell
     during the step is missing from `after` and counts as not moved."""
     angle = None
     p0, p1 = before.get(task.block), after.get(task.block)
-    if p0 is not None and p1 is not None:
-        d = p1 - p0
-        g = goal_point(task, before) - p0
-        if np.hypot(*d) >= MIN_MOVE_M and np.hypot(*g) > 0:
-            cos = float(d @ g / (np.hypot(*d) * np.hypot(*g)))
-            angle = math.degrees(math.acos(min(1.0, max(-1.0, cos))))
+    if p0 is not None and p1 is not None and np.hypot(*(p1 - p0)) >= MIN_MOVE_M:
+        angle = _angle_deg(p1 - p0, goal_point(task, before) - p0)
     other = any(n != task.block and n in after and np.hypot(*(after[n] - p)) >= MIN_MOVE_M
                 for n, p in before.items())
     return angle, other
@@ -156,37 +160,38 @@ APPROACH_BINS = (0.0, 45.0, 90.0, 135.0, 180.0)  # degrees
 def approach_angle(task: Task, effector: np.ndarray, positions: dict[str, np.ndarray]) -> float | None:
     """Degrees between (named block - arm) and (goal - block), from the arm (2,) and the object
     centres {name: (2,)} in metres: 0 when the arm starts behind the block on its push line,
-    180 when it starts between the block and its goal. None when the block is off the board or
-    sits on the arm or the goal."""
+    180 when it starts on the far side, on the ray from the block toward its goal. None when
+    the block is off the board, or exactly on the arm or on the goal."""
     b = positions.get(task.block)
     if b is None:
         return None
-    u, v = b - np.asarray(effector, np.float64), goal_point(task, positions) - b
-    nu, nv = np.hypot(*u), np.hypot(*v)
-    if nu == 0 or nv == 0:
-        return None
-    return math.degrees(math.acos(min(1.0, max(-1.0, float(u @ v / (nu * nv))))))
+    return _angle_deg(b - np.asarray(effector, np.float64), goal_point(task, positions) - b)
 
 
 def episode_approach_angles(results: dict) -> list[float | None]:
     """The approach angle of every episode of a results.json (eval.run), in its order, from the
-    scenes rebuilt by env_seed; ValueError when a rebuilt scene is not the one evaluated."""
+    scenes rebuilt by env_seed; ValueError when a record lacks a field or a rebuilt scene is
+    not the one evaluated."""
     from eval.rollout import make_env, split_config, state_sha  # eval.rollout imports this module
+    from langtable.env import positions
 
-    cfg = split_config(results["split"], **{k: results["env"][k] for k in ("blocks", "max_steps")})
+    try:
+        env_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in results["env"].items() if k != "task"}
+        cfg = split_config(results["split"], **env_kw)
+        eps = [(e["family"], e["env_seed"], e["scene_sha"], e["episode"], e["seed"]) for e in results["episodes"]]
+    except KeyError as e:
+        raise ValueError(f"results.json lacks the field {e} (written by an older langtable eval?)") from None
     envs, out = {}, []
     try:
-        for e in results["episodes"]:
-            f = e["family"]
+        for f, seed, sha, episode, rep in eps:
             if f not in envs:
                 envs[f] = make_env(f, cfg)
-            envs[f].reset(seed=e["env_seed"])
+            envs[f].reset(seed=seed)
             st = envs[f].unwrapped.get_state()
-            if state_sha(st) != e["scene_sha"]:
-                raise ValueError(f"{f} episode {e['episode']} (seed {e['seed']}): the rebuilt scene "
-                                 f"{state_sha(st)} is not the evaluated {e['scene_sha']} (another version?)")
-            pos = {o["name"]: np.array([o["x"], o["y"]]) for o in st["objects"]}
-            out.append(approach_angle(envs[f].unwrapped.task, np.array(st["effector"]), pos))
+            if state_sha(st) != sha:
+                raise ValueError(f"{f} episode {episode} (seed {rep}): the rebuilt scene "
+                                 f"{state_sha(st)} is not the evaluated {sha} (another version?)")
+            out.append(approach_angle(envs[f].unwrapped.task, np.array(st["effector"]), positions(st)))
     finally:
         for env in envs.values():
             env.close()
@@ -194,18 +199,24 @@ def episode_approach_angles(results: dict) -> list[float | None]:
 
 
 def approach_table(episodes: list[dict], angles: list[float | None], families: Iterable[str]) -> str:
-    """Markdown: success % (episodes) per family and "all", per APPROACH_BINS range."""
+    """Markdown: success % (episodes) per family and "all" (the listed families), per
+    APPROACH_BINS range [lo, hi) (the last one includes 180); episodes without an angle are
+    counted in a footnote."""
+    fams = list(families)
     bins = list(zip(APPROACH_BINS[:-1], APPROACH_BINS[1:], strict=True))
     head = " | ".join(f"{lo:.0f}-{hi:.0f}°" for lo, hi in bins)
     rows = [f"| family | {head} |", "|---|" + "---|" * len(bins)]
-    for fam in [*families, "all"]:
+    for fam in [*fams, "all"]:
         cells = []
         for lo, hi in bins:
             ok = [e["success"] for e, a in zip(episodes, angles, strict=True)
-                  if a is not None and (fam == "all" or e["family"] == fam)
+                  if a is not None and (e["family"] == fam or fam == "all" and e["family"] in fams)
                   and lo <= a and (a < hi or hi == APPROACH_BINS[-1])]
             cells.append(f"{100 * np.mean(ok):.0f}% ({len(ok)})" if ok else "-")
         rows.append(f"| {'**all**' if fam == 'all' else fam} | " + " | ".join(cells) + " |")
+    missing = sum(a is None for e, a in zip(episodes, angles, strict=True) if e["family"] in fams)
+    if missing:
+        rows.append(f"\n({missing} episodes without an angle: the block on the arm or on its goal)")
     return "\n".join(rows)
 
 
@@ -219,12 +230,14 @@ def main(argv: list[str] | None = None) -> int:
         try:
             res = json.loads(path.read_text())
             angles = episode_approach_angles(res)
+            title = f"**{res['policy']['spec']}**, split `{res['split']}`"
+            table = approach_table(res["episodes"], angles, res["families"])
         except (OSError, ValueError, KeyError) as e:
             print(f"eval.failures: {path}: {e}", file=sys.stderr)
             return 1
-        print(f"**{res['policy']['spec']}**, split `{res['split']}`: success % (episodes) by the approach "
-              "angle at reset (0° = arm behind the block, 180° = between the block and its goal)\n")
-        print(approach_table(res["episodes"], angles, res["families"]) + "\n")
+        print(f"{title}: success % (episodes) by the approach angle at reset, bins [lo, hi) "
+              "(0° = arm behind the block, 180° = on the goal side of it)\n")
+        print(table + "\n")
     return 0
 
 

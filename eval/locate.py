@@ -29,6 +29,7 @@ import numpy as np
 from data import prompts
 from eval.offline import decode_batched
 from eval.rollout import SPLITS, env_seed, make_env, split_config
+from langtable.env import positions
 from langtable.objects import ALL_OBJECTS
 from langtable.tasks import parse_families
 
@@ -48,11 +49,12 @@ def cell_error(answer: str, truth: tuple[int, int]) -> int | None:
 
 
 def locate_scores(decoder, families: tuple[str, ...], episodes: int, split: str = "seen",
-                  blocks: str = "block8") -> dict[str, dict[str, dict]]:
+                  blocks: str = "block8", obs_size: tuple[int, int] = (96, 128)) -> dict[str, dict[str, dict]]:
     """{family: {role: {"n", "median_cells", "located" (fraction within NEAR_CELLS),
-    "unparsed"}}} over `episodes` reset scenes per family; decoder(frames, texts, forced) ->
-    answers, as model.decode.Decoder."""
-    cfg = split_config(split, blocks=blocks)
+    "unparsed"}}} over `episodes` reset scenes per family, rendered at obs_size (H, W) pixels
+    (the policy's image size); decoder(frames, texts, forced) -> answers, as
+    model.decode.Decoder."""
+    cfg = split_config(split, blocks=blocks, obs_size=tuple(obs_size))
     out = {}
     for fam in families:
         env = make_env(fam, cfg)
@@ -62,12 +64,11 @@ def locate_scores(decoder, families: tuple[str, ...], episodes: int, split: str 
                 obs, _ = env.reset(seed=env_seed(fam, 0, ep))
                 u = env.unwrapped
                 task = u.task
-                for o in u.get_state()["objects"]:
-                    name = o["name"]
+                for name, xy in positions(u.get_state()).items():
                     role.append("named" if name == task.block else "target" if name == task.target else "other")
                     frames.append(np.stack([obs["rgb"], obs["rgb"]]))  # at reset both frames are now
                     texts.append(prompts.locate_prompt(ALL_OBJECTS[name].phrase))
-                    truth.append(prompts.position_cell(np.array([o["x"], o["y"]])))
+                    truth.append(prompts.position_cell(xy))
         finally:
             env.close()
         answers = decode_batched(decoder, np.asarray(frames), texts)
@@ -84,6 +85,7 @@ def locate_scores(decoder, families: tuple[str, ...], episodes: int, split: str 
 
 
 def markdown(scores: dict[str, dict[str, dict]]) -> str:
+    """The scores as a table: family | role | objects | located | median error | unparsed."""
     rows = [f"| family | role | objects | located (within {NEAR_CELLS} cells) | median error, cells | unparsed |",
             "|---|---|---|---|---|---|"]
     for fam, by_role in scores.items():
@@ -108,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         fams = parse_families(a.tasks)
-        scores = locate_scores(load_policy(a.policy).decoder, fams, a.episodes, a.split, a.blocks)
+        policy = load_policy(a.policy)
+        scores = locate_scores(policy.decoder, fams, a.episodes, a.split, a.blocks, policy.cfg.image_size)
     except (ValueError, OSError, RuntimeError) as e:  # bad tasks, blocks or checkpoint
         p.error(str(e))
     print(json.dumps(scores, indent=1) if a.json else markdown(scores))

@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import operator
 import sys
 from pathlib import Path
 
@@ -50,7 +51,11 @@ def _tile_io(w: np.ndarray, k: int) -> np.ndarray:
 def widen(params: dict, cfg: VLAConfig, k: int = 2, noise: float = 0.0, seed: int = 0) -> tuple[dict, VLAConfig]:
     """params of cfg -> (params, cfg) of the k-times-wider text stream, the same function
     when noise == 0. Arrays float32; the source's tree is not modified."""
-    if not isinstance(k, int) or k < 2:
+    try:
+        k = operator.index(k)
+    except TypeError:
+        raise ValueError(f"widen factor must be an integer >= 2, got {k!r}") from None
+    if k < 2:
         raise ValueError(f"widen factor must be an integer >= 2, got {k!r}")
     if noise < 0 or not math.isfinite(noise):
         raise ValueError(f"noise must be a finite fraction >= 0, got {noise!r}")
@@ -68,10 +73,12 @@ def widen(params: dict, cfg: VLAConfig, k: int = 2, noise: float = 0.0, seed: in
                 v = w.reshape(k * d, 3 * k * d)
             elif name == "qkv":  # bias (3 D,)
                 v = np.tile(v.reshape(3, -1), (1, k)).reshape(-1)
-            elif leaf == "kernel":  # out, fc1, fc2
+            elif leaf == "kernel" and name in ("out", "fc1", "fc2"):
                 v = _tile_io(v, k)
-            else:
+            elif leaf == "bias" and name in ("out", "fc1", "fc2"):
                 v = np.tile(v, k)
+            else:
+                raise ValueError(f"widen: no rule for parameter {path!r} (a new layer? add one)")
             widened.add(path)
         elif path in ("embed/embedding", "text_pos", "num_proj"):
             v = np.tile(v, (1, k)) * c_e
@@ -84,7 +91,7 @@ def widen(params: dict, cfg: VLAConfig, k: int = 2, noise: float = 0.0, seed: in
             widened.add(path)
         elif path == "image/proj/bias":
             v = np.tile(v, k)
-        elif not path.startswith("image/"):
+        elif not path.startswith(("image/stem", "image/pos", "image/vit")):
             raise ValueError(f"widen: no rule for parameter {path!r} (a new layer? add one)")
         out[path] = v
     if noise:
@@ -109,15 +116,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--step", type=int, default=None, help="checkpoint step of a run (default: latest)")
     args = ap.parse_args(argv)
+    src, out = Path(args.src), Path(args.out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        print(f"widen: {out} exists and is not an empty folder; choose a new OUT", file=sys.stderr)
+        return 1
     try:
-        params, cfg, tok = ckpt_lib.load(args.src, args.step)
+        params, cfg, tok = ckpt_lib.load(src, args.step)
         wide, wcfg = widen(params, cfg, args.factor, args.noise, args.seed)
-    except (ckpt_lib.CheckpointError, ValueError) as e:
+        is_run = (src / "ckpt").is_dir()  # a run folder: its latest step unless --step
+        step = args.step if args.step is not None or not is_run else ckpt_lib.Checkpointer(src).latest_step()
+        conf = json.loads((src / "config.json").read_text())
+        ckpt_lib.export(wide, wcfg, tok, out, "float32",
+                        extra={"train": conf.get("train"), "source": str(src),
+                               "widened_from": {"path": str(src), "step": step, "factor": args.factor,
+                                                "noise": args.noise, "seed": args.seed}})
+    except (ckpt_lib.CheckpointError, ValueError, OSError) as e:
         print(f"widen: {e}", file=sys.stderr)
         return 1
-    ckpt_lib.export(wide, wcfg, tok, args.out, "float32",
-                    extra={"widened_from": {"path": str(args.src), "step": args.step, "factor": args.factor,
-                                            "noise": args.noise, "seed": args.seed}})
     print(json.dumps({"out": str(Path(args.out)), "width": wcfg.width, "heads": wcfg.heads}))
     return 0
 

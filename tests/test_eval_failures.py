@@ -115,6 +115,9 @@ def test_approach_angle_is_zero_behind_the_block_and_180_in_front():
     assert failures.approach_angle(ABS, np.array([0.3, 0.1]), pos) is None  # the arm is on the block
     del pos["red_moon"]
     assert failures.approach_angle(B2B, np.array([0.2, 0.1]), pos) is None  # fell off
-    eps = [{"family": "block2block", "success": s} for s in (True, False, True)]
-    table = failures.approach_table(eps, [10.0, 20.0, 180.0], ["block2block"])
-    assert "| block2block | 50% (2) | - | - | 100% (1) |" in table
+    eps = [{"family": "block2block", "success": s} for s in (True, False, True, True, False)]
+    eps.append({"family": "separate", "success": True})  # not a listed family: in no row
+    table = failures.approach_table(eps, [10.0, 20.0, 180.0, 45.0, None, 10.0], ["block2block"])
+    assert "| block2block | 50% (2) | 100% (1) | - | 100% (1) |" in table  # 45 opens the second bin
+    assert "| **all** | 50% (2) | 100% (1) | - | 100% (1) |" in table
+    assert "(1 episodes without an angle" in table

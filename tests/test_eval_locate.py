@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import pytest
 
+from data import prompts
 from eval import locate, offline
+from eval.rollout import env_seed, make_env, split_config
+from langtable.env import positions
+from langtable.objects import ALL_OBJECTS
 from model.checkpoint import export
 from model.tokenizer import Tokenizer
 from model.vla import init_params, preset
@@ -19,30 +23,43 @@ def test_cell_error_parses_two_integers_or_misses():
 
 
 class TruthDecoder:
-    """Answers the true cell of the asked object (read from the scene it was built for), or a
-    word for one object, so roles, counts and misses can be checked."""
+    """Answers each object's true cell (a lookup built from the same scenes), or a word for one
+    object, so the scoring, the roles and the misses can be checked."""
 
     def __init__(self, cells_by_prompt, garble):
         self.cells, self.garble = cells_by_prompt, garble
 
     def __call__(self, frames, texts, forced=None):
         assert frames.shape[0] == len(texts) == offline.BATCH and forced is None
-        return ["moon" if self.garble in t else self.cells.get(t, "0 0") for t in texts]
+        return ["moon" if self.garble in t else self.cells[t] for t in texts]
 
 
-def test_roles_counts_and_misses():
-    # block4 scenes: 4 objects, 1 named, 1 target in block2block, none in a location family
-    fams = ("block2block", "block2absolutelocation")
-    res = locate.locate_scores(TruthDecoder({}, garble="red moon"), fams, episodes=3, blocks="block4")
-    b2b, absl = res["block2block"], res["block2absolutelocation"]
-    assert (b2b["named"]["n"], b2b["target"]["n"], b2b["other"]["n"]) == (3, 3, 6)
-    assert "target" not in absl and absl["named"]["n"] + absl["other"]["n"] == 12
-    unparsed = sum(v["unparsed"] for r in res.values() for v in r.values())
-    assert 0 < unparsed <= 6  # the red moon, in the scenes where it lies on the board
-    for r in res.values():
-        for v in r.values():
-            assert 0.0 <= v["located"] <= 1 - v["unparsed"] / v["n"] + 1e-9
-    assert "| block2block | target | 3 |" in locate.markdown(res)
+def _truth(family, blocks="block4"):
+    """{locate prompt: true "r c"} of the first eval scene of `family`."""
+    env = make_env(family, split_config("seen", blocks=blocks))
+    env.reset(seed=env_seed(family, 0, 0))
+    cells = {prompts.locate_prompt(ALL_OBJECTS[n].phrase): prompts.position_answer(xy)
+             for n, xy in positions(env.unwrapped.get_state()).items()}
+    env.close()
+    return cells
+
+
+def test_true_answers_score_zero_and_roles_are_counted():
+    # block4 scenes: 4 objects; 1 named and 1 target in block2block, no target in a location family
+    for fam, roles in (("block2block", (1, 1, 2)), ("block2absolutelocation", (1, 0, 3))):
+        cells = _truth(fam)
+        res = locate.locate_scores(TruthDecoder(cells, garble="no such object"), (fam,), episodes=1,
+                                   blocks="block4")[fam]
+        assert tuple(res.get(r, {"n": 0})["n"] for r in locate.ROLES) == roles
+        for v in res.values():
+            assert v["located"] == 1.0 and v["median_cells"] == 0 and v["unparsed"] == 0
+        # a garbled answer is a miss, not a zero
+        garble = next(iter(cells)).split("the ")[1].split("?")[0]
+        missed = locate.locate_scores(TruthDecoder(cells, garble=garble), (fam,), episodes=1, blocks="block4")[fam]
+        assert sum(v["unparsed"] for v in missed.values()) == 1
+        assert sum(v["located"] * v["n"] for v in missed.values()) == pytest.approx(3)
+    assert "| block2block | target | 1 | 100.0% | 0 | 0 |" in locate.markdown(
+        locate.locate_scores(TruthDecoder(_truth("block2block"), "no such"), ("block2block",), 1, blocks="block4"))
 
 
 def test_cli_on_a_tiny_checkpoint(tmp_path, capsys):

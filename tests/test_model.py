@@ -28,8 +28,6 @@ def tok():
     return Tokenizer.build()
 
 
-
-
 def test_tokenizer_round_trips(tok):
     texts = [prompts.action_prompt("push the red moon to the blue cube", np.array([0.3, 0.1])),
              prompts.instruction_prompt(), prompts.success_prompt("slide the star up"),

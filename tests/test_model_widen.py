@@ -65,6 +65,7 @@ def test_noise_breaks_the_copies_and_moves_the_function_by_about_its_size():
 def test_bad_factor_noise_and_unknown_parameters_are_named():
     cfg = preset("tiny", vocab_size=V)
     params = noisy_params(cfg)
+    assert widen_lib.widen(params, cfg, np.int64(2))[1].width == 2 * cfg.width
     for k in (1, 0, 2.0):
         with pytest.raises(ValueError, match="factor"):
             widen_lib.widen(params, cfg, k)
@@ -86,6 +87,9 @@ def test_cli_writes_a_loadable_export_with_the_same_function(tmp_path):
     np.testing.assert_allclose(_logits(wide, wcfg), ref, atol=2e-4 * np.abs(ref).max())
     assert widen_lib.main([str(tmp_path / "missing"), str(tmp_path / "w2")]) == 1
     assert not (tmp_path / "w2").exists()
+    before = (tmp_path / "src" / "params.msgpack").read_bytes()
+    assert widen_lib.main([str(tmp_path / "src"), str(tmp_path / "src")]) == 1  # never over a checkpoint
+    assert (tmp_path / "src" / "params.msgpack").read_bytes() == before
 
 
 def _flat(tree):
