@@ -185,23 +185,51 @@ def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str =
     return out
 
 
+def average(path: str | Path, steps: list[int]):
+    """The mean of a run's parameters at `steps` (a "model soup" of one run's checkpoints)
+    -> (params float32, cfg, tok). Why: measured on three draws of the shipped stage, the
+    average of its last three checkpoints varies by 0.4 points between runs, where the last
+    checkpoint alone varies by 10 (README, "Is the plateau capacity?")."""
+    if len(steps) < 2 or len(set(steps)) != len(steps):
+        raise CheckpointError(f"average: give two or more distinct steps, got {steps}")
+    trees = []
+    for step in steps:
+        params, cfg, tok = load(path, step)
+        trees.append(params)
+    mean = jax.tree_util.tree_map(lambda *xs: np.mean(np.stack(xs), 0, dtype=np.float32), *trees)
+    return mean, cfg, tok
+
+
 def main(argv: list[str] | None = None) -> int:
-    """python -m model.checkpoint RUN OUT [--dtype float16]: export a run for shipping."""
+    """python -m model.checkpoint RUN OUT [--dtype float16] [--step N | --average N,M,...]:
+    export a run for shipping."""
     ap = argparse.ArgumentParser(prog="python -m model.checkpoint",
                                  description="export a training run as a compact policy folder")
     ap.add_argument("run", help="run folder (langtable train --out)")
     ap.add_argument("out", help="export folder to write")
-    ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    which.add_argument("--average", default=None, metavar="N,M,...",
+                       help="export the mean of the parameters at these steps (kept checkpoints)")
     ap.add_argument("--dtype", default="float16", choices=("float16", "float32"))
     args = ap.parse_args(argv)
     try:
-        params, cfg, tok = load(args.run, args.step)
+        if args.average is not None:
+            try:
+                steps = [int(x) for x in args.average.split(",")]
+            except ValueError:
+                raise CheckpointError(f"--average takes a comma list of steps, got {args.average!r}") from None
+            params, cfg, tok = average(args.run, steps)
+        else:
+            params, cfg, tok = load(args.run, args.step)
     except CheckpointError as e:
         print(f"export: {e}", file=sys.stderr)
         return 1
     conf = json.loads((Path(args.run) / "config.json").read_text())
-    out = export(params, cfg, tok, args.out, args.dtype,
-                 extra={"train": conf.get("train"), "source": str(args.run)})
+    extra = {"train": conf.get("train"), "source": str(args.run)}
+    if args.average is not None:
+        extra["averaged_steps"] = steps
+    out = export(params, cfg, tok, args.out, args.dtype, extra=extra)
     size = (out / "params.msgpack").stat().st_size
     print(f"exported {args.run} -> {out} ({args.dtype}, {size / 1e6:.2f} MB of parameters)")
     return 0

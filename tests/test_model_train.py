@@ -422,3 +422,18 @@ def test_keep_every_keeps_snapshots_beside_the_last_three(tmp_path, tok):
     train(preset("tiny"), dataclasses.replace(tcfg, keep_every=0), tmp_path / "last3", _factory(),
           tok=tok, progress=False)
     assert sorted(ckpt_lib.Checkpointer(tmp_path / "last3").mgr.all_steps()) == [6, 7, 8]
+
+
+def test_export_average_of_checkpoints(run, tmp_path):
+    out, _ = run  # checkpoints at steps 4 and 8
+    p4, _, _ = ckpt_lib.load(out, 4)
+    p8, _, _ = ckpt_lib.load(out, 8)
+    assert ckpt_lib.main([str(out), str(tmp_path / "soup"), "--average", "4,8", "--dtype", "float32"]) == 0
+    soup, cfg, _ = ckpt_lib.load(tmp_path / "soup")
+    for a, b, m in zip(*(jax.tree_util.tree_leaves(t) for t in (p4, p8, soup)), strict=True):
+        np.testing.assert_allclose(m, (np.asarray(a) + np.asarray(b)) / 2, rtol=1e-6, atol=1e-7)
+    assert json.loads((tmp_path / "soup" / "config.json").read_text())["averaged_steps"] == [4, 8]
+    assert any(not np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(p4), jax.tree_util.tree_leaves(p8), strict=True))
+    for bad in ("4", "4,4", "4,x", "4,5"):  # one step, a repeat, not a number, no such checkpoint
+        assert ckpt_lib.main([str(out), str(tmp_path / f"bad{bad}"), "--average", bad]) == 1
+    assert not any((tmp_path / f"bad{b}").exists() for b in ("4", "4,4", "4,x", "4,5"))
