@@ -192,12 +192,10 @@ def average(path: str | Path, steps: list[int]):
     checkpoint alone varies by 10 (README, "Is the plateau capacity?")."""
     if len(steps) < 2 or len(set(steps)) != len(steps):
         raise CheckpointError(f"average: give two or more distinct steps, got {steps}")
-    trees = []
-    for step in steps:
-        params, cfg, tok = load(path, step)
-        trees.append(params)
+    loaded = [load(path, step) for step in steps]
+    trees = [params for params, _, _ in loaded]
     mean = jax.tree_util.tree_map(lambda *xs: np.mean(np.stack(xs), 0, dtype=np.float32), *trees)
-    return mean, cfg, tok
+    return mean, loaded[0][1], loaded[0][2]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -62,7 +62,7 @@ def widen(params: dict, cfg: VLAConfig, k: int = 2, noise: float = 0.0, seed: in
     c_e = 1 / math.sqrt(k) if cfg.scaled_embed else 1.0  # token / position tables
     c_f = 1 / (k * c_e)  # ln_f: logits = k * c_f * c_e * (ln_f(x) . E) must equal ln_f(x) . E
     flat = {"/".join(p): np.asarray(v, np.float32) for p, v in flax.traverse_util.flatten_dict(params).items()}
-    out, widened = {}, set()
+    out, widened = {}, set()  # widened: the kernels that get the noise
     for path, v in flat.items():
         parts = path.split("/")
         name, leaf = parts[-2] if len(parts) > 1 else "", parts[-1]
@@ -79,7 +79,8 @@ def widen(params: dict, cfg: VLAConfig, k: int = 2, noise: float = 0.0, seed: in
                 v = np.tile(v, k)
             else:
                 raise ValueError(f"widen: no rule for parameter {path!r} (a new layer? add one)")
-            widened.add(path)
+            if leaf == "kernel":
+                widened.add(path)
         elif path in ("embed/embedding", "text_pos", "num_proj"):
             v = np.tile(v, (1, k)) * c_e
         elif path.startswith("ln_f/"):
@@ -97,9 +98,8 @@ def widen(params: dict, cfg: VLAConfig, k: int = 2, noise: float = 0.0, seed: in
     if noise:
         rng = np.random.default_rng(seed)
         for path in sorted(widened):
-            if path.endswith("kernel"):
-                w = out[path]
-                out[path] = (w + rng.normal(0.0, noise * float(w.std()), w.shape)).astype(np.float32)
+            w = out[path]
+            out[path] = (w + rng.normal(0.0, noise * float(w.std()), w.shape)).astype(np.float32)
     new_cfg = cfg.replace(width=k * cfg.width, heads=k * cfg.heads)
     tree = flax.traverse_util.unflatten_dict({tuple(p.split("/")): v for p, v in out.items()})
     return tree, new_cfg
