@@ -119,16 +119,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", required=True, help="dataset folder (langtable generate)")
     p.add_argument("--episodes", type=int, default=40, help="held-out episodes to score")
     p.add_argument("--tasks", default="all", help="'all' or a comma list of families")
+    p.add_argument("--pick", default="argmax", help="'argmax' or 'median' (model.decode.PICKS)")
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
     a = p.parse_args(argv)
     from model.policy import load_policy
 
     try:
         fams = parse_families(a.tasks)
-        res = agreement(load_policy(a.policy), a.data, a.episodes, fams)
+        res = agreement(load_policy(a.policy, pick=a.pick), a.data, a.episodes, fams)
     except (ValueError, OSError, RuntimeError) as e:  # bad tasks, checkpoint or shard
         p.error(str(e))
-    res.update(policy=a.policy, data=a.data, tasks=list(fams))
+    res.update(policy=a.policy, data=a.data, tasks=list(fams), pick=a.pick)
     text = json.dumps(res, indent=1)
     print(text)
     if a.out:

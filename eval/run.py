@@ -239,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--true-plan", action="store_true",
                    help="checkpoints trained with a plan: hand the decoder the scene's true plan, so "
                         "that it writes only the action (success given perfect perception)")
+    p.add_argument("--pick", default="argmax",
+                   help="checkpoint policies: decode each action integer by 'argmax' (greedy) or by the "
+                        "'median' of the model's distribution over the integers (model.decode.PICKS)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -259,6 +262,12 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
     families = families_from(args.tasks)
     if args.policy not in SPECS:
         check_checkpoint(args.policy)
+        from model.decode import PICKS  # jax: only for checkpoint policies
+
+        if args.pick not in PICKS:
+            raise ValueError(f"unknown --pick {args.pick!r}: expected one of {PICKS}")
+    elif args.pick != "argmax":
+        raise ValueError(f"--pick applies to checkpoint policies, not {args.policy!r}")
     return families, split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)
 
 
@@ -268,6 +277,7 @@ def policy_kwargs(args: argparse.Namespace) -> dict:
     if args.policy == "random":
         return {"seed": args.policy_seed}
     kw = {} if args.execute is None else {"execute": args.execute}
+    kw = {**kw, "pick": args.pick} if args.pick != "argmax" else kw
     return {**kw, "true_plan": True} if args.true_plan else kw
 
 

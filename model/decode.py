@@ -1,4 +1,4 @@
-"""Batched greedy decoding with a KV cache, and the action-grammar output constraint.
+"""Batched decoding with a KV cache, and the action-grammar output constraint.
 
 Layout of a decode: [image tokens; prompt padded to P; <bos>; generated...]. The prefix is run
 once (`VLA.prefill`), then one token per step (`VLA.step`) against the cache; pads are
@@ -10,6 +10,14 @@ Constraint (RT-2's): for an action prompt (data.prompts.is_action_prompt) the fi
 its data.prompts.plan_values; then the 2k actions' -10..10) and step n only <eos>, so every action output parses with langtable.codec.parse (after
 data.prompts.action_part), trained or not. Masking the other logits to -inf is the
 whole mechanism. Other prompts decode the full vocabulary (never <pad>, <bos> or <unk>).
+
+Which integer (`pick`): "argmax" takes the most likely token (greedy, the default). "median"
+takes, at each integer slot of an action answer, the median of the model's distribution over
+that slot's integers in value order: the smallest value whose cumulative probability reaches
+1/2. The median minimises expected L1 in bins, the error the control pays for; argmax
+minimises the chance of a wrong bin and, when the mass is spread over neighbouring bins, can
+sit far from the middle. Every later token is conditioned on the integers picked before it,
+and free-text prompts are greedy either way.
 """
 
 from __future__ import annotations
@@ -64,11 +72,36 @@ def allowed_tokens(tok: Tokenizer, slots: list[np.ndarray], steps: int) -> np.nd
     return table
 
 
-def _pick(logits, allowed_t, is_action, done, forced_t):
-    """Greedy token under the per-example constraint, or the forced token where forced_t >= 0;
-    <pad> once a row has emitted <eos>."""
+PICKS = ("argmax", "median")
+
+
+def ordinal_table(slots: list[np.ndarray], steps: int) -> np.ndarray:
+    """(steps, K) int32: slot t's token ids in value order, -1 padded (K = the widest slot);
+    rows past the integer slots are all -1. The median rule reads it."""
+    k = max((len(s) for s in slots), default=1)
+    table = np.full((steps, k), -1, np.int32)
+    for t, s in enumerate(slots[:steps]):
+        table[t, :len(s)] = s
+    return table
+
+
+def _median(logits, order_t):
+    """(B, V) logits restricted to order_t's ids (K,), in value order -> (B,) the median's id."""
+    ids = jnp.maximum(order_t, 0)
+    z = jnp.where(order_t >= 0, logits[:, ids], -jnp.inf)
+    cdf = jnp.cumsum(jax.nn.softmax(z, axis=-1), axis=-1)
+    return ids[jnp.argmax(cdf >= 0.5, axis=-1)]
+
+
+def _pick(logits, allowed_t, is_action, done, forced_t, order_t=None):
+    """The token under the per-example constraint (argmax; the median of the integers where
+    order_t (K,) names a slot), or the forced token where forced_t >= 0; <pad> once a row has
+    emitted <eos>."""
     allow = jnp.where(is_action[:, None], allowed_t[1], allowed_t[0])
     tok = jnp.argmax(jnp.where(allow, logits, -jnp.inf), axis=-1).astype(jnp.int32)
+    if order_t is not None:
+        slot = is_action & (order_t[0] >= 0)
+        tok = jnp.where(slot, _median(logits, order_t).astype(jnp.int32), tok)
     tok = jnp.where(forced_t >= 0, forced_t, tok)
     tok = jnp.where(done, PAD_ID, tok)
     return tok, done | (tok == EOS_ID)
@@ -85,12 +118,14 @@ def _prefix(prompt, lens):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "steps"))
-def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int, forced=None):
-    """KV-cached greedy decode -> int32 (B, steps) tokens (<pad> after <eos>).
+def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int, forced=None,
+           order=None):
+    """KV-cached decode -> int32 (B, steps) tokens (<pad> after <eos>).
 
     frames uint8 (B, F, H, W, 3); prompt int32 (B, P); lens (B,); is_action bool (B,);
     allowed (2, >=steps, V) from `allowed_tokens`; forced int32 (B, steps) or None: a token id
-    to emit instead of choosing (a teacher-forced answer prefix), -1 where the model chooses.
+    to emit instead of choosing (a teacher-forced answer prefix), -1 where the model chooses;
+    order (>=steps, K) from `ordinal_table` for the median rule, None for argmax.
     """
     model = VLA(cfg)
     b = prompt.shape[0]
@@ -101,7 +136,8 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
                                  s0 + steps, method=VLA.prefill)
     key_valid = jnp.concatenate([jnp.ones((b, cfg.image_tokens), bool), valid,
                                  jnp.zeros((b, steps), bool)], axis=1)
-    tok, done = _pick(logits, allowed[:, 0], is_action, jnp.zeros(b, bool), forced[:, 0])
+    row = (lambda t: None) if order is None else (lambda t: order[t])
+    tok, done = _pick(logits, allowed[:, 0], is_action, jnp.zeros(b, bool), forced[:, 0], row(0))
     out = jnp.zeros((b, steps), jnp.int32).at[:, 0].set(tok)
 
     def body(t, carry):  # feed token t-1, pick token t
@@ -109,7 +145,7 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
         key_valid = key_valid.at[:, s0 + t - 1].set(True)
         logits, caches = model.apply({"params": params}, out[:, t - 1], lens + t, caches,
                                      key_valid, s0 + t - 1, method=VLA.step)
-        tok, done = _pick(logits, allowed[:, t], is_action, done, forced[:, t])
+        tok, done = _pick(logits, allowed[:, t], is_action, done, forced[:, t], row(t))
         return out.at[:, t].set(tok), caches, key_valid, done
 
     out, *_ = jax.lax.fori_loop(1, steps, body, (out, caches, key_valid, done))
@@ -123,7 +159,7 @@ def _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, t):
 
 
 def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int,
-                    forced=None):
+                    forced=None, order=None):
     """Reference decode without a cache: the full forward pass at every step, over the
     sequence [prompt padded; <bos>; generated so far; not-yet-valid slots]."""
     b, p = prompt.shape
@@ -138,7 +174,8 @@ def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_ac
     out = []
     for t in range(steps):
         logits = _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, p + t)
-        tok, done = _pick(logits, allowed[:, t], jnp.asarray(is_action), done, forced[:, t])
+        tok, done = _pick(logits, allowed[:, t], jnp.asarray(is_action), done, forced[:, t],
+                          None if order is None else jnp.asarray(order)[t])
         out.append(tok)
         if t + 1 < steps:
             tokens = tokens.at[:, p + 1 + t].set(tok)
@@ -150,13 +187,17 @@ class Decoder:
     """Text in, text out: prompts (list[str]) + frames -> decoded answers (list[str])."""
 
     def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, max_new: int = 24,
-                 prompt_len: int | None = None):
-        self.params, self.cfg, self.tok = params, cfg, tok
+                 prompt_len: int | None = None, pick: str = "argmax"):
+        if pick not in PICKS:
+            raise ValueError(f"unknown pick rule {pick!r}: expected one of {PICKS}")
+        self.params, self.cfg, self.tok, self.pick = params, cfg, tok, pick
         self.max_new = max_new
         self.prompt_len = prompt_len  # fixed padding avoids recompiling per batch
         slots = answer_slots(tok, cfg)
         self.ints = len(slots)
-        self.allowed = jnp.asarray(allowed_tokens(tok, slots, max(max_new, self.ints + 1)))
+        steps = max(max_new, self.ints + 1)
+        self.allowed = jnp.asarray(allowed_tokens(tok, slots, steps))
+        self.order = None if pick == "argmax" else jnp.asarray(ordinal_table(slots, steps))
 
     def ids(self, frames, texts: list[str], forced: list[str] | None = None) -> np.ndarray:
         """forced: per prompt, an answer prefix to emit as given (teacher forcing), or None."""
@@ -175,7 +216,7 @@ class Decoder:
             force[i, :len(ids)] = ids
         return np.asarray(greedy(self.params, self.cfg, self.allowed, jnp.asarray(frames),
                                  jnp.asarray(prompt), jnp.asarray(lens), jnp.asarray(is_action),
-                                 steps, jnp.asarray(force)))
+                                 steps, jnp.asarray(force), self.order))
 
     def __call__(self, frames, texts: list[str], forced: list[str] | None = None) -> list[str]:
         return [self.tok.decode(row) for row in self.ids(frames, texts, forced)]

@@ -8,7 +8,7 @@ Each call takes the batched env observation (rgb (n, H, W, 3) uint8, effector (n
 instruction list[str]), pairs each env's current frame with the frame it saw on the previous
 call (the first call of an episode uses the current frame twice, so the two-frame input is
 defined from step 0), prompts with data.prompts.action_prompt, decodes under the action
-grammar, drops a plan (cfg.plan: the model's own "bR bC gR gC") and converts "X Y" to metres with langtable.codec.decode. With chunks (cfg.chunk = k)
+grammar (each integer by argmax, or by the median of its distribution: `pick`), drops a plan (cfg.plan: the model's own "bR bC gR gC") and converts "X Y" to metres with langtable.codec.decode. With chunks (cfg.chunk = k)
 the policy executes the first cfg.execute actions of each decoded chunk before asking again.
 Vector envs that autoreset one member: call `policy.reset_env(i)` for it.
 """
@@ -36,14 +36,15 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
 
 class VLAPolicy:
     def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, prompt_len: int = PROMPT_LEN,
-                 true_plan: bool = False):
+                 true_plan: bool = False, pick: str = "argmax"):
         if true_plan and not cfg.plan:
             raise ValueError("true_plan needs a checkpoint trained with a plan (VLAConfig.plan)")
         self.cfg, self.tok = cfg, tok
         # A diagnostic: the decoder is handed the scene's true plan (from the env state) and
         # writes only the action, so success measures the action given perfect perception.
         self.true_plan = self.needs_states = bool(true_plan)
-        self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len)
+        self.pick = pick  # model.decode.PICKS: how each action integer is chosen
+        self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len, pick=pick)
         self.reset(1)
 
     def reset(self, n: int) -> None:
@@ -91,11 +92,12 @@ class VLAPolicy:
 
 
 def load_policy(path: str | Path, step: int | None = None, execute: int | None = None,
-                true_plan: bool = False) -> VLAPolicy:
+                true_plan: bool = False, pick: str = "argmax") -> VLAPolicy:
     """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem.
     execute: actions of each decoded chunk to run before asking again (default: the
-    checkpoint's; at most its chunk). true_plan: force the scene's true plan (a diagnostic)."""
+    checkpoint's; at most its chunk). true_plan: force the scene's true plan (a diagnostic).
+    pick: "argmax" or "median", how each action integer is decoded (model.decode)."""
     params, cfg, tok = ckpt_lib.load(path, step)
     if execute is not None:
         cfg = cfg.replace(execute=int(execute))  # VLAConfig checks 1 <= execute <= chunk
-    return VLAPolicy(params, cfg, tok, true_plan=true_plan)
+    return VLAPolicy(params, cfg, tok, true_plan=true_plan, pick=pick)

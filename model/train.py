@@ -17,6 +17,14 @@ a function of the step and of this invocation's --steps, so a rerun with a large
 extends the run (the cosine tail stretches) without recompiling. A non-finite loss stops the run
 with an error before anything is saved, so the last checkpoint stays the last good one.
 
+EMA (`--ema D`, TrainConfig.ema): an exponential moving average of the parameters, updated after
+every step with decay min(D, (1 + t) / (10 + t)) at step t, so it forgets its start early in a
+run. It is what the run *is*: the checkpoints' "params" item holds the average (so evaluation,
+export, `--init-from` and held-out metrics all use it) and the raw training parameters ride in
+the "opt" item. Why: the last checkpoint of one short stage is a noisy draw (three data orders
+of the shipped stage spread over 10 points; README, "Is the plateau capacity?"), and an average
+of its last checkpoints is not.
+
 Parallelism: data parallel over every local device with a `jax.sharding.Mesh` over axis "data":
 the batch is sharded along its first axis, parameters and optimizer state are replicated, and
 XLA inserts the gradient all-reduce. Multi-host: start the same command on every host after
@@ -76,6 +84,7 @@ class TrainConfig:
     eval_batches: int = 4
     ckpt_every: int = 1000
     keep_every: int = 0  # also keep every checkpoint whose step is a multiple of this (0: last 3 only)
+    ema: float = 0.0  # decay of the parameters' moving average (0: off); see the module docstring
     weights: tuple[tuple[str, float], ...] = tuple(DEFAULT_WEIGHTS.items())
 
 
@@ -155,6 +164,17 @@ def make_step(cfg: VLAConfig, mesh: Mesh, clip: float = 1.0, weight_decay: float
         return params, opt_state, (loss, *aux)
 
     return jax.jit(step, out_shardings=(rep, rep, None), donate_argnums=(0, 1)), opt
+
+
+def ema_decay(ema: float, step: int) -> float:
+    """The EMA's decay after `step` steps of this run: ramps up as (1 + t) / (10 + t) to `ema`."""
+    return min(ema, (1.0 + step) / (10.0 + step))
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def ema_update(avg, params, decay):
+    """avg <- decay * avg + (1 - decay) * params, leaf by leaf."""
+    return jax.tree_util.tree_map(lambda a, p: decay * a + (1.0 - decay) * p, avg, params)
 
 
 def all_finite(tree) -> bool:
@@ -367,6 +387,10 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         if cfg_saved.replace(vocab_size=0) != cfg.replace(vocab_size=0):
             raise ValueError(f"{out} holds a run with a different model config; use a new --out")
         cfg = cfg_saved
+        saved_ema = conf.get("train", {}).get("ema", 0.0)
+        if saved_ema != tcfg.ema:  # the checkpoints' layout depends on it
+            raise ValueError(f"{out} was trained with ema={saved_ema}, not {tcfg.ema}; "
+                             "rerun with the same --ema or use a new --out")
         # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots
         tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or conf.get("train", {}).get("keep_every", 0))
     else:
@@ -385,11 +409,17 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     params = jax.device_put(init_params_from if init_params_from is not None
                             else init_params(cfg, tcfg.seed), rep)
     opt_state = jax.device_put(jax.jit(opt.init)(params), rep)  # eager init compiles per leaf
+    avg = jax.device_put(jax.tree_util.tree_map(jnp.copy, params), rep) if tcfg.ema else None
     ck = ckpt_lib.Checkpointer(out, keep_period=tcfg.keep_every or None)
     loader = make_loader("train", tcfg.seed)
     start = ck.latest_step() or 0
     if start:
-        params, opt_state, meta = ck.restore(start, params, opt_state)
+        if tcfg.ema:  # "params" holds the average, "opt" the optimizer and the raw parameters
+            avg, both, meta = ck.restore(start, avg, {"opt": opt_state, "raw": params})
+            opt_state, params = both["opt"], both["raw"]
+            avg = jax.device_put(avg, rep)
+        else:
+            params, opt_state, meta = ck.restore(start, params, opt_state)
         params, opt_state = jax.device_put((params, opt_state), rep)
         if meta.get("loader") is not None and hasattr(loader, "restore"):
             loader.restore(meta["loader"])
@@ -415,7 +445,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                                          strict=False)]
 
     def run_eval(step: int) -> dict:
-        res = evaluate(params, cfg, tok, eval_step, val_batches, mesh)
+        res = evaluate(params if avg is None else avg, cfg, tok, eval_step, val_batches, mesh)
         log([{"step": step, "split": "val", "task": t, **m} for t, m in sorted(res.items())])
         return res
 
@@ -425,7 +455,11 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             raise NonFiniteLoss(f"parameters became non-finite by step {step}; not saving. The last "
                                 f"good checkpoint is {'step ' + str(last) if last else 'none'} in {ck.dir}")
         state = loader.state() if hasattr(loader, "state") else None
-        ck.save(step, params, opt_state, {"step": step, "loader": state})
+        meta = {"step": step, "loader": state}
+        if avg is None:
+            ck.save(step, params, opt_state, meta)
+        else:
+            ck.save(step, avg, {"opt": opt_state, "raw": params}, {**meta, "ema": tcfg.ema})
 
     bar = progress_bar(tcfg.steps, "train", progress, initial=start, unit="step")
     sums: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(4))  # loss, correct, count, n
@@ -445,6 +479,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                     f"loss is {loss} at step {step + 1}; stopping without saving. The last good "
                     f"checkpoint is {'step ' + str(last) + ' in ' + str(ck.dir) if last else 'none'}"
                     "; lower --lr or raise warm-up and rerun to resume from it.")
+            if avg is not None:
+                avg = ema_update(avg, params, jnp.float32(ema_decay(tcfg.ema, step)))
             step += 1
             seen += len(raw["task"])
             per_ex, correct, count = np.asarray(per_ex), np.asarray(correct), np.asarray(count)
@@ -470,7 +506,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     finally:
         bar.close()
         ck.close()
-    return {"step": step, "val": last_val, "params": params, "cfg": cfg, "tok": tok}
+    return {"step": step, "val": last_val, "params": params if avg is None else avg, "cfg": cfg, "tok": tok}
 
 
 def parse_weights(s: str) -> dict[str, float]:
@@ -523,6 +559,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep-every", type=int, default=TrainConfig.keep_every,
                     help="besides the last 3 checkpoints, keep those at multiples of N steps "
                          "(learning curves over a long run)")
+    ap.add_argument("--ema", type=float, default=TrainConfig.ema, metavar="DECAY",
+                    help="keep a moving average of the parameters with this decay (e.g. 0.999) and "
+                         "checkpoint it as the run's parameters (0: off)")
     ap.add_argument("--cpu-devices", type=int, default=0,
                     help="on a CPU: data parallel over N single-threaded devices (0: one per core, "
                          "lowered to divide --batch; 1: one device threading over every core)")
@@ -538,7 +577,7 @@ def main(argv: list[str] | None = None) -> int:
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
                        seed=args.seed, log_every=args.log_every, eval_every=args.eval_every,
                        eval_batches=args.eval_batches, ckpt_every=args.ckpt_every,
-                       keep_every=args.keep_every, weights=tuple(weights.items()))
+                       keep_every=args.keep_every, ema=args.ema, weights=tuple(weights.items()))
     from data.loader import CotrainLoader
 
     def make_loader(split: str, seed: int):

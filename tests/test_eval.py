@@ -5,6 +5,7 @@ episodes of a few families with short step limits."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -122,6 +123,9 @@ def test_resume_keeps_finished_episodes(tmp_path):
     (["--episodes", "0"], "--episodes must be >= 1"),
     (["--seeds", "0"], "--seeds must be >= 1"),
     (["--blocks", "block9"], "unknown block mode"),
+    (["--pick", "median"], "--pick applies to checkpoint policies"),
+    (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"), "--pick", "mode"],
+     "unknown --pick 'mode'"),
 ])
 def test_bad_input_is_a_clear_error_before_any_work(tmp_path, capsys, bad, message):
     out = tmp_path / "never"

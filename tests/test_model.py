@@ -222,3 +222,34 @@ def test_forced_prefix_is_emitted_and_the_rest_decoded(tok):
     np.testing.assert_array_equal(np.asarray(greedy(*args)), np.asarray(greedy_uncached(*args)))
     with pytest.raises(ValueError, match="longer than the 6 answer tokens"):
         dec(frames, texts, forced=["1 2 3 4 5 6 7", None])
+
+
+def test_median_pick_takes_the_middle_of_the_integers(tok):
+    """The median rule: the smallest value whose cumulative probability reaches 1/2, where argmax
+    takes the mode; cached equals uncached; free text stays greedy; a bad rule is named."""
+    from model.decode import _median, ordinal_table
+
+    order = jnp.asarray([5, 7, 2, 9, -1])  # ids in value order, -1 padding
+    logits = jnp.full((1, 12), -50.0).at[0, jnp.asarray([5, 7, 2, 9])].set(jnp.log(jnp.asarray([0.4, 0.15, 0.15, 0.3])))
+    logits = logits.at[0, 11].set(10.0)  # an id outside the slot never counts
+    assert int(_median(logits, order)[0]) == 7  # cdf 0.40, 0.55: the second value; argmax: the first
+    assert ordinal_table([np.array([4, 5]), np.array([6, 7, 8])], 4).tolist() == [
+        [4, 5, -1], [6, 7, 8], [-1, -1, -1], [-1, -1, -1]]
+
+    cfg = preset("tiny", vocab_size=len(tok), chunk=2)
+    params = noisy_params(cfg)
+    frames = np.random.default_rng(1).integers(0, 256, (3, 2, 96, 128, 3), dtype=np.uint8)
+    texts = [prompts.action_prompt("push the red moon to the blue cube"),
+             prompts.action_prompt("slide the star up"), prompts.instruction_prompt()]
+    med = Decoder(params, cfg, tok, max_new=8, prompt_len=40, pick="median")
+    greedy_ = Decoder(params, cfg, tok, max_new=8, prompt_len=40)
+    got, want = med(frames, texts), greedy_(frames, texts)
+    assert got[2] == want[2]  # free text is greedy under either rule
+    for a in got[:2]:
+        assert codec.parse(a, 2).size == 4
+    prompt, lens, is_action = encode_prompts(tok, texts, 40)
+    args = (params, cfg, med.allowed, jnp.asarray(frames), jnp.asarray(prompt), jnp.asarray(lens),
+            jnp.asarray(is_action), 8, None, med.order)
+    np.testing.assert_array_equal(np.asarray(greedy(*args)), np.asarray(greedy_uncached(*args)))
+    with pytest.raises(ValueError, match="unknown pick rule 'mode'"):
+        Decoder(params, cfg, tok, pick="mode")

@@ -437,3 +437,32 @@ def test_export_average_of_checkpoints(run, tmp_path):
     for bad in ("4", "4,4", "4,x", "4,5"):  # one step, a repeat, not a number, no such checkpoint
         assert ckpt_lib.main([str(out), str(tmp_path / f"bad{bad}"), "--average", bad]) == 1
     assert not any((tmp_path / f"bad{b}").exists() for b in ("4", "4,4", "4,x", "4,5"))
+
+
+def test_ema_is_the_runs_parameters_and_resumes_exactly(run, tmp_path, tok):
+    from model.train import ema_decay, ema_update
+
+    assert ema_decay(0.999, 0) == pytest.approx(0.1) and ema_decay(0.999, 10**6) == 0.999
+    avg = ema_update({"w": np.zeros(3, np.float32)}, {"w": np.ones(3, np.float32)}, 0.75)
+    np.testing.assert_allclose(avg["w"], 0.25)
+
+    _, plain = run
+    tcfg = dataclasses.replace(TCFG, eval_batches=0, ema=0.9)
+    straight = train(preset("tiny"), tcfg, tmp_path / "ema", _factory(), tok=tok, progress=False)
+    with pytest.raises(KeyboardInterrupt):  # killed while fetching batch 7 (checkpoint at 4)
+        train(preset("tiny"), tcfg, tmp_path / "killed", _factory(kill_after=6), tok=tok, progress=False)
+    resumed = train(preset("tiny"), tcfg, tmp_path / "killed", _factory(), tok=tok, progress=False)
+    loaded, _, _ = ckpt_lib.load(tmp_path / "ema")  # what eval, export and --init-from read
+    for a, b, c in zip(*(_leaves(t) for t in (straight["params"], resumed["params"], loaded)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(a, c, rtol=1e-6, atol=1e-7)
+    # the average trails the raw parameters, and EMA leaves the training itself alone
+    ck = ckpt_lib.Checkpointer(tmp_path / "ema")
+    _, both, meta = ck.restore(8, plain["params"], {"opt": _opt_like(plain), "raw": plain["params"]})
+    assert meta["ema"] == 0.9
+    for raw, want in zip(_leaves(both["raw"]), _leaves(plain["params"]), strict=True):
+        np.testing.assert_allclose(raw, want, rtol=1e-5, atol=1e-6)
+    assert any(not np.allclose(a, r) for a, r in zip(_leaves(loaded), _leaves(both["raw"]), strict=True))
+    with pytest.raises(ValueError, match="ema=0.9, not 0.0"):
+        train(preset("tiny"), dataclasses.replace(tcfg, ema=0.0, steps=10), tmp_path / "ema", _factory(),
+              tok=tok, progress=False)
