@@ -167,8 +167,9 @@ def policy_config(policy: Any, spec: str) -> dict:
     out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in out.items()}
     out = {k: (v if isinstance(v, (int, float, str, bool, type(None), list, dict)) else repr(v)) for k, v in out.items()}
     res = {"spec": spec, "class": type(policy).__name__, **out}
-    if hasattr(policy, "pick"):  # model.policy.VLAPolicy: how its action integers are decoded
-        res["pick"] = policy.pick
+    for k in ("pick", "stick"):  # model.policy.VLAPolicy: how its action integers are decoded
+        if hasattr(policy, k):
+            res[k] = getattr(policy, k)
     manifest = Path(spec) / "manifest.json"
     if spec not in SPECS and manifest.is_file():  # an exported checkpoint names its params' hash
         try:

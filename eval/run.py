@@ -242,6 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pick", default="argmax",
                    help="checkpoint policies: decode each action integer by 'argmax' (greedy) or by the "
                         "'median' of the model's distribution over the integers (model.decode.PICKS)")
+    p.add_argument("--stick", type=float, default=0.0, metavar="NATS",
+                   help="checkpoint policies: subtract NATS per bin of distance from the env's previous "
+                        "action from each action integer's logits (hysteresis; 0: off)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -266,8 +269,10 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
 
         if args.pick not in PICKS:
             raise ValueError(f"unknown --pick {args.pick!r}: expected one of {PICKS}")
-    elif args.pick != "argmax":
-        raise ValueError(f"--pick applies to checkpoint policies, not {args.policy!r}")
+    elif args.pick != "argmax" or args.stick:
+        raise ValueError(f"--pick and --stick apply to checkpoint policies, not {args.policy!r}")
+    if not args.stick >= 0:
+        raise ValueError(f"--stick must be >= 0, got {args.stick}")
     return families, split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)
 
 
@@ -278,6 +283,7 @@ def policy_kwargs(args: argparse.Namespace) -> dict:
         return {"seed": args.policy_seed}
     kw = {} if args.execute is None else {"execute": args.execute}
     kw = {**kw, "pick": args.pick} if args.pick != "argmax" else kw
+    kw = {**kw, "stick": args.stick} if args.stick else kw
     return {**kw, "true_plan": True} if args.true_plan else kw
 
 

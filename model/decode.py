@@ -93,10 +93,12 @@ def _median(logits, order_t):
     return ids[jnp.argmax(cdf >= 0.5, axis=-1)]
 
 
-def _pick(logits, allowed_t, is_action, done, forced_t, order_t=None):
+def _pick(logits, allowed_t, is_action, done, forced_t, order_t=None, bias_t=None):
     """The token under the per-example constraint (argmax; the median of the integers where
     order_t (K,) names a slot), or the forced token where forced_t >= 0; <pad> once a row has
-    emitted <eos>."""
+    emitted <eos>. bias_t (B, V) is added to the logits first."""
+    if bias_t is not None:
+        logits = logits + bias_t
     allow = jnp.where(is_action[:, None], allowed_t[1], allowed_t[0])
     tok = jnp.argmax(jnp.where(allow, logits, -jnp.inf), axis=-1).astype(jnp.int32)
     if order_t is not None:
@@ -119,13 +121,14 @@ def _prefix(prompt, lens):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "steps"))
 def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int, forced=None,
-           order=None):
+           order=None, bias=None):
     """KV-cached decode -> int32 (B, steps) tokens (<pad> after <eos>).
 
     frames uint8 (B, F, H, W, 3); prompt int32 (B, P); lens (B,); is_action bool (B,);
     allowed (2, >=steps, V) from `allowed_tokens`; forced int32 (B, steps) or None: a token id
     to emit instead of choosing (a teacher-forced answer prefix), -1 where the model chooses;
-    order (>=steps, K) from `ordinal_table` for the median rule, None for argmax.
+    order (>=steps, K) from `ordinal_table` for the median rule, None for argmax; bias float32
+    (B, steps, V) or None: added to step t's logits before choosing (the policy's `stick`).
     """
     model = VLA(cfg)
     b = prompt.shape[0]
@@ -137,7 +140,8 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
     key_valid = jnp.concatenate([jnp.ones((b, cfg.image_tokens), bool), valid,
                                  jnp.zeros((b, steps), bool)], axis=1)
     row = (lambda t: None) if order is None else (lambda t: order[t])
-    tok, done = _pick(logits, allowed[:, 0], is_action, jnp.zeros(b, bool), forced[:, 0], row(0))
+    add = (lambda t: None) if bias is None else (lambda t: bias[:, t])
+    tok, done = _pick(logits, allowed[:, 0], is_action, jnp.zeros(b, bool), forced[:, 0], row(0), add(0))
     out = jnp.zeros((b, steps), jnp.int32).at[:, 0].set(tok)
 
     def body(t, carry):  # feed token t-1, pick token t
@@ -145,7 +149,7 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
         key_valid = key_valid.at[:, s0 + t - 1].set(True)
         logits, caches = model.apply({"params": params}, out[:, t - 1], lens + t, caches,
                                      key_valid, s0 + t - 1, method=VLA.step)
-        tok, done = _pick(logits, allowed[:, t], is_action, done, forced[:, t], row(t))
+        tok, done = _pick(logits, allowed[:, t], is_action, done, forced[:, t], row(t), add(t))
         return out.at[:, t].set(tok), caches, key_valid, done
 
     out, *_ = jax.lax.fori_loop(1, steps, body, (out, caches, key_valid, done))
@@ -159,7 +163,7 @@ def _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, t):
 
 
 def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int,
-                    forced=None, order=None):
+                    forced=None, order=None, bias=None):
     """Reference decode without a cache: the full forward pass at every step, over the
     sequence [prompt padded; <bos>; generated so far; not-yet-valid slots]."""
     b, p = prompt.shape
@@ -175,7 +179,8 @@ def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_ac
     for t in range(steps):
         logits = _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, p + t)
         tok, done = _pick(logits, allowed[:, t], jnp.asarray(is_action), done, forced[:, t],
-                          None if order is None else jnp.asarray(order)[t])
+                          None if order is None else jnp.asarray(order)[t],
+                          None if bias is None else jnp.asarray(bias)[:, t])
         out.append(tok)
         if t + 1 < steps:
             tokens = tokens.at[:, p + 1 + t].set(tok)
@@ -199,8 +204,11 @@ class Decoder:
         self.allowed = jnp.asarray(allowed_tokens(tok, slots, steps))
         self.order = None if pick == "argmax" else jnp.asarray(ordinal_table(slots, steps))
 
-    def ids(self, frames, texts: list[str], forced: list[str] | None = None) -> np.ndarray:
-        """forced: per prompt, an answer prefix to emit as given (teacher forcing), or None."""
+    def ids(self, frames, texts: list[str], forced: list[str] | None = None,
+            bias: np.ndarray | None = None) -> np.ndarray:
+        """forced: per prompt, an answer prefix to emit as given (teacher forcing), or None.
+        bias: float32 (B, steps, V) added to the logits (steps: the answer's integers + 1 for
+        action prompts, else max_new), or None."""
         prompt, lens, is_action = encode_prompts(self.tok, texts, self.prompt_len)
         # The grammar fixes an action answer's length: its integers, the forced eos left implied.
         steps = self.ints if is_action.all() else self.max_new
@@ -216,7 +224,9 @@ class Decoder:
             force[i, :len(ids)] = ids
         return np.asarray(greedy(self.params, self.cfg, self.allowed, jnp.asarray(frames),
                                  jnp.asarray(prompt), jnp.asarray(lens), jnp.asarray(is_action),
-                                 steps, jnp.asarray(force), self.order))
+                                 steps, jnp.asarray(force), self.order,
+                                 None if bias is None else jnp.asarray(bias[:, :steps], jnp.float32)))
 
-    def __call__(self, frames, texts: list[str], forced: list[str] | None = None) -> list[str]:
-        return [self.tok.decode(row) for row in self.ids(frames, texts, forced)]
+    def __call__(self, frames, texts: list[str], forced: list[str] | None = None,
+                 bias: np.ndarray | None = None) -> list[str]:
+        return [self.tok.decode(row) for row in self.ids(frames, texts, forced, bias)]

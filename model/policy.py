@@ -36,7 +36,7 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
 
 class VLAPolicy:
     def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, prompt_len: int = PROMPT_LEN,
-                 true_plan: bool = False, pick: str = "argmax"):
+                 true_plan: bool = False, pick: str = "argmax", stick: float = 0.0):
         if true_plan and not cfg.plan:
             raise ValueError("true_plan needs a checkpoint trained with a plan (VLAConfig.plan)")
         self.cfg, self.tok = cfg, tok
@@ -44,7 +44,13 @@ class VLAPolicy:
         # writes only the action, so success measures the action given perfect perception.
         self.true_plan = self.needs_states = bool(true_plan)
         self.pick = pick  # model.decode.PICKS: how each action integer is chosen
+        # stick >= 0: each action integer's logits pay stick nats per bin of distance from the
+        # env's previous decoded action (hysteresis: near-ties go the way it was going)
+        if not stick >= 0:
+            raise ValueError(f"stick must be >= 0, got {stick}")
+        self.stick = float(stick)
         self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len, pick=pick)
+        self.answer_ints = self.decoder.ints  # integers in an action answer (plan + 2k)
         self.reset(1)
 
     def reset(self, n: int) -> None:
@@ -52,10 +58,11 @@ class VLAPolicy:
         self.prev: list[np.ndarray | None] = [None] * n
         self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
         self.last_answers: list[str | None] = [None] * n  # each env's last decoded text (its plan)
+        self.last_bins: list[np.ndarray | None] = [None] * n  # its first decoded action, bins (2,)
 
     def reset_env(self, i: int) -> None:
         """Forget env i's previous frame and pending actions (its episode restarted)."""
-        self.prev[i], self.queue[i], self.last_answers[i] = None, [], None
+        self.prev[i], self.queue[i], self.last_answers[i], self.last_bins[i] = None, [], None, None
 
     def __call__(self, obs: dict, states: list[dict] | None = None) -> np.ndarray:
         rgb = np.asarray(obs["rgb"], np.uint8)
@@ -80,24 +87,40 @@ class VLAPolicy:
                 forced = [prompts.true_plan(Task.from_dict(s["task"]), positions(s), s["effector"], self.cfg.plan)
                           if s is not None else None for s in states]
             # Decode every env (one compiled batch shape); keep the answers of those that asked.
-            answers = self.decoder(frames, texts, forced)
+            answers = self.decoder(frames, texts, forced, self._stick_bias(n))
             for i in need:
                 self.last_answers[i] = answers[i]
-                chunk = codec.decode(prompts.action_part(answers[i], self.cfg.plan), self.cfg.chunk).reshape(-1, 2)
-                self.queue[i] = list(chunk[: self.cfg.execute])
+                bins = codec.parse(prompts.action_part(answers[i], self.cfg.plan), self.cfg.chunk).reshape(-1, 2)
+                self.last_bins[i] = bins[0]
+                self.queue[i] = list(codec.from_bins(bins[: self.cfg.execute]))
         if self.cfg.history:  # without history the previous frame is never shown: keep none
             for i in range(n):
                 self.prev[i] = rgb[i].copy()
         return np.stack([self.queue[i].pop(0) for i in range(n)]).astype(np.float64)
 
 
+    def _stick_bias(self, n: int) -> np.ndarray | None:
+        """(n, answer integers, V) logit bias of `stick`, or None when off or nothing to stick to."""
+        if not self.stick or all(b is None for b in self.last_bins):
+            return None
+        first = prompts.PLAN_INTS if self.cfg.plan else 0  # the first action's X follows the plan
+        bias = np.zeros((n, self.answer_ints, len(self.tok)), np.float32)
+        values = np.asarray(codec.VALUES, np.float32)
+        for i, b in enumerate(self.last_bins):
+            if b is not None:
+                for axis in range(2):
+                    bias[i, first + axis, self.tok.action_ids] = -self.stick * np.abs(values - b[axis])
+        return bias
+
+
 def load_policy(path: str | Path, step: int | None = None, execute: int | None = None,
-                true_plan: bool = False, pick: str = "argmax") -> VLAPolicy:
+                true_plan: bool = False, pick: str = "argmax", stick: float = 0.0) -> VLAPolicy:
     """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem.
     execute: actions of each decoded chunk to run before asking again (default: the
     checkpoint's; at most its chunk). true_plan: force the scene's true plan (a diagnostic).
-    pick: "argmax" or "median", how each action integer is decoded (model.decode)."""
+    pick: "argmax" or "median", how each action integer is decoded (model.decode). stick: the
+    hysteresis bias, nats per bin away from the env's previous action (VLAPolicy)."""
     params, cfg, tok = ckpt_lib.load(path, step)
     if execute is not None:
         cfg = cfg.replace(execute=int(execute))  # VLAConfig checks 1 <= execute <= chunk
-    return VLAPolicy(params, cfg, tok, true_plan=true_plan, pick=pick)
+    return VLAPolicy(params, cfg, tok, true_plan=true_plan, pick=pick, stick=stick)

@@ -123,7 +123,8 @@ def test_resume_keeps_finished_episodes(tmp_path):
     (["--episodes", "0"], "--episodes must be >= 1"),
     (["--seeds", "0"], "--seeds must be >= 1"),
     (["--blocks", "block9"], "unknown block mode"),
-    (["--pick", "median"], "--pick applies to checkpoint policies"),
+    (["--pick", "median"], "--pick and --stick apply to checkpoint policies"),
+    (["--stick", "0.5"], "--pick and --stick apply to checkpoint policies"),
     (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"), "--pick", "mode"],
      "unknown --pick 'mode'"),
 ])

@@ -23,7 +23,7 @@ from model.train import NonFiniteLoss, TrainConfig, loss_fn, to_device, train
 from model.vla import init_params, param_shapes, preset
 
 sys.path.insert(0, str(Path(__file__).parent))
-from model_fakes import FakeLoader  # noqa: E402
+from model_fakes import FakeLoader, noisy_params  # noqa: E402
 
 TCFG = TrainConfig(steps=8, batch=8, lr=3e-3, warmup=2, log_every=4, eval_every=8,
                    eval_batches=1, ckpt_every=4)
@@ -202,10 +202,10 @@ class _CountingDecoder:
     def __init__(self, inner):
         self.inner, self.calls = inner, 0
 
-    def __call__(self, frames, texts, forced=None):
+    def __call__(self, frames, texts, forced=None, bias=None):
         self.calls += 1
-        self.frames = frames
-        return self.inner(frames, texts, forced)
+        self.frames, self.bias = frames, bias
+        return self.inner(frames, texts, forced, bias)
 
 
 def test_policy_chunks_and_previous_frame(tok):
@@ -241,6 +241,35 @@ def test_policy_chunks_and_previous_frame(tok):
         pol(o)
         np.testing.assert_array_equal(pol.decoder.frames[:, 0], o["rgb"])
         np.testing.assert_array_equal(pol.decoder.frames[:, 1], o["rgb"])
+
+
+def test_stick_biases_each_axis_toward_the_previous_action(tok):
+    """stick: no bias before an env has acted; then -stick nats per bin from its last action on
+    the action integers only; a reset env starts clean; a huge stick repeats the last action."""
+    cfg = preset("tiny", vocab_size=len(tok))
+    pol = VLAPolicy(noisy_params(cfg), cfg, tok, stick=0.5)
+    pol.decoder = _CountingDecoder(pol.decoder)
+    pol.reset(2)
+    rng = np.random.default_rng(3)
+    obs = lambda: {"rgb": rng.integers(0, 256, (2, 96, 128, 3), dtype=np.uint8),  # noqa: E731
+                   "effector": np.full((2, 2), 0.3), "instruction": ["push the red moon left"] * 2}
+    first = codec.to_bins(pol(obs()))
+    assert pol.decoder.bias is None
+    pol.reset_env(1)
+    pol(obs())
+    b = pol.decoder.bias
+    assert b.shape == (2, 2, len(tok)) and not b[1].any()
+    values = np.array(codec.VALUES)
+    for axis in range(2):
+        np.testing.assert_allclose(b[0, axis, tok.action_ids], -0.5 * np.abs(values - first[0, axis]))
+    assert np.count_nonzero(b[0]) == 2 * 20  # only the action tokens, 0 at the previous value
+    sticky = VLAPolicy(noisy_params(cfg), cfg, tok, stick=1e4)
+    sticky.reset(2)
+    a0 = sticky(obs())
+    for _ in range(3):
+        np.testing.assert_array_equal(sticky(obs()), a0)
+    with pytest.raises(ValueError, match="stick must be >= 0"):
+        VLAPolicy(noisy_params(cfg), cfg, tok, stick=-1.0)
 
 
 def test_policy_on_live_env(run):
