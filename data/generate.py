@@ -16,6 +16,10 @@ this CLI path (the library modules of data/ never import eval/ or model/). With
 --relabel-beta B (DAgger's mixture policy), at each step the oracle's own label is executed
 instead of the policy's action with probability B (seeded per episode), so the rollouts stay
 nearer the oracle's states; the label stored is the oracle's either way.
+
+--label-with TEACHER (with --relabel-with): a privileged-state policy (`langtable state-bc`) labels
+the visited states instead of the oracle (its greedy bins), a teacher whose labels are a smooth
+function of the state where the oracle's switch between pushing and going round.
 """
 
 from __future__ import annotations
@@ -61,8 +65,11 @@ class GenConfig:
     relabel_with: str | None = None
     shard_size: int = DEFAULT_SHARD_SIZE
     relabel_beta: float = 0.0  # probability that a relabel step executes the oracle's label
+    label_with: str | None = None  # a state-BC teacher that labels relabel rollouts (None: the oracle)
 
     def __post_init__(self):
+        if self.label_with and not self.relabel_with:
+            raise ValueError("label_with needs relabel_with (it labels a policy's rollouts)")
         if not 0.0 <= self.relabel_beta <= 1.0:
             raise ValueError(f"relabel_beta must be in [0, 1], got {self.relabel_beta}")
         if self.relabel_beta > 0 and not self.relabel_with:
@@ -74,14 +81,15 @@ class GenConfig:
                 "obs_size": list(self.obs_size), "max_steps": self.max_steps,
                 "relabel_with": self.relabel_with, "shard_size": self.shard_size,
                 # only when set: datasets made before the option keep their manifests' args
-                **({"relabel_beta": float(self.relabel_beta)} if self.relabel_beta else {})}
+                **({"relabel_beta": float(self.relabel_beta)} if self.relabel_beta else {}),
+                **({"label_with": self.label_with} if self.label_with else {})}
 
     @staticmethod
     def from_args(a: dict) -> GenConfig:
         return GenConfig(episodes=a["episodes"], tasks=tuple(a["tasks"]), blocks=a["blocks"], seed=a["seed"],
                          keep_failed=a["keep_failed"], noise=a["noise"], obs_size=tuple(a["obs_size"]),
                          max_steps=a["max_steps"], relabel_with=a["relabel_with"], shard_size=a["shard_size"],
-                         relabel_beta=a.get("relabel_beta", 0.0))
+                         relabel_beta=a.get("relabel_beta", 0.0), label_with=a.get("label_with"))
 
     def env_kwargs(self, family: str) -> dict:
         return {"task": family, "blocks": self.blocks, "obs_size": tuple(self.obs_size),
@@ -178,6 +186,12 @@ class Roller:
             # the one upward import of data/ (see module docstring)
             self.policies = importlib.import_module("eval.policies")
             self.policy = self.policies.make_policy(cfg.relabel_with)
+        self.teacher = None
+        if cfg.label_with:
+            self.teacher = self.policies.make_policy(cfg.label_with)
+            if not getattr(self.teacher, "needs_states", False):
+                raise ValueError(f"--label-with {cfg.label_with!r}: a teacher must read the scene "
+                                 "state (a langtable state-bc policy)")
 
     def close(self) -> None:
         """Close the pooled envs (a worker process's are closed when it exits)."""
@@ -228,11 +242,13 @@ class Roller:
             # an ended episode with no index left to take keeps its last observation in the batch
             # (a fixed batch shape) and is not stepped
             states = [None if t.done else t.state for t in traces]
-            actions = self.policies.act(self.policy, self.policies.batch_obs([t.obs for t in traces]), states)
+            obs = self.policies.batch_obs([t.obs for t in traces])
+            actions = self.policies.act(self.policy, obs, states)
+            taught = None if self.teacher is None else codec.to_bins(self.teacher(obs, states))
             for j, (t, action) in enumerate(zip(traces, actions, strict=True)):
                 if t.done:
                     continue
-                label = t.oracle.label(t.state)
+                label = t.oracle.label(t.state) if taught is None else taught[j]
                 if self.cfg.relabel_beta > 0 and t.beta_rng.random() < self.cfg.relabel_beta:
                     action = codec.from_bins(label)
                 t.step(action, label, keep_executed=True)
@@ -400,6 +416,8 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
     root = Path(root)
     if cfg.relabel_with:  # fail fast on a bad policy spec, before any manifest or worker
         importlib.import_module("eval.policies").make_policy(cfg.relabel_with)
+    if cfg.label_with:
+        Roller(cfg).close()  # loads both policies: a teacher that cannot label fails here
     manifest = open_dataset(root, cfg)
     ks = parse_range(shards, manifest["num_shards"])
     adopted = adopt_unlisted(root, manifest, ks)
@@ -467,6 +485,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--relabel-beta", type=float, default=0.0,
                    help="DAgger mixture: each step executes the oracle's clean label with this "
                         "probability (--noise does not apply to relabel rollouts)")
+    p.add_argument("--label-with", default=None,
+                   help="with --relabel-with: label the rollouts with this privileged-state policy "
+                        "(langtable state-bc) instead of the oracle")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -479,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = GenConfig(episodes=a.episodes, tasks=tasks.parse_families(a.tasks), blocks=a.blocks, seed=a.seed,
                         keep_failed=a.keep_failed, noise=a.noise, obs_size=parse_size(a.obs_size),
                         max_steps=a.max_steps, relabel_with=a.relabel_with, shard_size=a.shard_size,
-                        relabel_beta=a.relabel_beta)
+                        relabel_beta=a.relabel_beta, label_with=a.label_with)
         generate(a.out, cfg, workers=a.workers, shards=a.shards, progress=not a.quiet)
     except (ValueError, store.ManifestError, store.CorruptShardError) as e:
         print(f"langtable generate: error: {e}", file=sys.stderr)

@@ -343,6 +343,8 @@ def generate_command(args: dict, root: str | Path, shards: tuple[int, int] | Non
         parts += ["--relabel-with", args["relabel_with"]]
     if args.get("relabel_beta"):
         parts += ["--relabel-beta", repr(args["relabel_beta"])]
+    if args.get("label_with"):
+        parts += ["--label-with", args["label_with"]]
     if shards is not None:
         parts += ["--shards", f"{shards[0]}:{shards[1]}"]
     return shlex.join(parts)

@@ -178,6 +178,43 @@ def test_relabel_beta_mixes_oracle_steps_into_the_rollout(tmp_path):
     assert "relabel_beta" not in gen.GenConfig(**base).to_args()  # older manifests' args stay as they were
 
 
+def test_label_with_a_state_teacher_stores_its_labels(tmp_path, monkeypatch):
+    """--label-with: the teacher (given each visited scene state) labels the rollout in place of
+    the oracle; the manifest and its resume command name it; a teacher needs states and a policy."""
+    from eval import policies
+
+    class Teacher:  # stands in for a state-BC policy: an action that is a function of the state
+        needs_states = True
+
+        def reset(self, n):
+            pass
+
+        def __call__(self, obs, states):
+            return np.array([[0.0, 0.0] if s is None else [0.03 * np.sin(60 * s["effector"][0]), -0.01]
+                             for s in states])
+
+    real = policies.make_policy
+    monkeypatch.setattr(policies, "make_policy", lambda spec, **kw: Teacher() if spec == "teacher" else real(spec, **kw))
+    cfg = gen.GenConfig(episodes=3, tasks=("block2block",), blocks="block4", obs_size=(24, 32), max_steps=6,
+                        shard_size=3, keep_failed=True, relabel_with="random", label_with="teacher")
+    gen.generate(tmp_path / "d", cfg, progress=False, workers=1)
+    shard = store.read_shard(tmp_path / "d", 0)
+    for i in range(3):
+        ep = shard.episode(i)
+        eff = ep.effector[:ep.length].astype(np.float64)
+        want = codec.to_bins(np.stack([0.03 * np.sin(60 * eff[:, 0]), np.full(ep.length, -0.01)], 1))
+        np.testing.assert_array_equal(ep.action, want)
+        assert len(set(ep.action[:, 0].tolist())) > 1  # the labels follow the state
+    m = store.load_manifest(tmp_path / "d")
+    assert m["args"]["label_with"] == "teacher" and "--label-with teacher" in store.generate_command(m["args"], "d")
+    with pytest.raises(ValueError, match="label_with needs relabel_with"):
+        gen.GenConfig(episodes=1, tasks=("block2block",), label_with="teacher")
+    monkeypatch.setattr(Teacher, "needs_states", False)
+    with pytest.raises(ValueError, match="a teacher must read the scene state"):
+        gen.generate(tmp_path / "e", cfg, progress=False, workers=1)
+    assert not (tmp_path / "e").exists()
+
+
 def test_relabel_runs_waves_for_a_policy_that_cannot_reset_one_slot(tmp_path, monkeypatch):
     from eval import policies
 
