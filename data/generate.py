@@ -18,8 +18,9 @@ instead of the policy's action with probability B (seeded per episode), so the r
 nearer the oracle's states; the label stored is the oracle's either way.
 
 --label-with TEACHER (with --relabel-with): a privileged-state policy (`langtable state-bc`) labels
-the visited states instead of the oracle (its greedy bins), a teacher whose labels are a smooth
-function of the state where the oracle's switch between pushing and going round.
+the visited states instead of the oracle (its greedy bins): a teacher whose labels are a smooth
+function of the state, where the oracle's labels switch between pushing and going round.
+--relabel-beta then executes the teacher's label.
 """
 
 from __future__ import annotations
@@ -168,7 +169,7 @@ class _Trace:
 
 
 class Roller:
-    """One worker's envs, oracle and optional relabel policy.
+    """One worker's envs, oracle, and optional relabel policy and teacher.
 
     Oracle episodes run one at a time. Relabel episodes run RELABEL_SLOTS at a time with one policy
     call per step (see `relabel`); which episodes share a batch depends only on the shard's index
@@ -186,7 +187,7 @@ class Roller:
             # the one upward import of data/ (see module docstring)
             self.policies = importlib.import_module("eval.policies")
             self.policy = self.policies.make_policy(cfg.relabel_with)
-        self.teacher = None
+        self.teacher = None  # labels in place of the oracle (--label-with)
         if cfg.label_with:
             self.teacher = self.policies.make_policy(cfg.label_with)
             if not getattr(self.teacher, "needs_states", False):
@@ -221,7 +222,8 @@ class Roller:
         return self._release(t)
 
     def relabel(self, indices: range, tick: Callable[[], None] | None = None) -> list[store.Episode]:
-        """Relabel episodes `indices`: the policy drives, the oracle labels each visited state.
+        """Relabel episodes `indices`: the policy drives, the oracle (or the teacher) labels each
+        visited state.
 
         RELABEL_SLOTS episodes run at once, one policy call per step for all of them. With a
         policy that can reset one slot (reset_slots or reset_env), a slot whose episode ends
@@ -237,6 +239,8 @@ class Roller:
         queue = list(indices)[::-1]
         traces = [self._trace(queue.pop()) for _ in range(min(RELABEL_SLOTS, len(queue)))]
         self.policies.reset_policy(self.policy, [t.seeds["policy"] for t in traces])
+        if self.teacher is not None:  # a stateless teacher: reset once for the batch's width
+            self.policies.reset_policy(self.teacher, [t.seeds["policy"] for t in traces])
         done: list[store.Episode] = []
         while not all(t.done for t in traces):
             # an ended episode with no index left to take keeps its last observation in the batch
@@ -244,7 +248,7 @@ class Roller:
             states = [None if t.done else t.state for t in traces]
             obs = self.policies.batch_obs([t.obs for t in traces])
             actions = self.policies.act(self.policy, obs, states)
-            taught = None if self.teacher is None else codec.to_bins(self.teacher(obs, states))
+            taught = None if self.teacher is None else codec.to_bins(self.policies.act(self.teacher, obs, states))
             for j, (t, action) in enumerate(zip(traces, actions, strict=True)):
                 if t.done:
                     continue
@@ -414,10 +418,8 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
              progress: bool = True) -> dict:
     """Generate the missing shards of `shards` (default all); returns the final manifest."""
     root = Path(root)
-    if cfg.relabel_with:  # fail fast on a bad policy spec, before any manifest or worker
-        importlib.import_module("eval.policies").make_policy(cfg.relabel_with)
-    if cfg.label_with:
-        Roller(cfg).close()  # loads both policies: a teacher that cannot label fails here
+    if cfg.relabel_with:  # fail fast on a bad policy or teacher, before any manifest or worker
+        Roller(cfg).close()
     manifest = open_dataset(root, cfg)
     ks = parse_range(shards, manifest["num_shards"])
     adopted = adopt_unlisted(root, manifest, ks)
@@ -483,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--relabel-with", default=None,
                    help="DAgger: roll out this policy ('random' or a checkpoint) and store oracle labels")
     p.add_argument("--relabel-beta", type=float, default=0.0,
-                   help="DAgger mixture: each step executes the oracle's clean label with this "
+                   help="DAgger mixture: each step executes the oracle's (or teacher's) clean label with this "
                         "probability (--noise does not apply to relabel rollouts)")
     p.add_argument("--label-with", default=None,
                    help="with --relabel-with: label the rollouts with this privileged-state policy "

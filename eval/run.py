@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import queue as queue_mod
 import shlex
@@ -243,8 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="checkpoint policies: decode each action integer by 'argmax' (greedy) or by the "
                         "'median' of the model's distribution over the integers (model.decode.PICKS)")
     p.add_argument("--stick", type=float, default=0.0, metavar="NATS",
-                   help="checkpoint policies: subtract NATS per bin of distance from the env's previous "
-                        "action from each action integer's logits (hysteresis; 0: off)")
+                   help="checkpoint policies: subtract NATS per bin of distance from the env's last "
+                        "executed action from the first action's logits (hysteresis; 0: off)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -271,8 +272,8 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
             raise ValueError(f"unknown --pick {args.pick!r}: expected one of {PICKS}")
     elif args.pick != "argmax" or args.stick:
         raise ValueError(f"--pick and --stick apply to checkpoint policies, not {args.policy!r}")
-    if not args.stick >= 0:
-        raise ValueError(f"--stick must be >= 0, got {args.stick}")
+    if not (math.isfinite(args.stick) and args.stick >= 0):
+        raise ValueError(f"--stick must be finite and >= 0, got {args.stick}")
     return families, split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)
 
 

@@ -4,7 +4,8 @@ Run folder (written by `langtable train`):
     config.json        {"model": VLAConfig, "train": TrainConfig}   (written once, temp + rename)
     tokenizer.json     the vocabulary the model was trained with
     ckpt/<step>/       Orbax: items "params", "opt" (StandardSave) and "meta" (JSON: step,
-                       loader state). Orbax writes each step to a temporary folder and renames
+                       loader state). With TrainConfig.ema, "params" is the moving average and
+                       "opt" is {"opt": optimizer state, "raw": the raw parameters}. Orbax writes each step to a temporary folder and renames
                        it when complete, so a killed run never leaves a half checkpoint that
                        reads as valid.
 Export folder (`export`): params.msgpack (float16 or float32 leaves, flax msgpack: no pickle),

@@ -207,8 +207,8 @@ class Decoder:
     def ids(self, frames, texts: list[str], forced: list[str] | None = None,
             bias: np.ndarray | None = None) -> np.ndarray:
         """forced: per prompt, an answer prefix to emit as given (teacher forcing), or None.
-        bias: float32 (B, steps, V) added to the logits (steps: the answer's integers + 1 for
-        action prompts, else max_new), or None."""
+        bias: float32 (B, steps, V) added to the logits, or None; steps is the answer's
+        integers when every prompt is an action prompt, else max_new."""
         prompt, lens, is_action = encode_prompts(self.tok, texts, self.prompt_len)
         # The grammar fixes an action answer's length: its integers, the forced eos left implied.
         steps = self.ints if is_action.all() else self.max_new
@@ -222,10 +222,13 @@ class Decoder:
             if len(ids) > steps:
                 raise ValueError(f"forced prefix {prefix!r} is longer than the {steps} answer tokens")
             force[i, :len(ids)] = ids
+        if bias is not None and np.shape(bias) != (len(texts), steps, len(self.tok)):
+            raise ValueError(f"bias has shape {np.shape(bias)}; this decode needs "
+                             f"{(len(texts), steps, len(self.tok))} (prompts, answer steps, vocabulary)")
         return np.asarray(greedy(self.params, self.cfg, self.allowed, jnp.asarray(frames),
                                  jnp.asarray(prompt), jnp.asarray(lens), jnp.asarray(is_action),
                                  steps, jnp.asarray(force), self.order,
-                                 None if bias is None else jnp.asarray(bias[:, :steps], jnp.float32)))
+                                 None if bias is None else jnp.asarray(bias, jnp.float32)))
 
     def __call__(self, frames, texts: list[str], forced: list[str] | None = None,
                  bias: np.ndarray | None = None) -> list[str]:

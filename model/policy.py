@@ -15,6 +15,7 @@ Vector envs that autoreset one member: call `policy.reset_env(i)` for it.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import jax
@@ -44,10 +45,10 @@ class VLAPolicy:
         # writes only the action, so success measures the action given perfect perception.
         self.true_plan = self.needs_states = bool(true_plan)
         self.pick = pick  # model.decode.PICKS: how each action integer is chosen
-        # stick >= 0: each action integer's logits pay stick nats per bin of distance from the
-        # env's previous decoded action (hysteresis: near-ties go the way it was going)
-        if not stick >= 0:
-            raise ValueError(f"stick must be >= 0, got {stick}")
+        # stick >= 0: the first action's integers pay stick nats per bin of distance from the
+        # env's last executed decoded action (hysteresis: near-ties go the way it was going)
+        if not (math.isfinite(stick) and stick >= 0):
+            raise ValueError(f"stick must be finite and >= 0, got {stick}")
         self.stick = float(stick)
         self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len, pick=pick)
         self.answer_ints = self.decoder.ints  # integers in an action answer (plan + 2k)
@@ -87,11 +88,13 @@ class VLAPolicy:
                 forced = [prompts.true_plan(Task.from_dict(s["task"]), positions(s), s["effector"], self.cfg.plan)
                           if s is not None else None for s in states]
             # Decode every env (one compiled batch shape); keep the answers of those that asked.
-            answers = self.decoder(frames, texts, forced, self._stick_bias(n))
+            bias = self._stick_bias(n)
+            answers = (self.decoder(frames, texts, forced) if bias is None
+                       else self.decoder(frames, texts, forced, bias))
             for i in need:
                 self.last_answers[i] = answers[i]
                 bins = codec.parse(prompts.action_part(answers[i], self.cfg.plan), self.cfg.chunk).reshape(-1, 2)
-                self.last_bins[i] = bins[0]
+                self.last_bins[i] = bins[self.cfg.execute - 1]  # the last one it will execute
                 self.queue[i] = list(codec.from_bins(bins[: self.cfg.execute]))
         if self.cfg.history:  # without history the previous frame is never shown: keep none
             for i in range(n):
@@ -100,7 +103,8 @@ class VLAPolicy:
 
 
     def _stick_bias(self, n: int) -> np.ndarray | None:
-        """(n, answer integers, V) logit bias of `stick`, or None when off or nothing to stick to."""
+        """(n, answer integers, V) logit bias of `stick` on the first action's two integers (after
+        a plan), or None when off or nothing to stick to."""
         if not self.stick or all(b is None for b in self.last_bins):
             return None
         first = prompts.PLAN_INTS if self.cfg.plan else 0  # the first action's X follows the plan

@@ -388,9 +388,9 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             raise ValueError(f"{out} holds a run with a different model config; use a new --out")
         cfg = cfg_saved
         saved_ema = conf.get("train", {}).get("ema", 0.0)
-        if saved_ema != tcfg.ema:  # the checkpoints' layout depends on it
-            raise ValueError(f"{out} was trained with ema={saved_ema}, not {tcfg.ema}; "
-                             "rerun with the same --ema or use a new --out")
+        if bool(saved_ema) != bool(tcfg.ema):  # the checkpoints' layout depends on EMA on or off
+            raise ValueError(f"{out} was trained with ema={saved_ema}, not {tcfg.ema}: an EMA run "
+                             "resumes only with --ema > 0, another run only without it; use a new --out")
         # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots
         tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or conf.get("train", {}).get("keep_every", 0))
     else:

@@ -127,6 +127,8 @@ def test_resume_keeps_finished_episodes(tmp_path):
     (["--stick", "0.5"], "--pick and --stick apply to checkpoint policies"),
     (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"), "--pick", "mode"],
      "unknown --pick 'mode'"),
+    (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"), "--stick", "-1"],
+     "--stick must be finite and >= 0"),
 ])
 def test_bad_input_is_a_clear_error_before_any_work(tmp_path, capsys, bad, message):
     out = tmp_path / "never"

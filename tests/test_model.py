@@ -247,9 +247,16 @@ def test_median_pick_takes_the_middle_of_the_integers(tok):
     assert got[2] == want[2]  # free text is greedy under either rule
     for a in got[:2]:
         assert codec.parse(a, 2).size == 4
+    many = np.random.default_rng(2).integers(0, 256, (16, 2, 96, 128, 3), dtype=np.uint8)
+    acts = [prompts.action_prompt("push the red moon to the blue cube")] * 16
+    assert med(many, acts) != greedy_(many, acts)  # the rule is used: some answers differ
     prompt, lens, is_action = encode_prompts(tok, texts, 40)
-    args = (params, cfg, med.allowed, jnp.asarray(frames), jnp.asarray(prompt), jnp.asarray(lens),
-            jnp.asarray(is_action), 8, None, med.order)
-    np.testing.assert_array_equal(np.asarray(greedy(*args)), np.asarray(greedy_uncached(*args)))
+    bias = np.random.default_rng(3).normal(0, 2, (3, 8, len(tok))).astype(np.float32)
+    for order, b in ((med.order, None), (med.order, bias), (None, bias)):
+        args = (params, cfg, med.allowed, jnp.asarray(frames), jnp.asarray(prompt), jnp.asarray(lens),
+                jnp.asarray(is_action), 8, None, order, None if b is None else jnp.asarray(b))
+        np.testing.assert_array_equal(np.asarray(greedy(*args)), np.asarray(greedy_uncached(*args)))
+    with pytest.raises(ValueError, match=r"bias has shape \(3, 2, "):
+        med(frames, texts, bias=bias[:, :2])
     with pytest.raises(ValueError, match="unknown pick rule 'mode'"):
         Decoder(params, cfg, tok, pick="mode")

@@ -268,8 +268,23 @@ def test_stick_biases_each_axis_toward_the_previous_action(tok):
     a0 = sticky(obs())
     for _ in range(3):
         np.testing.assert_array_equal(sticky(obs()), a0)
-    with pytest.raises(ValueError, match="stick must be >= 0"):
-        VLAPolicy(noisy_params(cfg), cfg, tok, stick=-1.0)
+    for bad in (-1.0, float("inf")):
+        with pytest.raises(ValueError, match="stick must be finite and >= 0"):
+            VLAPolicy(noisy_params(cfg), cfg, tok, stick=bad)
+    # a plan and chunks: only the first action's two integers (after the plan's four) are
+    # biased, toward the last action the env executed
+    cfg = preset("tiny", vocab_size=len(tok), plan="absolute", chunk=2, execute=2)
+    pol = VLAPolicy(noisy_params(cfg), cfg, tok, stick=0.5)
+    pol.decoder = _CountingDecoder(pol.decoder)
+    pol.reset(2)
+    executed = [codec.to_bins(pol(obs())), codec.to_bins(pol(obs()))]
+    assert pol.decoder.bias is None and pol.decoder.calls == 1  # the chunk's second action
+    pol(obs())
+    b = pol.decoder.bias
+    assert b.shape == (2, 8, len(tok)) and not b[:, :4].any() and b[:, 4:6].all(axis=0).any()
+    assert not b[:, 6:].any()  # the chunk's second action is not biased
+    for axis in range(2):
+        np.testing.assert_allclose(b[0, 4 + axis, tok.action_ids], -0.5 * np.abs(values - executed[1][0, axis]))
 
 
 def test_policy_on_live_env(run):
@@ -492,6 +507,6 @@ def test_ema_is_the_runs_parameters_and_resumes_exactly(run, tmp_path, tok):
     for raw, want in zip(_leaves(both["raw"]), _leaves(plain["params"]), strict=True):
         np.testing.assert_allclose(raw, want, rtol=1e-5, atol=1e-6)
     assert any(not np.allclose(a, r) for a, r in zip(_leaves(loaded), _leaves(both["raw"]), strict=True))
-    with pytest.raises(ValueError, match="ema=0.9, not 0.0"):
+    with pytest.raises(ValueError, match="ema=0.9, not 0.0: an EMA run resumes only with"):
         train(preset("tiny"), dataclasses.replace(tcfg, ema=0.0, steps=10), tmp_path / "ema", _factory(),
               tok=tok, progress=False)
