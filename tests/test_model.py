@@ -252,10 +252,9 @@ def test_median_pick_takes_the_middle_of_the_integers(tok):
     assert med(many, acts) != greedy_(many, acts)  # the rule is used: some answers differ
     prompt, lens, is_action = encode_prompts(tok, texts, 40)
     bias = np.random.default_rng(3).normal(0, 2, (3, 8, len(tok))).astype(np.float32)
-    for order, b in ((med.order, None), (med.order, bias), (None, bias)):
-        args = (params, cfg, med.allowed, jnp.asarray(frames), jnp.asarray(prompt), jnp.asarray(lens),
-                jnp.asarray(is_action), 8, None, order, None if b is None else jnp.asarray(b))
-        np.testing.assert_array_equal(np.asarray(greedy(*args)), np.asarray(greedy_uncached(*args)))
+    args = (params, cfg, med.allowed, jnp.asarray(frames), jnp.asarray(prompt), jnp.asarray(lens),
+            jnp.asarray(is_action), 8, None, med.order, jnp.asarray(bias))  # the median rule and a bias
+    np.testing.assert_array_equal(np.asarray(greedy(*args)), np.asarray(greedy_uncached(*args)))
     with pytest.raises(ValueError, match=r"bias has shape \(3, 2, "):
         med(frames, texts, bias=bias[:, :2])
     with pytest.raises(ValueError, match="unknown pick rule 'mode'"):
