@@ -59,7 +59,7 @@ class VLAPolicy:
         self.prev: list[np.ndarray | None] = [None] * n
         self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
         self.last_answers: list[str | None] = [None] * n  # each env's last decoded text (its plan)
-        self.last_bins: list[np.ndarray | None] = [None] * n  # its first decoded action, bins (2,)
+        self.last_bins: list[np.ndarray | None] = [None] * n  # its last executed decoded action, bins (2,)
 
     def reset_env(self, i: int) -> None:
         """Forget env i's previous frame and pending actions (its episode restarted)."""
@@ -100,7 +100,6 @@ class VLAPolicy:
             for i in range(n):
                 self.prev[i] = rgb[i].copy()
         return np.stack([self.queue[i].pop(0) for i in range(n)]).astype(np.float64)
-
 
     def _stick_bias(self, n: int) -> np.ndarray | None:
         """(n, answer integers, V) logit bias of `stick` on the first action's two integers (after
