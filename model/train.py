@@ -355,6 +355,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     tokenizer) start a new run, e.g. a DAgger round on relabelled data; the optimizer and the
     data stream start fresh. provenance: extra facts for config.json (the data, the command).
     Returns a summary dict (final step, last metrics)."""
+    if not 0.0 <= tcfg.ema < 1.0:
+        raise ValueError(f"ema={tcfg.ema}: the moving average's decay must be in [0, 1) (0: off)")
     if tcfg.keep_every % tcfg.ckpt_every:
         raise ValueError(f"keep_every={tcfg.keep_every} must be a multiple of ckpt_every={tcfg.ckpt_every}")
     init_params_from, origin = None, None
@@ -569,6 +571,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="start a new run from this run/export folder's parameters (fine-tuning, DAgger)")
     args = ap.parse_args(argv)
     start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
+    if not 0.0 <= args.ema < 1.0:
+        ap.error(f"--ema {args.ema}: the decay must be in [0, 1) (0: off)")
     try:
         weights = parse_weights(args.weights)
         cfg = preset(args.config, **parse_overrides(args.set))

@@ -507,6 +507,11 @@ def test_ema_is_the_runs_parameters_and_resumes_exactly(run, tmp_path, tok):
     for raw, want in zip(_leaves(both["raw"]), _leaves(plain["params"]), strict=True):
         np.testing.assert_allclose(raw, want, rtol=1e-5, atol=1e-6)
     assert any(not np.allclose(a, r) for a, r in zip(_leaves(loaded), _leaves(both["raw"]), strict=True))
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="decay must be in"):
+            train(preset("tiny"), dataclasses.replace(tcfg, ema=bad), tmp_path / "bad", _factory(),
+                  tok=tok, progress=False)
+    assert not (tmp_path / "bad").exists()
     with pytest.raises(ValueError, match="ema=0.9, not 0.0: an EMA run resumes only with"):
         train(preset("tiny"), dataclasses.replace(tcfg, ema=0.0, steps=10), tmp_path / "ema", _factory(),
               tok=tok, progress=False)
