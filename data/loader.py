@@ -3,7 +3,7 @@
     loader = CotrainLoader("data/default", {"action": 0.6, "instruction": 0.1, "position": 0.1,
                            "timesteps": 0.1, "success": 0.1}, batch_size=64, seed=0, split="train")
     for batch in loader: ...   # {"frames": uint8 (B, 2, H, W, 3), "prompt": [str], "target": [str],
-                               #  "task": [str]}
+                               #  "task": [str]}, and with scenes=True "scene": [Scene | None]
     state = loader.state()     # JSON; CotrainLoader(...same args...).restore(state) continues the
                                # same stream exactly
 
@@ -79,6 +79,7 @@ class Pool:
 
     frames: np.ndarray  # uint8 (F, H, W, 3)
     effector: np.ndarray  # float32 (F, 2) metres
+    target: np.ndarray  # float32 (F, 2) metres, the arm's commanded target (env.get_state's)
     success: np.ndarray  # bool (F,)
     frame_ep: np.ndarray  # int64 (F,) episode of frame f
     frame_t: np.ndarray  # int64 (F,) time index of frame f in its episode
@@ -102,7 +103,8 @@ class Pool:
 
 def _empty_pool(hw: tuple[int, int]) -> Pool:
     z = np.zeros(0, np.int64)
-    return Pool(np.zeros((0, *hw, 3), np.uint8), np.zeros((0, 2), np.float32), np.zeros(0, bool), z, z,
+    return Pool(np.zeros((0, *hw, 3), np.uint8), np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32),
+                np.zeros(0, bool), z, z,
                 np.zeros((0, 2), np.int8), z, z, z, z, np.zeros(0, bool), np.zeros(0, bool), [],
                 np.zeros((0, 0, 2), np.float32), [], [], [])
 
@@ -125,17 +127,19 @@ def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc
     ep_step0 = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
     names = [sh.episodes_meta[e]["names"] for sh, e in sel]
     pool.obj_xy = np.full((n_frames, max(map(len, names)), 2), np.nan, np.float32)
-    eff, succ, act = [], [], []
+    eff, tgt, succ, act = [], [], [], []
     for (sh, e), f0, n in zip(sel, ep_frame0, map(len, names), strict=True):
         fa, fb = sh.frame_range(e)
         sa, sb = sh.step_range(e)
         sh.decode(np.arange(fa, fb), out=pool.frames[f0:f0 + fb - fa])
         pool.obj_xy[f0:f0 + fb - fa, :n] = sh.arrays["poses"][fa:fb, :n, :2]
         eff.append(sh.arrays["effector"][fa:fb])
+        tgt.append(sh.arrays["effector_target"][fa:fb])
         succ.append(sh.arrays["success"][fa:fb])
         act.append(sh.arrays["action"][sa:sb])
     E = len(sel)
     pool.effector = np.concatenate(eff)
+    pool.target = np.concatenate(tgt)
     pool.success = np.concatenate(succ)
     pool.action = np.concatenate(act).reshape(-1, 2)
     pool.frame_ep = np.repeat(np.arange(E), lens + 1)
@@ -150,6 +154,24 @@ def build_pool(shards: list[store.Shard], split: str, hw: tuple[int, int], alloc
     pool.names = names
     pool.tasks = [Task.from_dict(sh.episodes_meta[e]["task"]) for sh, e in sel]
     return pool
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The true state behind one action example at its frame t (a teacher's input; model.train
+    --distill): what model.state_bc.features reads, as env.get_state would give it live."""
+
+    effector: np.ndarray  # float64 (2,) metres
+    target: np.ndarray  # float64 (2,) metres, the arm's commanded target
+    positions: dict[str, np.ndarray]  # {name: centre (2,) float64 metres} of the on-table objects
+    task: Task
+
+
+def scene_at(pool: Pool, f: int) -> Scene:
+    """The Scene of pool frame f."""
+    ep = int(pool.frame_ep[f])
+    return Scene(pool.effector[f].astype(np.float64), pool.target[f].astype(np.float64),
+                 store.object_positions(pool.obj_xy[f], pool.names[ep]), pool.tasks[ep])
 
 
 @dataclass
@@ -240,12 +262,16 @@ class CotrainLoader:
     start with prompts.plan_answer (model.vla.VLAConfig.plan).
     pool_shards: shards decoded at a time; reuse: examples drawn per decoded frame;
     skip_corrupt: warn and skip a damaged shard instead of raising CorruptShardError.
+    scenes: each batch also carries "scene", the true state (Scene) of every action example
+    (None for the other tasks), for a teacher that labels from the state; it draws nothing, so
+    the stream is the same with it on or off.
     """
 
     def __init__(self, data_dir: str | Path | list[str | Path], weights: dict[str, float], batch_size: int, seed: int,
                  split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, history: bool = True,
                  plan: str = "", *,
-                 pool_shards: int = 8, reuse: float = 4.0, skip_corrupt: bool = False, prefetch: bool = True):
+                 pool_shards: int = 8, reuse: float = 4.0, skip_corrupt: bool = False, prefetch: bool = True,
+                 scenes: bool = False):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: expected one of {SPLITS}")
         bad = sorted(set(weights) - set(prompts.TASKS))
@@ -270,6 +296,7 @@ class CotrainLoader:
             raise ValueError(f"unknown plan {plan!r}: expected one of {prompts.PLANS}")
         self.plan = plan
         self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
+        self.scenes = bool(scenes)
         self.hw = sizes.pop()
         self.shards = [(d, k) for d in range(len(self.roots)) for k in self._check_shards(d)]
         if not self.shards:
@@ -419,7 +446,7 @@ class CotrainLoader:
     def next_batch(self) -> dict:
         B = self.batch_size
         frames = np.empty((B, 2, *self.hw, 3), np.uint8)
-        prompt, target, task = [], [], []
+        prompt, target, task, scene = [], [], [], []
         filled = 0
         while filled < B:
             self._advance()
@@ -435,9 +462,14 @@ class CotrainLoader:
                 prompt.append(p)
                 target.append(y)
                 task.append(prompts.TASKS[t])
+                if self.scenes:
+                    scene.append(scene_at(pool, fb) if prompts.TASKS[t] == "action" else None)
             self._pos += n
             filled += n
-        return {"frames": frames, "prompt": prompt, "target": target, "task": task}
+        out = {"frames": frames, "prompt": prompt, "target": target, "task": task}
+        if self.scenes:
+            out["scene"] = scene
+        return out
 
     def __iter__(self):
         return self

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import io
 import json
 import sys
@@ -170,20 +171,54 @@ def is_state_bc(path: str | Path) -> bool:
     return (Path(path) / CONFIG_FILE).is_file()
 
 
+def load(path: str | Path) -> tuple[list, dict]:
+    """A saved state-BC policy -> (params, meta); a clear ValueError naming the path if unreadable."""
+    path = Path(path)
+    try:
+        meta = json.loads((path / CONFIG_FILE).read_text())
+        with np.load(path / PARAMS_FILE, allow_pickle=False) as z:
+            n = len(z.files) // 2
+            params = [(jnp.asarray(z[f"w{i}"]), jnp.asarray(z[f"b{i}"])) for i in range(n)]
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{path}: not a readable state-BC policy ({type(e).__name__}: {e})") from e
+    return params, meta
+
+
+class Teacher:
+    """Soft action labels from a state-BC policy (`langtable train --distill PATH`): its whole
+    distribution over the 21 bins of each axis at an action example's true state.
+
+    Why: a hard label says only which bin the oracle chose; the teacher's distribution also says
+    which neighbouring pushes are nearly as good, so each example carries more of the mapping
+    from state to push, the part the VLA learns slowest (README, "How many examples does acting
+    on the state take?").
+    """
+
+    def __init__(self, path: str | Path):
+        self.params, self.meta = load(path)
+        self.path = str(path)
+        self.kind = self.meta.get("config", {}).get("features", "full")
+        self.fingerprint = hashlib.sha256((Path(path) / PARAMS_FILE).read_bytes()).hexdigest()[:16]
+        self._probs = jax.jit(lambda p, x: jax.nn.softmax(logits(p, x), axis=-1))
+
+    def __call__(self, scenes: list) -> tuple[np.ndarray, np.ndarray]:
+        """scenes (B,) of data.loader.Scene or None -> (probs float32 (B, 2, NUM_BINS), each row
+        summing to 1 per axis; has bool (B,), False where the scene is None and probs are
+        meaningless)."""
+        dim = self.params[0][0].shape[0]
+        has = np.array([s is not None for s in scenes], bool)
+        x = np.stack([features(s.effector, s.target, s.positions, s.task, self.kind) if s is not None
+                      else np.zeros(dim, np.float32) for s in scenes])  # one shape: one compile
+        return np.asarray(self._probs(self.params, jnp.asarray(x)), np.float32), has
+
+
 class StateBCPolicy:
     """The eval Policy protocol; needs the scene states (eval.rollout passes them)."""
 
     needs_states = True
 
     def __init__(self, path: str | Path):
-        path = Path(path)
-        try:
-            self.meta = json.loads((path / CONFIG_FILE).read_text())
-            with np.load(path / PARAMS_FILE, allow_pickle=False) as z:
-                n = len(z.files) // 2
-                self.params = [(jnp.asarray(z[f"w{i}"]), jnp.asarray(z[f"b{i}"])) for i in range(n)]
-        except (OSError, ValueError, KeyError) as e:
-            raise ValueError(f"{path}: not a readable state-BC policy ({type(e).__name__}: {e})") from e
+        self.params, self.meta = load(path)
         self.config = {"kind": "state_bc", **self.meta.get("config", {})}
         self.kind = self.config.get("features", "full")  # saves before the option: full
 

@@ -25,6 +25,13 @@ the "opt" item. Why: the last checkpoint of one short stage is a noisy draw (thr
 of the shipped stage spread over 10 points; README, "Is the plateau capacity?"), and an average
 of its last checkpoints is not.
 
+Distillation (`--distill STATE_BC`, TrainConfig.distill): the action task's two integer tokens
+are trained toward a privileged-state teacher's distributions over -10..10 at each example's
+true state (model.state_bc.Teacher; the loader hands over the states with scenes=True), mixed
+with the stored label as `--distill-weight` x teacher + the rest on the label. The loss there is
+the cross-entropy to that distribution (so the logged training loss of the action task includes
+the teacher's entropy); every other task, and the held-out metrics, use the stored labels.
+
 Parallelism: data parallel over every local device with a `jax.sharding.Mesh` over axis "data":
 the batch is sharded along its first axis, parameters and optimizer state are replicated, and
 XLA inserts the gradient all-reduce. Multi-host: start the same command on every host after
@@ -85,18 +92,27 @@ class TrainConfig:
     ckpt_every: int = 1000
     keep_every: int = 0  # also keep every checkpoint whose step is a multiple of this (0: last 3 only)
     ema: float = 0.0  # decay of the parameters' moving average (0: off); see the module docstring
+    distill: str = ""  # a state-BC policy whose distributions are the action targets (""; off)
+    distill_weight: float = 1.0  # the target is this much teacher, the rest the stored label
     weights: tuple[tuple[str, float], ...] = tuple(DEFAULT_WEIGHTS.items())
 
 
 LoaderFactory = Callable[[str, int], Iterator[dict]]  # (split, seed) -> batch iterator
 
 
-def encode_examples(tok: Tokenizer, cfg: VLAConfig, prompts_: list[str], targets: list[str]):
+def encode_examples(tok: Tokenizer, cfg: VLAConfig, prompts_: list[str], targets: list[str],
+                    soft: tuple[np.ndarray, np.ndarray] | None = None, soft_weight: float = 1.0):
     """Text examples -> int arrays (B, L), L a multiple of 8 <= cfg.max_text_len.
 
     Layout per row: [prompt; <bos>; target; <eos>; pad]. Returns tokens, pos (positions over
     valid tokens), mask_ar (0 prompt, 1 from <bos>), valid, targets (next token) and
     loss_mask (1 where the next token belongs to the answer or is its <eos>).
+
+    soft: a teacher's (probs float32 (B, 2, 21) over codec.VALUES, has bool (B,)); rows with
+    has must be single actions "X Y". Adds soft float32 (B, L, 21), the target distribution
+    over the action tokens at the two integer positions (soft_weight x probs + the rest on the
+    stored label), soft_on bool (B, L) where it applies, and soft_ids int32 (B, 21), the token
+    ids of -10..10.
     """
     rows = []
     for p, t in zip(prompts_, targets, strict=True):
@@ -122,6 +138,21 @@ def encode_examples(tok: Tokenizer, cfg: VLAConfig, prompts_: list[str], targets
         out["valid"][r, :m] = True
         out["targets"][r, : m - 1] = seq[1:]
         out["loss_mask"][r, len(pi) : m - 1] = 1.0
+    if soft is not None:
+        probs, has = soft
+        ids = np.asarray(tok.action_ids, np.int32)
+        out["soft"] = np.zeros((b, length, len(ids)), np.float32)
+        out["soft_on"] = np.zeros((b, length), bool)
+        out["soft_ids"] = np.broadcast_to(ids, (b, len(ids))).copy()
+        for r in np.flatnonzero(has):
+            pi, ti = rows[r]
+            where = [np.flatnonzero(ids == t) for t in ti]
+            if len(ti) != 2 or any(w.size != 1 for w in where):
+                raise ValueError(f"a soft target needs a single action 'X Y', got {tok.decode(ti)!r}")
+            hard = np.zeros((2, len(ids)), np.float32)
+            hard[[0, 1], [where[0][0], where[1][0]]] = 1.0
+            out["soft"][r, len(pi):len(pi) + 2] = soft_weight * probs[r] + (1.0 - soft_weight) * hard
+            out["soft_on"][r, len(pi):len(pi) + 2] = True
     return out
 
 
@@ -130,6 +161,10 @@ def loss_fn(params, cfg: VLAConfig, batch):
     logits = VLA(cfg).apply({"params": params}, batch["frames"], batch["tokens"], batch["pos"],
                             batch["mask_ar"], batch["valid"])
     nll = optax.softmax_cross_entropy_with_integer_labels(logits, batch["targets"])
+    if "soft" in batch:  # --distill: cross-entropy to the teacher's distribution at the integers
+        logp = jax.nn.log_softmax(logits)
+        at = jnp.take_along_axis(logp, jnp.broadcast_to(batch["soft_ids"][:, None, :], batch["soft"].shape), -1)
+        nll = jnp.where(batch["soft_on"], -(batch["soft"] * at).sum(-1), nll)
     m = batch["loss_mask"]
     count = m.sum(axis=1)
     per_ex = (nll * m).sum(axis=1) / jnp.maximum(count, 1.0)
@@ -237,9 +272,10 @@ def make_mesh() -> Mesh:
     return Mesh(np.array(jax.devices()), ("data",))
 
 
-def to_device(tok: Tokenizer, cfg: VLAConfig, raw: dict, mesh: Mesh) -> dict:
-    """A loader batch -> the model's arrays, sharded along the batch over the mesh."""
-    arrays = encode_examples(tok, cfg, raw["prompt"], raw["target"])
+def to_device(tok: Tokenizer, cfg: VLAConfig, raw: dict, mesh: Mesh, soft_weight: float = 1.0) -> dict:
+    """A loader batch -> the model's arrays, sharded along the batch over the mesh; raw["soft"]
+    (a Teacher's output), when present, becomes soft action targets (encode_examples)."""
+    arrays = encode_examples(tok, cfg, raw["prompt"], raw["target"], raw.get("soft"), soft_weight)
     arrays["frames"] = np.asarray(raw["frames"], np.uint8)
     n = arrays["frames"].shape[0]
     if n % mesh.size:
@@ -359,6 +395,16 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         raise ValueError(f"ema={tcfg.ema}: the moving average's decay must be in [0, 1) (0: off)")
     if tcfg.keep_every % tcfg.ckpt_every:
         raise ValueError(f"keep_every={tcfg.keep_every} must be a multiple of ckpt_every={tcfg.ckpt_every}")
+    teacher = None
+    if tcfg.distill:
+        if not 0.0 < tcfg.distill_weight <= 1.0:
+            raise ValueError(f"distill_weight={tcfg.distill_weight}: the teacher's share of the target "
+                             "must be in (0, 1]")
+        if cfg.chunk != 1 or cfg.plan:
+            raise ValueError("--distill labels single actions: it needs chunk=1 and no plan "
+                             f"(got chunk={cfg.chunk}, plan={cfg.plan!r})")
+        from model.state_bc import Teacher
+        teacher = Teacher(tcfg.distill)
     init_params_from, origin = None, None
     if init_from is not None and not (Path(out) / "config.json").exists():
         init_params_from, cfg_init, tok = ckpt_lib.load(init_from)
@@ -393,6 +439,10 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         if bool(saved_ema) != bool(tcfg.ema):  # the checkpoints' layout depends on EMA on or off
             raise ValueError(f"{out} was trained with ema={saved_ema}, not {tcfg.ema}: an EMA run "
                              "resumes only with --ema > 0, another run only without it; use a new --out")
+        saved = conf.get("train", {})
+        if (saved.get("distill", ""), conf.get("teacher")) != (tcfg.distill, teacher and teacher.fingerprint):
+            raise ValueError(f"{out} was trained with --distill {saved.get('distill', '')!r} (teacher "
+                             f"{conf.get('teacher')}), not {tcfg.distill!r}: use a new --out")
         # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots
         tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or conf.get("train", {}).get("keep_every", 0))
     else:
@@ -401,7 +451,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         tok.save(out / "tokenizer.json")
         ckpt_lib.write_json(conf_path, {"model": cfg.to_dict(), "train": dataclasses.asdict(tcfg),
                                         "init_from": origin, "devices": device_summary(),
-                                        **(provenance or {})})
+                                        "teacher": teacher and teacher.fingerprint, **(provenance or {})})
 
     mesh = make_mesh()
     rep = NamedSharding(mesh, PartitionSpec())
@@ -471,7 +521,11 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     try:
         while step < tcfg.steps:
             raw = next(it)
-            batch = to_device(tok, cfg, raw, mesh)
+            if teacher is not None:
+                if "scene" not in raw:
+                    raise ValueError("--distill needs the loader's scenes (CotrainLoader(scenes=True))")
+                raw = {**raw, "soft": teacher(raw["scene"])}
+            batch = to_device(tok, cfg, raw, mesh, tcfg.distill_weight)
             lr = jnp.float32(schedule(step))
             params, opt_state, (loss, per_ex, correct, count) = step_fn(params, opt_state, batch, lr)
             loss = float(loss)
@@ -564,6 +618,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ema", type=float, default=TrainConfig.ema, metavar="DECAY",
                     help="keep a moving average of the parameters with this decay (e.g. 0.999) and "
                          "checkpoint it as the run's parameters (0: off)")
+    ap.add_argument("--distill", default="", metavar="STATE_BC",
+                    help="train the action task on this state-BC policy's distributions over the bins "
+                         "at each example's true state (langtable state-bc), not on the stored labels")
+    ap.add_argument("--distill-weight", type=float, default=TrainConfig.distill_weight, metavar="W",
+                    help="with --distill, the target is W x the teacher's distribution + (1 - W) x "
+                         "the stored label (0 < W <= 1)")
     ap.add_argument("--cpu-devices", type=int, default=0,
                     help="on a CPU: data parallel over N single-threaded devices (0: one per core, "
                          "lowered to divide --batch; 1: one device threading over every core)")
@@ -573,6 +633,12 @@ def main(argv: list[str] | None = None) -> int:
     start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
     if not 0.0 <= args.ema < 1.0:
         ap.error(f"--ema {args.ema}: the decay must be in [0, 1) (0: off)")
+    if not 0.0 < args.distill_weight <= 1.0:
+        ap.error(f"--distill-weight {args.distill_weight}: must be in (0, 1]")
+    if args.distill:
+        from model.state_bc import is_state_bc
+        if not is_state_bc(args.distill):
+            ap.error(f"--distill {args.distill}: not a state-BC policy folder (langtable state-bc)")
     try:
         weights = parse_weights(args.weights)
         cfg = preset(args.config, **parse_overrides(args.set))
@@ -581,13 +647,14 @@ def main(argv: list[str] | None = None) -> int:
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
                        seed=args.seed, log_every=args.log_every, eval_every=args.eval_every,
                        eval_batches=args.eval_batches, ckpt_every=args.ckpt_every,
-                       keep_every=args.keep_every, ema=args.ema, weights=tuple(weights.items()))
+                       keep_every=args.keep_every, ema=args.ema, distill=args.distill,
+                       distill_weight=args.distill_weight, weights=tuple(weights.items()))
     from data.loader import CotrainLoader
 
     def make_loader(split: str, seed: int):
         return CotrainLoader(args.data.split(","), weights, batch_size=tcfg.batch, seed=seed, split=split,
                              chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt, history=cfg.history,
-                             plan=cfg.plan)
+                             plan=cfg.plan, scenes=bool(args.distill) and split == "train")
 
     tok = Tokenizer.build()
     print(f"model {args.config}: {param_count(init_params(cfg.replace(vocab_size=len(tok)))):,} "
