@@ -122,7 +122,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pick", default="argmax", help="'argmax' or 'median' (model.decode.PICKS)")
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
     a = p.parse_args(argv)
+    from model.decode import PICKS
     from model.policy import load_policy
+
+    if a.pick not in PICKS:  # before loading the checkpoint, which takes a while
+        p.error(f"unknown --pick {a.pick!r}: expected one of {PICKS}")
 
     try:
         fams = parse_families(a.tasks)

@@ -7,4 +7,6 @@ train.py       `langtable train`: co-training loop, metrics, Orbax checkpoints, 
 checkpoint.py  run folders (Orbax) and compact float16 export folders; loading with clear errors
 policy.py      load_policy(path): the Policy protocol of docs/INTERFACES.md
 bench.py       `langtable bench-model`: examples/s, MFU against a measured matmul ceiling, latency
+state_bc.py    `langtable state-bc`: the privileged-state MLP baseline, and the teacher of --distill
+widen.py       a checkpoint widened to a larger width that computes the same function
 """

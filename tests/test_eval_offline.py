@@ -97,3 +97,9 @@ def test_plan_checkpoints_are_handed_the_true_plan(ds):
     want = prompts.true_plan(Task.from_dict(ep.task), dict(zip(ep.names, xy, strict=True)),
                              ep.effector[0].astype(np.float64), "relative")
     assert dec.forced[0] == want
+
+
+def test_a_bad_pick_is_named_before_any_checkpoint_is_read(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        offline.main([str(tmp_path / "no_such_checkpoint"), "--data", str(tmp_path), "--pick", "mode"])
+    assert "unknown --pick 'mode'" in capsys.readouterr().err
