@@ -5,6 +5,13 @@ lengths.png (episode-length histogram per family), actions.png (the 21 x 21 hist
 action bins and each axis' marginal), contact_sheet.png (first and last frame of a few episodes
 with their instructions) and oracle.webm (a few episodes at 10 fps, VP8: browsers play it).
 Reads the shards' small arrays only (frames just for the sheet and the video).
+
+`langtable inspect A --compare B` instead checks that two datasets hold the same states (every
+shard both have: the same episodes, frames, poses, arm and executed actions, byte for byte) and
+measures how their labels differ: mean |a - b| in bins per axis, the share of steps whose two
+labels agree exactly, and each one's reversal rate (consecutive labels of an episode pointing
+more than 90 degrees apart). For one DAgger rollout set labelled two ways (`generate
+--label-with`), it says what the second labeller changed and that nothing else changed.
 """
 
 from __future__ import annotations
@@ -145,6 +152,52 @@ def write_video(eps: list[store.Episode], path: Path, scale: int = 4, fps: int =
     vw.release()
 
 
+STATE_ARRAYS = ("frames_z", "frame_offsets", "ep_offsets", "poses", "effector", "effector_target", "executed")
+
+
+def reversal_rate(action: np.ndarray, ep_offsets: np.ndarray) -> tuple[int, int]:
+    """(reversals, pairs) of consecutive labels within each episode of one shard; a reversal is a
+    negative dot product (more than 90 degrees apart; a "0 0" label reverses nothing)."""
+    a = action.astype(np.int64)
+    steps = ep_offsets - np.arange(ep_offsets.size)  # episode e's steps: [steps[e], steps[e+1])
+    n = a.shape[0]
+    same_ep = np.ones(max(n - 1, 0), bool)
+    inner = steps[1:-1]
+    same_ep[inner[(inner > 0) & (inner < n)] - 1] = False  # the pair across an episode boundary
+    dot = (a[:-1] * a[1:]).sum(1)
+    return int((dot[same_ep] < 0).sum()), int(same_ep.sum())
+
+
+def compare_labels(a_root: str | Path, b_root: str | Path) -> dict:
+    """Two datasets' shared shards: ValueError naming the first state that differs; else label
+    agreement and reversal rates (see the module docstring)."""
+    ma, mb = store.load_manifest(a_root), store.load_manifest(b_root)
+    shared = sorted(set(map(int, ma["shards"])) & set(map(int, mb["shards"])))
+    if not shared:
+        raise ValueError(f"{a_root} and {b_root} have no shard in common")
+    diff, exact, steps = np.zeros(2), 0, 0
+    rev = {"a": [0, 0], "b": [0, 0]}
+    for k in shared:
+        sa, sb = store.read_shard(a_root, k, manifest=ma), store.read_shard(b_root, k, manifest=mb)
+        if [m["index"] for m in sa.episodes_meta] != [m["index"] for m in sb.episodes_meta]:
+            raise ValueError(f"shard {k}: the two datasets hold different episodes")
+        for name in STATE_ARRAYS:
+            x, y = sa.arrays.get(name), sb.arrays.get(name)
+            if (x is None) != (y is None) or (x is not None and not np.array_equal(x, y, equal_nan=x.dtype.kind == "f")):
+                raise ValueError(f"shard {k}: {name!r} differs, so the states are not the same")
+        la, lb = sa.arrays["action"].astype(np.int64), sb.arrays["action"].astype(np.int64)
+        diff += np.abs(la - lb).sum(0)
+        exact += int((la == lb).all(1).sum())
+        steps += la.shape[0]
+        for key, lab in (("a", la), ("b", lb)):
+            r, n = reversal_rate(lab, sa.arrays["ep_offsets"])
+            rev[key][0] += r
+            rev[key][1] += n
+    return {"shards": len(shared), "steps": steps, "l1_bins_per_axis": (diff / max(steps, 1)).tolist(),
+            "l1_bins": float(diff.sum() / max(2 * steps, 1)), "exact": exact / max(steps, 1),
+            "reversals": {k: r / max(n, 1) for k, (r, n) in rev.items()}}
+
+
 def inspect(root: str | Path, out: str | Path, n_sheet: int = 12, n_video: int = 4) -> dict:
     import matplotlib
 
@@ -171,7 +224,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="where the plots go (default DIR/inspect)")
     p.add_argument("--sheet", type=int, default=12, help="episodes on the contact sheet")
     p.add_argument("--video", type=int, default=4, help="episodes in the video")
+    p.add_argument("--compare", default=None, metavar="DIR_B",
+                   help="check that DIR_B holds DIR's states and compare their labels (no plots)")
     a = p.parse_args(argv)
+    if a.compare:
+        try:
+            r = compare_labels(a.dir, a.compare)
+        except (ValueError, FileNotFoundError, store.ManifestError, store.CorruptShardError) as e:
+            print(f"langtable inspect: error: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps({"a": a.dir, "b": a.compare, **r}, indent=1))
+        print(f"same states in {r['shards']} shards ({r['steps']} steps); labels differ by {r['l1_bins']:.2f} "
+              f"bins per axis, agree exactly on {r['exact']:.1%}; reversals {r['reversals']['a']:.1%} (a) "
+              f"vs {r['reversals']['b']:.1%} (b)")
+        return 0
     out = a.out or str(Path(a.dir) / "inspect")
     try:
         r = inspect(a.dir, out, a.sheet, a.video)

@@ -264,8 +264,12 @@ def main(argv: list[str] | None = None) -> int:
     held = {}
     if val.any():
         pred = predict(params, x[val])
+        probs = np.asarray(jax.nn.softmax(logits(params, jnp.asarray(x[val])), -1))  # (N, 2, 21)
         held = {"l1_bins": float(np.abs(pred - bins[val]).mean()),
-                "exact": float((pred == bins[val]).all(1).mean()), "steps": int(val.sum())}
+                "exact": float((pred == bins[val]).all(1).mean()), "steps": int(val.sum()),
+                # how soft the teacher's distributions are (--distill), per axis
+                "p_argmax": float(probs.max(-1).mean()),
+                "entropy_nats": float(-(probs * np.log(np.maximum(probs, 1e-12))).sum(-1).mean())}
     meta = {"config": dataclasses.asdict(cfg), "data": str(a.data),
             "data_fingerprint": store.load_manifest(a.data)["fingerprint"], "train_minutes": minutes,
             "held_out": held}

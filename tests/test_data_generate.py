@@ -307,3 +307,31 @@ def test_regenerate_hint_restores_a_corrupt_shard(tmp_path, reference):
     assert gen.main([*argv[2:], "--workers", "1", "--quiet"]) == 0
     assert _shas(root) == _shas(reference)
     assert p.read_bytes() == store.shard_path(reference, 1).read_bytes()
+
+
+def test_inspect_compare_checks_the_states_and_measures_the_labels(tmp_path, capsys):
+    import dataclasses
+
+    from test_data_store import make_dataset, synthetic_episode
+
+    from data import inspect
+
+    make_dataset(tmp_path / "a", episodes=20)
+    steady = lambda e: dataclasses.replace(e, action=np.tile(np.int8([1, 0]), (e.length, 1)))  # noqa: E731
+    make_dataset(tmp_path / "b", episodes=20, edit=steady)
+    r = inspect.compare_labels(tmp_path / "a", tmp_path / "b")
+    eps = [synthetic_episode(i) for i in range(20)]
+    acts = np.concatenate([e.action for e in eps]).astype(np.int64)
+    pairs = [(x, y) for e in eps for x, y in zip(e.action[:-1].astype(int), e.action[1:].astype(int), strict=True)]
+    assert r["shards"] == 2 and r["steps"] == len(acts)
+    np.testing.assert_allclose(r["l1_bins_per_axis"], np.abs(acts - [1, 0]).mean(0))
+    assert r["exact"] == pytest.approx((acts == [1, 0]).all(1).mean())
+    assert r["reversals"]["a"] == pytest.approx(np.mean([x @ y < 0 for x, y in pairs]))
+    assert r["reversals"]["b"] == 0.0
+    assert inspect.main([str(tmp_path / "a"), "--compare", str(tmp_path / "b")]) == 0
+    assert "same states in 2 shards" in capsys.readouterr().out
+    moved = lambda e: dataclasses.replace(e, poses=e.poses + np.float32(0.01))  # noqa: E731
+    make_dataset(tmp_path / "c", episodes=20, edit=moved)
+    with pytest.raises(ValueError, match="'poses' differs"):
+        inspect.compare_labels(tmp_path / "a", tmp_path / "c")
+    assert inspect.main([str(tmp_path / "a"), "--compare", str(tmp_path / "c")]) == 2

@@ -48,8 +48,9 @@ def synthetic_episode(i: int, seed: int = 0, solved: bool | None = None) -> stor
     )
 
 
-def make_dataset(root: Path, episodes: int = 60, shard_size: int = 10, seed: int = 0) -> dict:
-    """A complete synthetic dataset in the store's format (manifest + shards)."""
+def make_dataset(root: Path, episodes: int = 60, shard_size: int = 10, seed: int = 0, edit=None) -> dict:
+    """A complete synthetic dataset in the store's format (manifest + shards); edit(episode) ->
+    episode changes each one before it is written."""
     args = {"episodes": episodes, "tasks": list(FAMILIES), "blocks": "block8", "seed": seed,
             "keep_failed": True, "noise": 0.0, "obs_size": list(HW), "max_steps": 200,
             "relabel_with": None, "shard_size": shard_size}
@@ -58,7 +59,7 @@ def make_dataset(root: Path, episodes: int = 60, shard_size: int = 10, seed: int
     entries = {}
     for k in range(store.num_shards(args)):
         a, b = store.shard_range(args, k)
-        eps = [synthetic_episode(i, seed) for i in range(a, b)]
+        eps = [(edit or (lambda e: e))(synthetic_episode(i, seed)) for i in range(a, b)]
         entries[k] = store.write_shard(root, k, (a, b), eps, manifest["fingerprint"])
     return store.add_shards(root, entries)
 
