@@ -12,6 +12,9 @@ too. An episode record then carries
     other_pushes  steps that moved another object (int)
     lost          the named or the reference object fell off the board (bool; the env then
                   ends the episode as a failure)
+    reversals     consecutive actions more than 90 degrees apart (negative dot product; int)
+    action_pairs  consecutive action pairs (int): reversals / action_pairs is how often the
+                  policy turns back on itself
 
 and each failed episode falls in one of three modes:
 
@@ -77,8 +80,20 @@ class PushTracker:
         self.angles: list[float] = []
         self.other = 0
         self.lost = False
+        self.last: np.ndarray | None = None
+        self.reversals = 0
+        self.pairs = 0
 
-    def step(self, before: dict[str, np.ndarray], after: dict[str, np.ndarray]) -> None:
+    def step(self, before: dict[str, np.ndarray], after: dict[str, np.ndarray],
+             action: np.ndarray | None = None) -> None:
+        """One env step: object centres {name: (2,) metres} before and after it, and the
+        executed action (2,) metres (None: reversals are not counted)."""
+        if action is not None:
+            action = np.asarray(action, np.float64)
+            if self.last is not None:
+                self.pairs += 1
+                self.reversals += float(action @ self.last) < 0
+            self.last = action
         angle, other = step_push(self.task, before, after)
         if angle is not None:
             self.angles.append(angle)
@@ -87,7 +102,8 @@ class PushTracker:
 
     def record(self) -> dict:
         median = float(np.median(self.angles)) if self.angles else None
-        return {"pushes": len(self.angles), "push_angle": median, "other_pushes": self.other, "lost": self.lost}
+        return {"pushes": len(self.angles), "push_angle": median, "other_pushes": self.other, "lost": self.lost,
+                "reversals": self.reversals, "action_pairs": self.pairs}
 
 
 def failure_mode(episode: dict) -> str:
@@ -111,10 +127,16 @@ def _median_angle(episodes: list[dict]) -> float | None:
     return float(np.median(a)) if a else None
 
 
+def _reversal_rate(episodes: list[dict]) -> float | None:
+    pairs = sum(e.get("action_pairs", 0) for e in episodes)
+    return sum(e.get("reversals", 0) for e in episodes) / pairs if pairs else None
+
+
 def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
     """Per family and "all": episodes, failures, the count of each mode (and "unrecorded"),
-    failures that lost the named or the reference object ("fell"), and the median push angle of
-    successful and of failed episodes (degrees; None without pushes)."""
+    failures that lost the named or the reference object ("fell"), the median push angle of
+    successful and of failed episodes (degrees; None without pushes), and their action reversal
+    rates (reversals / action pairs; None without pairs, as in records made before them)."""
     fams = list(families)
     groups = [(f, [e for e in episodes if e["family"] == f]) for f in fams]
     groups.append(("all", [e for e in episodes if e["family"] in fams]))
@@ -126,28 +148,34 @@ def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
                      **{m: modes.count(m) for m in (*MODES, "unrecorded")},
                      "fell": sum(_lost(e) for e in fails),
                      "push_angle_success": _median_angle([e for e in eps if e["success"]]),
-                     "push_angle_failure": _median_angle(fails)}
+                     "push_angle_failure": _median_angle(fails),
+                     "reversals_success": _reversal_rate([e for e in eps if e["success"]]),
+                     "reversals_failure": _reversal_rate(fails)}
     return out
 
 
 def markdown_failures(summary: dict) -> str:
     """family | failures | never pushed | pushed the wrong way | pushed the right way | fell |
-    median push angle (successes, failures)."""
+    median push angle (successes, failures) | action reversals (successes, failures)."""
     def pct(k: int, n: int) -> str:
         return f"{k} ({100 * k / n:.0f}%)" if n else "0"
 
     def deg(x) -> str:
         return "n/a" if x is None else f"{x:.0f}°"
 
+    def rate(x) -> str:
+        return "n/a" if x is None else f"{100 * x:.1f}%"
+
     rows = ["| family | failures | never pushed the named block | pushed it the wrong way "
             f"(> {WRONG_WAY_DEG:.0f}°) | pushed it the right way | the named or reference object fell off | "
-            "median push angle: successes / failures |",
-            "|---|---|---|---|---|---|---|"]
+            "median push angle: successes / failures | consecutive actions reversed: successes / failures |",
+            "|---|---|---|---|---|---|---|---|"]
     for name, v in summary.items():
         n = v["failures"]
         rows.append(f"| {'**all**' if name == 'all' else name} | {n} of {v['episodes']} | {pct(v['never_pushed'], n)} "
                     f"| {pct(v['wrong_way'], n)} | {pct(v['right_way'], n)} | {pct(v['fell'], n)} "
-                    f"| {deg(v['push_angle_success'])} / {deg(v['push_angle_failure'])} |")
+                    f"| {deg(v['push_angle_success'])} / {deg(v['push_angle_failure'])} "
+                    f"| {rate(v.get('reversals_success'))} / {rate(v.get('reversals_failure'))} |")
     if any(v["unrecorded"] for v in summary.values()):
         rows.append("\n(some episodes were recorded before push tracking: they count as failures "
                     "but in no mode)")

@@ -101,6 +101,8 @@ class EpisodeResult:
     push_angle: float | None = None  # their median angle to the goal direction, degrees
     other_pushes: int = 0  # steps that moved another object >= 1 cm
     lost: bool = False  # the named or the reference object fell off the board
+    reversals: int = 0  # consecutive executed actions more than 90 degrees apart
+    action_pairs: int = 0  # consecutive executed action pairs
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -251,7 +253,7 @@ class BatchRollout:
                         slot.recorder.step(slot.frame, codec.encode(a), slot.steps)
                     obs_i, _, terminated, truncated, info = slot.env.step(a)
                     before, slot.positions = slot.positions, slot.env.unwrapped.positions()
-                    slot.pushes.step(before, slot.positions)
+                    slot.pushes.step(before, slot.positions, a)
                     slot.obs, slot.steps = obs_i, slot.steps + 1
                     self.stats.env_steps += 1
                     if slot.recorder is not None:

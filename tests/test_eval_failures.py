@@ -58,7 +58,8 @@ def test_tracker_and_modes():
     for dx in (0.02, 0.02, -0.02):  # twice toward the target, once away: median 0 degrees
         t.step(_pos((0.3, 0.1)), _pos((0.3 + dx, 0.1)))
     rec = t.record()
-    assert rec == {"pushes": 3, "push_angle": 0.0, "other_pushes": 0, "lost": False}
+    assert rec == {"pushes": 3, "push_angle": 0.0, "other_pushes": 0, "lost": False, "reversals": 0,
+                   "action_pairs": 0}  # no actions given: none counted
     distractor_fell = _pos((0.3, 0.1))
     del distractor_fell["green_star"]
     t.step(_pos((0.3, 0.1)), distractor_fell)
@@ -74,17 +75,27 @@ def test_tracker_and_modes():
     assert failures.failure_mode({**base, "pushes": 0, "push_angle": None, "other_pushes": 2}) == "never_pushed"
     assert failures.failure_mode(base) == "unrecorded"  # a record from before push tracking
     eps = [{**base, "pushes": 4, "push_angle": 120.0, "fallen": ["red_moon"]},  # old record: any fall
-           {**base, "pushes": 2, "push_angle": 10.0, "fallen": ["green_star"], "lost": False},
-           {**base, "pushes": 0, "push_angle": None},
+           {**base, "pushes": 2, "push_angle": 10.0, "fallen": ["green_star"], "lost": False,
+            "reversals": 3, "action_pairs": 10},
+           {**base, "pushes": 0, "push_angle": None, "reversals": 1, "action_pairs": 10},
            {**base, "success": True, "pushes": 5, "push_angle": 10.0},
            {**base, "family": "separate"}]
     s = failures.failure_summary(eps, ["block2block", "separate"])
     assert s["block2block"] == {"episodes": 4, "failures": 3, "never_pushed": 1, "wrong_way": 1, "right_way": 1,
-                                "unrecorded": 0, "fell": 1, "push_angle_success": 10.0, "push_angle_failure": 65.0}
+                                "unrecorded": 0, "fell": 1, "push_angle_success": 10.0, "push_angle_failure": 65.0,
+                                "reversals_success": None, "reversals_failure": 0.2}
     assert s["all"]["failures"] == 4 and s["all"]["unrecorded"] == 1
     table = failures.markdown_failures(s)
-    assert "| block2block | 3 of 4 | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) | 10° / 65° |" in table
+    assert "| block2block | 3 of 4 | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) | 10° / 65° | n/a / 20.0% |" in table
     assert "before push tracking" in table
+
+
+def test_tracker_counts_action_reversals():
+    t = failures.PushTracker(B2B)
+    for a in ((0.01, 0.0), (-0.01, 0.001), (-0.01, 0.0), (0.0, 0.0), (0.0, 0.01), (0.001, -0.01)):
+        t.step(_pos((0.3, 0.1)), _pos((0.3, 0.1)), np.array(a))
+    # reversed: 1 -> 2 and 5 -> 6; a zero action reverses nothing and nothing reverses it
+    assert (t.record()["reversals"], t.record()["action_pairs"]) == (2, 5)
 
 
 def test_evaluation_records_pushes_and_the_oracle_pushes_toward_the_goal(tmp_path):
@@ -94,6 +105,7 @@ def test_evaluation_records_pushes_and_the_oracle_pushes_toward_the_goal(tmp_pat
     res = json.loads((tmp_path / "results.json").read_text())
     for e in res["episodes"]:
         assert e["success"] and e["pushes"] > 0 and e["push_angle"] < failures.WRONG_WAY_DEG, e
+        assert e["action_pairs"] == e["steps"] - 1 and 0 <= e["reversals"] <= e["action_pairs"]
     assert res["failures"]["all"]["failures"] == 0
     assert "How the failures failed" in (tmp_path / "table.md").read_text()
     # the approach angles come from the rebuilt scenes, which must be the evaluated ones
