@@ -170,9 +170,11 @@ def reversal_rate(action: np.ndarray, ep_offsets: np.ndarray) -> tuple[int, int]
 
 def compare_labels(a_root: str | Path, b_root: str | Path) -> dict:
     """Two datasets' shared shards: ValueError naming the first state that differs; else label
-    agreement and reversal rates (see the module docstring)."""
+    agreement and reversal rates (see the module docstring), and the shards only one holds
+    ("only_a", "only_b": compared nowhere)."""
     ma, mb = store.load_manifest(a_root), store.load_manifest(b_root)
-    shared = sorted(set(map(int, ma["shards"])) & set(map(int, mb["shards"])))
+    ka, kb = set(map(int, ma["shards"])), set(map(int, mb["shards"]))
+    shared = sorted(ka & kb)
     if not shared:
         raise ValueError(f"{a_root} and {b_root} have no shard in common")
     diff, exact, steps = np.zeros(2), 0, 0
@@ -193,7 +195,7 @@ def compare_labels(a_root: str | Path, b_root: str | Path) -> dict:
             r, n = reversal_rate(lab, sa.arrays["ep_offsets"])
             rev[key][0] += r
             rev[key][1] += n
-    return {"shards": len(shared), "steps": steps, "l1_bins_per_axis": (diff / max(steps, 1)).tolist(),
+    return {"shards": len(shared), "only_a": len(ka - kb), "only_b": len(kb - ka), "steps": steps, "l1_bins_per_axis": (diff / max(steps, 1)).tolist(),
             "l1_bins": float(diff.sum() / max(2 * steps, 1)), "exact": exact / max(steps, 1),
             "reversals": {k: r / max(n, 1) for k, (r, n) in rev.items()}}
 
@@ -237,6 +239,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"same states in {r['shards']} shards ({r['steps']} steps); labels differ by {r['l1_bins']:.2f} "
               f"bins per axis, agree exactly on {r['exact']:.1%}; reversals {r['reversals']['a']:.1%} (a) "
               f"vs {r['reversals']['b']:.1%} (b)")
+        if r["only_a"] or r["only_b"]:
+            print(f"warning: not compared: {r['only_a']} shards only in {a.dir}, {r['only_b']} only in "
+                  f"{a.compare} (unfinished generation?)", file=sys.stderr)
         return 0
     out = a.out or str(Path(a.dir) / "inspect")
     try:

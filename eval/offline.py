@@ -37,6 +37,7 @@ from data import prompts, store
 from data.loader import is_val
 from langtable import codec
 from langtable.tasks import Task, parse_families
+from model.decode import PICKS
 
 BATCH = 64  # one compiled decoder shape: episodes are cut into padded batches of this size
 
@@ -119,14 +120,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", required=True, help="dataset folder (langtable generate)")
     p.add_argument("--episodes", type=int, default=40, help="held-out episodes to score")
     p.add_argument("--tasks", default="all", help="'all' or a comma list of families")
-    p.add_argument("--pick", default="argmax", help="'argmax' or 'median' (model.decode.PICKS)")
+    p.add_argument("--pick", default="argmax", choices=PICKS, help="how each action integer is decoded")
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
     a = p.parse_args(argv)
-    from model.decode import PICKS
     from model.policy import load_policy
-
-    if a.pick not in PICKS:  # before loading the checkpoint, which takes a while
-        p.error(f"unknown --pick {a.pick!r}: expected one of {PICKS}")
 
     try:
         fams = parse_families(a.tasks)

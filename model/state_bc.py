@@ -39,7 +39,7 @@ import numpy as np
 import optax
 
 from data import prompts, store
-from data.loader import is_val
+from data.loader import Scene, is_val
 from langtable import board, codec
 from langtable.env import positions
 from langtable.tasks import Task, goal_point
@@ -201,7 +201,7 @@ class Teacher:
         self.fingerprint = hashlib.sha256((Path(path) / PARAMS_FILE).read_bytes()).hexdigest()[:16]
         self._probs = jax.jit(lambda p, x: jax.nn.softmax(logits(p, x), axis=-1))
 
-    def __call__(self, scenes: list) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, scenes: list[Scene | None]) -> tuple[np.ndarray, np.ndarray]:
         """scenes (B,) of data.loader.Scene or None -> (probs float32 (B, 2, NUM_BINS), each row
         summing to 1 per axis; has bool (B,), False where the scene is None and probs are
         meaningless)."""
@@ -267,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         probs = np.asarray(jax.nn.softmax(logits(params, jnp.asarray(x[val])), -1))  # (N, 2, 21)
         held = {"l1_bins": float(np.abs(pred - bins[val]).mean()),
                 "exact": float((pred == bins[val]).all(1).mean()), "steps": int(val.sum()),
-                # how soft the teacher's distributions are (--distill), per axis
+                # how soft the teacher's distributions are (--distill), mean over steps and axes
                 "p_argmax": float(probs.max(-1).mean()),
                 "entropy_nats": float(-(probs * np.log(np.maximum(probs, 1e-12))).sum(-1).mean())}
     meta = {"config": dataclasses.asdict(cfg), "data": str(a.data),

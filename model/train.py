@@ -101,7 +101,8 @@ LoaderFactory = Callable[[str, int], Iterator[dict]]  # (split, seed) -> batch i
 
 
 def encode_examples(tok: Tokenizer, cfg: VLAConfig, prompts_: list[str], targets: list[str],
-                    soft: tuple[np.ndarray, np.ndarray] | None = None, soft_weight: float = 1.0):
+                    soft: tuple[np.ndarray, np.ndarray] | None = None,
+                    soft_weight: float = 1.0) -> dict[str, np.ndarray]:
     """Text examples -> int arrays (B, L), L a multiple of 8 <= cfg.max_text_len.
 
     Layout per row: [prompt; <bos>; target; <eos>; pad]. Returns tokens, pos (positions over
@@ -148,7 +149,8 @@ def encode_examples(tok: Tokenizer, cfg: VLAConfig, prompts_: list[str], targets
             pi, ti = rows[r]
             where = [np.flatnonzero(ids == t) for t in ti]
             if len(ti) != 2 or any(w.size != 1 for w in where):
-                raise ValueError(f"a soft target needs a single action 'X Y', got {tok.decode(ti)!r}")
+                raise ValueError(f"row {r}: a soft target needs a single action 'X Y' (chunk 1, no plan), "
+                                 f"got {tok.decode(ti)!r} for the prompt {tok.decode(pi)!r}")
             hard = np.zeros((2, len(ids)), np.float32)
             hard[[0, 1], [where[0][0], where[1][0]]] = 1.0
             out["soft"][r, len(pi):len(pi) + 2] = soft_weight * probs[r] + (1.0 - soft_weight) * hard
@@ -440,9 +442,15 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             raise ValueError(f"{out} was trained with ema={saved_ema}, not {tcfg.ema}: an EMA run "
                              "resumes only with --ema > 0, another run only without it; use a new --out")
         saved = conf.get("train", {})
-        if (saved.get("distill", ""), conf.get("teacher")) != (tcfg.distill, teacher and teacher.fingerprint):
-            raise ValueError(f"{out} was trained with --distill {saved.get('distill', '')!r} (teacher "
-                             f"{conf.get('teacher')}), not {tcfg.distill!r}: use a new --out")
+        # the teacher is its file's fingerprint, not its path (a moved folder resumes)
+        was = (conf.get("teacher"), saved.get("distill_weight", 1.0) if conf.get("teacher") else None)
+        now = (teacher and teacher.fingerprint, tcfg.distill_weight if teacher else None)
+        if was != now:
+            def say(t, w):
+                return f"teacher {t}, weight {w}" if t else "no teacher"
+            raise ValueError(f"{out} was trained with {say(*was)} (--distill {saved.get('distill', '')!r}), "
+                             f"not {say(*now)} (--distill {tcfg.distill!r}): a distillation run resumes only "
+                             "with the same teacher file and --distill-weight; use a new --out")
         # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots
         tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or conf.get("train", {}).get("keep_every", 0))
     else:
@@ -635,6 +643,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--ema {args.ema}: the decay must be in [0, 1) (0: off)")
     if not 0.0 < args.distill_weight <= 1.0:
         ap.error(f"--distill-weight {args.distill_weight}: must be in (0, 1]")
+    if args.distill_weight != TrainConfig.distill_weight and not args.distill:
+        ap.error("--distill-weight applies only with --distill")
     if args.distill:
         from model.state_bc import is_state_bc
         if not is_state_bc(args.distill):

@@ -323,7 +323,7 @@ def test_inspect_compare_checks_the_states_and_measures_the_labels(tmp_path, cap
     eps = [synthetic_episode(i) for i in range(20)]
     acts = np.concatenate([e.action for e in eps]).astype(np.int64)
     pairs = [(x, y) for e in eps for x, y in zip(e.action[:-1].astype(int), e.action[1:].astype(int), strict=True)]
-    assert r["shards"] == 2 and r["steps"] == len(acts)
+    assert r["shards"] == 2 and r["steps"] == len(acts) and r["only_a"] == r["only_b"] == 0
     np.testing.assert_allclose(r["l1_bins_per_axis"], np.abs(acts - [1, 0]).mean(0))
     assert r["exact"] == pytest.approx((acts == [1, 0]).all(1).mean())
     assert r["reversals"]["a"] == pytest.approx(np.mean([x @ y < 0 for x, y in pairs]))
@@ -335,3 +335,7 @@ def test_inspect_compare_checks_the_states_and_measures_the_labels(tmp_path, cap
     with pytest.raises(ValueError, match="'poses' differs"):
         inspect.compare_labels(tmp_path / "a", tmp_path / "c")
     assert inspect.main([str(tmp_path / "a"), "--compare", str(tmp_path / "c")]) == 2
+    make_dataset(tmp_path / "d", episodes=10, edit=steady)  # one shard of a's two
+    assert inspect.compare_labels(tmp_path / "a", tmp_path / "d")["only_a"] == 1
+    assert inspect.main([str(tmp_path / "a"), "--compare", str(tmp_path / "d")]) == 0
+    assert "not compared: 1 shards only in" in capsys.readouterr().err

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -44,13 +45,21 @@ def tok():
     return Tokenizer.build()
 
 
-def _batches(data, scenes: bool, n: int = 3):
-    loader = CotrainLoader(data, WEIGHTS, batch_size=16, seed=1, scenes=scenes, prefetch=False)
+def _batches(data, scenes: bool, n: int = 3, prefetch: bool = False):
+    loader = CotrainLoader(data, WEIGHTS, batch_size=16, seed=1, scenes=scenes, prefetch=prefetch)
     return [loader.next_batch() for _ in range(n)]
 
 
 def test_scenes_leave_the_stream_alone_and_hold_each_action_state(data):
-    plain, with_scenes = _batches(data, False), _batches(data, True)
+    plain, with_scenes = _batches(data, False), _batches(data, True, prefetch=True)
+    # a restored loader with scenes continues the same stream, scenes included
+    loader = CotrainLoader(data, WEIGHTS, batch_size=16, seed=1, scenes=True)
+    loader.next_batch()
+    again = CotrainLoader(data, WEIGHTS, batch_size=16, seed=1, scenes=True).restore(loader.state())
+    for x, y in zip(with_scenes[1:], (again.next_batch(), again.next_batch()), strict=True):
+        assert x["target"] == y["target"]
+        assert all((s is None and t is None) or np.array_equal(s.positions[s.task.block], t.positions[t.task.block])
+                   for s, t in zip(x["scene"], y["scene"], strict=True))
     for a, b in zip(plain, with_scenes, strict=True):
         assert a["prompt"] == b["prompt"] and a["target"] == b["target"]
         np.testing.assert_array_equal(a["frames"], b["frames"])
@@ -125,11 +134,28 @@ def test_distilled_run_trains_resumes_and_refuses_another_teacher(data, teacher_
     rows = [json.loads(r) for r in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert res["step"] == 4 and {r["task"] for r in rows} == {"action", "position"}
     assert all(np.isfinite(r["loss"]) for r in rows)
-    more = train(cfg, dataclasses.replace(tcfg, steps=6), tmp_path / "run", make, tok=tok, progress=False)
+    moved = tmp_path / "teacher_copy"  # the same file elsewhere: the same teacher
+    shutil.copytree(teacher_dir, moved)
+    more = train(cfg, dataclasses.replace(tcfg, steps=6, distill=str(moved)), tmp_path / "run", make, tok=tok,
+                 progress=False)
     assert more["step"] == 6
-    with pytest.raises(ValueError, match="was trained with --distill"):
-        train(cfg, dataclasses.replace(tcfg, steps=8, distill=""), tmp_path / "run", make, tok=tok,
-              progress=False)
+    x, bins, _ = state_bc.dataset_features(data)
+    other = tmp_path / "other_teacher"
+    state_bc.save(other, state_bc.train(state_bc.StateBCConfig(steps=20, batch=64, seed=1), x, bins, log=None),
+                  {"config": {}})
+    for change in ({"distill": ""}, {"distill": str(other)}, {"distill_weight": 0.5}):
+        with pytest.raises(ValueError, match="a distillation run resumes only with the same teacher"):
+            train(cfg, dataclasses.replace(tcfg, steps=8, **change), tmp_path / "run", make, tok=tok,
+                  progress=False)
+    # a run from before --distill (no "teacher" in its config) resumes without one
+    plain = dataclasses.replace(tcfg, distill="")
+    train(cfg, plain, tmp_path / "plain", make, tok=tok, progress=False)
+    conf = json.loads((tmp_path / "plain" / "config.json").read_text())
+    del conf["teacher"]
+    (tmp_path / "plain" / "config.json").write_text(json.dumps(conf))
+    assert train(cfg, dataclasses.replace(plain, steps=6), tmp_path / "plain", make, tok=tok, progress=False)["step"] == 6
+    with pytest.raises(ValueError, match="no teacher"):
+        train(cfg, dataclasses.replace(tcfg, steps=8), tmp_path / "plain", make, tok=tok, progress=False)
     with pytest.raises(ValueError, match="needs the loader's scenes"):
         train(cfg, tcfg, tmp_path / "noscenes", lambda split, seed: CotrainLoader(
             data, WEIGHTS, batch_size=8, seed=seed, split=split, history=False, prefetch=False),

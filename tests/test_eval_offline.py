@@ -102,4 +102,4 @@ def test_plan_checkpoints_are_handed_the_true_plan(ds):
 def test_a_bad_pick_is_named_before_any_checkpoint_is_read(tmp_path, capsys):
     with pytest.raises(SystemExit):
         offline.main([str(tmp_path / "no_such_checkpoint"), "--data", str(tmp_path), "--pick", "mode"])
-    assert "unknown --pick 'mode'" in capsys.readouterr().err
+    assert "invalid choice: 'mode'" in capsys.readouterr().err
