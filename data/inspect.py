@@ -195,8 +195,9 @@ def compare_labels(a_root: str | Path, b_root: str | Path) -> dict:
             r, n = reversal_rate(lab, sa.arrays["ep_offsets"])
             rev[key][0] += r
             rev[key][1] += n
-    return {"shards": len(shared), "only_a": len(ka - kb), "only_b": len(kb - ka), "steps": steps, "l1_bins_per_axis": (diff / max(steps, 1)).tolist(),
-            "l1_bins": float(diff.sum() / max(2 * steps, 1)), "exact": exact / max(steps, 1),
+    return {"shards": len(shared), "only_a": len(ka - kb), "only_b": len(kb - ka), "steps": steps,
+            "l1_bins_per_axis": (diff / max(steps, 1)).tolist(), "l1_bins": float(diff.sum() / max(2 * steps, 1)),
+            "exact": exact / max(steps, 1),
             "reversals": {k: r / max(n, 1) for k, (r, n) in rev.items()}}
 
 

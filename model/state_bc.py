@@ -196,7 +196,6 @@ class Teacher:
 
     def __init__(self, path: str | Path):
         self.params, self.meta = load(path)
-        self.path = str(path)
         self.kind = self.meta.get("config", {}).get("features", "full")
         self.fingerprint = hashlib.sha256((Path(path) / PARAMS_FILE).read_bytes()).hexdigest()[:16]
         self._probs = jax.jit(lambda p, x: jax.nn.softmax(logits(p, x), axis=-1))
@@ -263,8 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     minutes = (time.perf_counter() - t1) / 60
     held = {}
     if val.any():
-        pred = predict(params, x[val])
-        probs = np.asarray(jax.nn.softmax(logits(params, jnp.asarray(x[val])), -1))  # (N, 2, 21)
+        lg = logits(params, jnp.asarray(x[val]))  # (N, 2, 21): one forward for both figures
+        pred = np.asarray(jnp.argmax(lg, -1), np.int64) - codec.N
+        probs = np.asarray(jax.nn.softmax(lg, -1))
         held = {"l1_bins": float(np.abs(pred - bins[val]).mean()),
                 "exact": float((pred == bins[val]).all(1).mean()), "steps": int(val.sum()),
                 # how soft the teacher's distributions are (--distill), mean over steps and axes

@@ -142,17 +142,17 @@ def encode_examples(tok: Tokenizer, cfg: VLAConfig, prompts_: list[str], targets
     if soft is not None:
         probs, has = soft
         ids = np.asarray(tok.action_ids, np.int32)
+        bin_of = {int(i): j for j, i in enumerate(ids)}  # token id -> its bin in codec.VALUES
         out["soft"] = np.zeros((b, length, len(ids)), np.float32)
         out["soft_on"] = np.zeros((b, length), bool)
         out["soft_ids"] = np.broadcast_to(ids, (b, len(ids))).copy()
         for r in np.flatnonzero(has):
             pi, ti = rows[r]
-            where = [np.flatnonzero(ids == t) for t in ti]
-            if len(ti) != 2 or any(w.size != 1 for w in where):
+            if len(ti) != 2 or any(t not in bin_of for t in ti):
                 raise ValueError(f"row {r}: a soft target needs a single action 'X Y' (chunk 1, no plan), "
                                  f"got {tok.decode(ti)!r} for the prompt {tok.decode(pi)!r}")
             hard = np.zeros((2, len(ids)), np.float32)
-            hard[[0, 1], [where[0][0], where[1][0]]] = 1.0
+            hard[[0, 1], [bin_of[ti[0]], bin_of[ti[1]]]] = 1.0
             out["soft"][r, len(pi):len(pi) + 2] = soft_weight * probs[r] + (1.0 - soft_weight) * hard
             out["soft_on"][r, len(pi):len(pi) + 2] = True
     return out
@@ -437,11 +437,11 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         if cfg_saved.replace(vocab_size=0) != cfg.replace(vocab_size=0):
             raise ValueError(f"{out} holds a run with a different model config; use a new --out")
         cfg = cfg_saved
-        saved_ema = conf.get("train", {}).get("ema", 0.0)
+        saved = conf.get("train", {})
+        saved_ema = saved.get("ema", 0.0)
         if bool(saved_ema) != bool(tcfg.ema):  # the checkpoints' layout depends on EMA on or off
             raise ValueError(f"{out} was trained with ema={saved_ema}, not {tcfg.ema}: an EMA run "
                              "resumes only with --ema > 0, another run only without it; use a new --out")
-        saved = conf.get("train", {})
         # the teacher is its file's fingerprint, not its path (a moved folder resumes)
         was = (conf.get("teacher"), saved.get("distill_weight", 1.0) if conf.get("teacher") else None)
         now = (teacher and teacher.fingerprint, tcfg.distill_weight if teacher else None)
@@ -452,7 +452,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                              f"not {say(*now)} (--distill {tcfg.distill!r}): a distillation run resumes only "
                              "with the same teacher file and --distill-weight; use a new --out")
         # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots
-        tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or conf.get("train", {}).get("keep_every", 0))
+        tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or saved.get("keep_every", 0))
     else:
         tok = tok or Tokenizer.build()
         cfg = cfg.replace(vocab_size=len(tok))
