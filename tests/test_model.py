@@ -160,6 +160,42 @@ def test_fused_frames_one_token_set_that_sees_both_frames(tok):
     assert not np.allclose(out, swapped)  # the order of the frames (motion) is visible
 
 
+def _conv_stem(params, frames, cfg):
+    """The stem as what it claims to be: stride-s convolutions over each token set's image
+    (the fused image's channels frame-major), GELU between -> (B * sets, gh * gw, img_width)."""
+    b, f, h, w, _ = frames.shape
+    img = frames.transpose(0, 2, 3, 1, 4).reshape(b, 1, h, w, 3 * f) if cfg.fuse_frames else frames
+    x = img.reshape(-1, h, w, img.shape[-1]).astype(jnp.float32) / 127.5 - 1.0
+    n = len(cfg.stem_strides)
+    for i, s in enumerate(cfg.stem_strides):
+        k, bias = params[f"stem{i}"]["kernel"], params[f"stem{i}"]["bias"]
+        k = k.reshape(s, s, x.shape[-1], k.shape[-1])
+        x = jax.lax.conv_general_dilated(x, k, (s, s), "VALID",
+                                         dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                         precision=jax.lax.Precision.HIGHEST) + bias
+        if i < n - 1:
+            x = jax.nn.gelu(x)
+    return x.reshape(x.shape[0], -1, x.shape[-1])
+
+
+@pytest.mark.parametrize("fuse,stem", [(True, "conv"), (False, "conv"), (True, "patch"), (False, "patch")])
+def test_stem_is_its_strided_convolutions(tok, fuse, stem):
+    """The space-to-depth matmuls compute the non-overlapping convolutions the docstring
+    names, over the fused image's frame-major channels or over each frame."""
+    from model.vla import ImageEncoder
+
+    cfg = preset("tiny", vocab_size=len(tok), fuse_frames=fuse, stem=stem,
+                 conv_channels=(8, 12), patch=32)
+    frames = np.random.default_rng(1).integers(0, 256, (3, 2, 96, 128, 3), dtype=np.uint8)
+    enc = ImageEncoder(cfg)
+    params = enc.init(jax.random.PRNGKey(0), frames)
+    _, inter = enc.apply(params, frames, capture_intermediates=True, mutable=["intermediates"])
+    last = f"stem{len(cfg.stem_strides) - 1}"
+    got = np.asarray(inter["intermediates"][last]["__call__"][0])
+    ref = np.asarray(_conv_stem(params["params"], jnp.asarray(frames), cfg))
+    np.testing.assert_allclose(got.reshape(ref.shape), ref, rtol=1e-4, atol=1e-4)
+
+
 @pytest.mark.parametrize("chunk,plan", [(1, ""), (4, ""), (1, "relative"), (2, "absolute")])
 def test_constrained_decoding_always_parses(tok, chunk, plan):
     """Untrained (random) weights: every action answer still parses; other tasks are free."""
