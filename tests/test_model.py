@@ -189,6 +189,9 @@ def test_stem_is_its_strided_convolutions(tok, fuse, stem):
     frames = np.random.default_rng(1).integers(0, 256, (3, 2, 96, 128, 3), dtype=np.uint8)
     enc = ImageEncoder(cfg)
     params = enc.init(jax.random.PRNGKey(0), frames)
+    noise = np.random.default_rng(2)  # biases start at zero: make them count
+    params = jax.tree_util.tree_map(lambda a: a + 0.1 * noise.standard_normal(a.shape, np.float32),
+                                    params)
     _, inter = enc.apply(params, frames, capture_intermediates=True, mutable=["intermediates"])
     last = f"stem{len(cfg.stem_strides) - 1}"
     got = np.asarray(inter["intermediates"][last]["__call__"][0])
