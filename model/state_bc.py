@@ -126,9 +126,14 @@ def logits(params, x: jnp.ndarray) -> jnp.ndarray:
     return (x @ w + b).reshape(x.shape[0], 2, len(codec.VALUES))
 
 
+def greedy_bins(lg) -> np.ndarray:
+    """Logits (B, 2, NUM_BINS) -> their argmax bins (B, 2) int64 in -N..N."""
+    return np.asarray(jnp.argmax(lg, -1), np.int64) - codec.N
+
+
 def predict(params, x: np.ndarray) -> np.ndarray:
     """Greedy bins (B, 2) int64."""
-    return np.asarray(jnp.argmax(logits(params, jnp.asarray(x)), -1), np.int64) - codec.N
+    return greedy_bins(logits(params, jnp.asarray(x)))
 
 
 def train(cfg: StateBCConfig, x: np.ndarray, bins: np.ndarray, log=print) -> list:
@@ -263,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     held = {}
     if val.any():
         lg = logits(params, jnp.asarray(x[val]))  # (N, 2, 21): one forward for both figures
-        pred = np.asarray(jnp.argmax(lg, -1), np.int64) - codec.N
+        pred = greedy_bins(lg)
         probs = np.asarray(jax.nn.softmax(lg, -1))
         held = {"l1_bins": float(np.abs(pred - bins[val]).mean()),
                 "exact": float((pred == bins[val]).all(1).mean()), "steps": int(val.sum()),
