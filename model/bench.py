@@ -14,6 +14,8 @@ Prints, all measured in this run on this machine:
   (data parallel over --cpu-devices single-threaded devices, model.train.start_cpu_devices), the
   model's train MFLOP/example (3 x the analytic forward matmul FLOPs, model.vla.train_mflop)
   and XLA's own FLOP count of the compiled step, and MFU = achieved model FLOP/s / ceiling;
+  with `--set matmul_dtype=bfloat16` also the bfloat16 ceiling (the same matmul with bfloat16
+  operands and float32 sums, the best of the same runtimes) and the MFU against it;
 - action latency at batch 1 (p50, p99 over --iters calls of the constrained greedy decoder,
   frames to "X Y") and actions/s at batch 32, in a child process with JAX's default runtime,
   the one `langtable eval` and the policy use.
@@ -55,16 +57,17 @@ INSTRUCTIONS = ("push the red moon to the blue cube", "move the green star to th
                 "slide the yellow pentagon towards the left side of the board")
 
 
-def matmul_gflops(m: int, k: int, n: int, reps: int = 10, mesh=None) -> float:
-    """Best-of-reps float32 GFLOP/s of an (m x k) @ (k x n) matmul through JAX (mesh: with the
-    rows sharded over its devices; else on the default device)."""
-    a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32)
-    b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32)
+def matmul_gflops(m: int, k: int, n: int, reps: int = 10, mesh=None, dtype=jnp.float32) -> float:
+    """Best-of-reps GFLOP/s of an (m x k) @ (k x n) matmul through JAX (mesh: with the rows
+    sharded over its devices; else on the default device). dtype: the operands' (bfloat16:
+    accumulated and returned in float32, as model.vla.matmul_bf16 multiplies)."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32).astype(dtype)
+    b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32).astype(dtype)
     if mesh is not None:
         spec = jax.sharding.PartitionSpec
         a = jax.device_put(a, jax.sharding.NamedSharding(mesh, spec("data")))
         b = jax.device_put(b, jax.sharding.NamedSharding(mesh, spec()))
-    f = jax.jit(jnp.matmul)
+    f = jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=jnp.float32))
     f(a, b).block_until_ready()
     best = float("inf")
     for _ in range(reps):
@@ -74,9 +77,10 @@ def matmul_gflops(m: int, k: int, n: int, reps: int = 10, mesh=None) -> float:
     return 2 * m * k * n / best / 1e9
 
 
-def matmul_ceiling(reps: int = 10, mesh=None) -> float:
-    """The float32 ceiling: GFLOP/s of a 1024 x 2048 x 2048 matmul (matmul_gflops)."""
-    return matmul_gflops(1024, 2048, 2048, reps, mesh)
+def matmul_ceiling(reps: int = 10, mesh=None, dtype=jnp.float32) -> float:
+    """The ceiling: GFLOP/s of a 1024 x 2048 x 2048 matmul (matmul_gflops), float32 unless
+    dtype says otherwise."""
+    return matmul_gflops(1024, 2048, 2048, reps, mesh, dtype)
 
 
 def block_dense_shapes(cfg, rows: int) -> dict[str, tuple[int, int, int]]:
@@ -86,9 +90,11 @@ def block_dense_shapes(cfg, rows: int) -> dict[str, tuple[int, int, int]]:
 
 
 def dense_gflops(cfg, rows: int, reps: int = 10) -> dict[str, float]:
-    """Best-of-reps float32 GFLOP/s of each block dense matmul alone, on the default device:
-    what the matmul kernel gives at the model's shapes, to set beside the step's own rate."""
-    return {name: matmul_gflops(*shape, reps) for name, shape in block_dense_shapes(cfg, rows).items()}
+    """Best-of-reps GFLOP/s of each block dense matmul alone, in the config's matmul_dtype, on
+    the default device: what the matmul kernel gives at the model's shapes, to set beside the
+    step's own rate."""
+    dtype = jnp.bfloat16 if cfg.bf16 else jnp.float32
+    return {name: matmul_gflops(*shape, reps, dtype=dtype) for name, shape in block_dense_shapes(cfg, rows).items()}
 
 
 def synthetic_batch(batch: int, cfg, rng: np.random.Generator) -> dict:
@@ -241,17 +247,19 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(e))
     child = ["--config", args.config, "--iters", str(args.iters), *sum((["--set", x] for x in args.set), [])]
     if args.part == "ceiling":
-        print(json.dumps({"ceiling": matmul_ceiling()}))
+        print(json.dumps({"ceiling": matmul_ceiling(), "ceiling_bf16": matmul_ceiling(dtype=jnp.bfloat16)}))
         return 0
     if args.part == "latency":
         print(json.dumps(bench_latency(cfg, tok, args.iters)))
         return 0
-    threaded = default_runtime([*child, "--part", "ceiling"])["ceiling"]
+    child_ceilings = default_runtime([*child, "--part", "ceiling"])
+    threaded = child_ceilings["ceiling"]
     ndev = start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
     mesh = make_mesh()
 
-    def here() -> float:  # this process's runtime: one device alone, and all of them sharded
-        return max(matmul_ceiling(), matmul_ceiling(mesh=mesh)) if mesh.size > 1 else matmul_ceiling()
+    def here(dtype=jnp.float32) -> float:  # this process's runtime: one device alone, and all sharded
+        one = matmul_ceiling(dtype=dtype)
+        return max(one, matmul_ceiling(mesh=mesh, dtype=dtype)) if mesh.size > 1 else one
 
     before = here()
     tr = bench_train(cfg, tok, args.batch, args.steps, profile=args.profile)
@@ -261,11 +269,16 @@ def main(argv: list[str] | None = None) -> int:
     one_device, dense = matmul_ceiling(), dense_gflops(cfg, rows)
     lat = default_runtime([*child, "--part", "latency"])
     mfu = tr["examples_per_s"] * tr["train_mflop_per_example"] * 1e6 / (ceiling * 1e9)
+    extra = {}
+    if cfg.bf16:  # the ceiling of the arithmetic it runs: bfloat16 operands, float32 sums
+        bf16_ceiling = max(child_ceilings["ceiling_bf16"], here(jnp.bfloat16))
+        extra = {"matmul_ceiling_bf16_gflops": bf16_ceiling,
+                 "mfu_bf16": mfu * ceiling / bf16_ceiling}
     res = {"config": args.config, "overrides": args.set, "params": param_count(init_params(cfg)),
            "devices": f"{ndev} x {jax.devices()[0].platform}",
            "matmul_ceiling_gflops": ceiling, "ceiling_threaded_gflops": threaded,
            **tr, "mfu": mfu, "dense_rows": rows, "dense_gflops": dense,
-           "one_device_ceiling_gflops": one_device, **lat}
+           "one_device_ceiling_gflops": one_device, **extra, **lat}
     if args.json:
         print(json.dumps(res))
         return 0
@@ -275,6 +288,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"training: batch {tr['batch']}, text length {tr['text_len']}: "
           f"{tr['examples_per_s']:.0f} examples/s; {tr['train_mflop_per_example']:.1f} train MFLOP/example "
           f"(XLA counts {tr['xla_mflop_per_example']:.1f}); MFU {100 * mfu:.1f}% of the ceiling")
+    if extra:
+        print(f"bfloat16 matmuls (bf16 1024x2048x2048, f32 sums): {extra['matmul_ceiling_bf16_gflops']:.1f} "
+              f"GFLOP/s; MFU {100 * extra['mfu_bf16']:.1f}% of that ceiling")
     print(f"the blocks' dense matmuls alone, one device, {rows} rows: "
           + ", ".join(f"{k} {v:.0f}" for k, v in dense.items())
           + f" GFLOP/s (that device's 1024x2048x2048 ceiling: {one_device:.0f})")

@@ -87,6 +87,11 @@ class VLAConfig:
     # on plan and action tokens need not be learned from 60 unrelated vectors. The projection
     # starts at zero, so a run started from a checkpoint without it begins where that one was.
     num_embed: bool = False
+    # "bfloat16": every Dense multiplies in bfloat16 with float32 accumulation (matmul_bf16);
+    # parameters, LayerNorms, attention, softmax and the loss stay float32. On this project's
+    # 2-core Xeon it is slower than float32 at `small`'s shapes (README, Speed); it is meant
+    # for wider models and GPUs. Checkpoints store float32 parameters either way.
+    matmul_dtype: str = "float32"
 
     def __post_init__(self):
         h, w = self.image_size
@@ -105,8 +110,14 @@ class VLAConfig:
             raise ValueError("widths must be divisible by their head counts")
         if self.plan not in ("", "relative", "absolute"):  # data.prompts.PLANS
             raise ValueError(f"plan must be '', 'relative' or 'absolute', got {self.plan!r}")
+        if self.matmul_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"matmul_dtype must be 'float32' or 'bfloat16', got {self.matmul_dtype!r}")
         if not 1 <= self.execute <= self.chunk:
             raise ValueError(f"execute must lie in [1, chunk={self.chunk}], got {self.execute}")
+
+    @property
+    def bf16(self) -> bool:
+        return self.matmul_dtype == "bfloat16"
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -184,14 +195,48 @@ def attention_mask(mask_ar: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
     return (cum[:, None, :] <= cum[:, :, None]) & valid[:, None, :].astype(bool)
 
 
+@jax.custom_vjp
+def matmul_bf16(x: jnp.ndarray, w: jnp.ndarray) -> jnp.ndarray:
+    """(N, K) @ (K, M) float32 -> (N, M) float32, multiplied in bfloat16 with float32
+    accumulation, forward and backward (the AMX tiles of recent Xeons, a GPU's tensor cores).
+    A custom VJP so that the backward pass multiplies in bfloat16 too: JAX's own transpose of
+    this dot casts the bfloat16 operands back to float32 and multiplies the float32 cotangent
+    in float32 (seen in the compiled gradient)."""
+    return jnp.dot(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+
+
+def _matmul_bf16_fwd(x, w):
+    xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    return jnp.dot(xb, wb, preferred_element_type=jnp.float32), (xb, wb)
+
+
+def _matmul_bf16_bwd(res, g):
+    xb, wb = res
+    gb = g.astype(jnp.bfloat16)
+    return (jnp.dot(gb, wb.T, preferred_element_type=jnp.float32),
+            jnp.dot(xb.T, gb, preferred_element_type=jnp.float32))
+
+
+matmul_bf16.defvjp(_matmul_bf16_fwd, _matmul_bf16_bwd)
+
+
 class Dense(nn.Dense):
     """nn.Dense applied to rows flattened to 2-D: XLA:CPU's backward pass of a dense over a
-    (B, T, D) input runs ~6x slower than over (B*T, D) (measured), and this is most of a step."""
+    (B, T, D) input runs ~6x slower than over (B*T, D) (measured), and this is most of a step.
+    bf16: the same parameters, multiplied by matmul_bf16."""
+
+    bf16: bool = False
 
     @nn.compact
     def __call__(self, x):
-        y = super().__call__(x.reshape(-1, x.shape[-1]))
-        return y.reshape(*x.shape[:-1], y.shape[-1])
+        rows = x.reshape(-1, x.shape[-1])
+        if self.bf16:
+            kernel = self.param("kernel", self.kernel_init, (rows.shape[-1], self.features))
+            bias = self.param("bias", self.bias_init, (self.features,))
+            y = matmul_bf16(rows, kernel) + bias
+        else:
+            y = super().__call__(rows)
+        return y.reshape(*x.shape[:-1], self.features)
 
 
 class Block(nn.Module):
@@ -204,6 +249,7 @@ class Block(nn.Module):
     width: int
     heads: int
     mlp_ratio: int
+    bf16: bool = False  # Dense matmuls in bfloat16 (VLAConfig.matmul_dtype)
 
     @nn.compact
     def __call__(self, x, mask, cache=None, index=None):
@@ -213,7 +259,7 @@ class Block(nn.Module):
         # heads-major (3, B, heads, T, hd) in one transpose: both attention matmuls are then
         # plain batched matmuls; with (B, T, heads, hd) operands XLA:CPU transposes around each
         # of them, forward and backward (1.6x slower attention, measured)
-        qkv = Dense(3 * d, name="qkv")(h).reshape(b, t, 3, self.heads, hd).transpose(2, 0, 3, 1, 4)
+        qkv = Dense(3 * d, bf16=self.bf16, name="qkv")(h).reshape(b, t, 3, self.heads, hd).transpose(2, 0, 3, 1, 4)
         q, k, v = qkv[0], qkv[1], qkv[2]
         if cache is not None:  # write this step's keys/values at `index`, attend over the cache
             ck, cv = cache
@@ -225,10 +271,10 @@ class Block(nn.Module):
         # logits, forward and backward (the max is a constant shift and needs no gradient)
         e = jnp.exp(logits - jax.lax.stop_gradient(logits.max(-1, keepdims=True)))
         att = jnp.einsum("bhts,bhsd->bhtd", e, v) / e.sum(-1, keepdims=True)
-        x = x + Dense(d, name="out")(att.transpose(0, 2, 1, 3).reshape(b, t, d))
+        x = x + Dense(d, bf16=self.bf16, name="out")(att.transpose(0, 2, 1, 3).reshape(b, t, d))
         h = nn.LayerNorm(use_scale=False, use_bias=False, name="ln2")(x)
-        h = Dense(self.mlp_ratio * d, name="fc1")(h)
-        x = x + Dense(d, name="fc2")(nn.gelu(h))
+        h = Dense(self.mlp_ratio * d, bf16=self.bf16, name="fc1")(h)
+        x = x + Dense(d, bf16=self.bf16, name="fc2")(nn.gelu(h))
         return x, (k, v)
 
 
@@ -277,7 +323,7 @@ class ImageEncoder(nn.Module):
         x = x.reshape(b * f, hh, ww, -1).astype(jnp.float32) / 127.5 - 1.0
         widths = (cfg.img_width,) if cfg.stem == "patch" else (*cfg.conv_channels, cfg.img_width)
         for i, (s, c) in enumerate(zip(cfg.stem_strides, widths, strict=True)):
-            x = Dense(c, name=f"stem{i}")(_space_to_depth(x, s))
+            x = Dense(c, bf16=cfg.bf16, name=f"stem{i}")(_space_to_depth(x, s))
             if i < len(widths) - 1:
                 x = nn.gelu(x)
         gh, gw = cfg.grid
@@ -289,13 +335,13 @@ class ImageEncoder(nn.Module):
             x = x + self.param("pos", nn.initializers.normal(std), (gh * gw, cfg.img_width))
         full = jnp.ones((b * f, gh * gw, gh * gw), bool)
         for i in range(cfg.img_layers):
-            x, _ = Block(cfg.img_width, cfg.img_heads, cfg.mlp_ratio, name=f"vit{i}")(x, full)
+            x, _ = Block(cfg.img_width, cfg.img_heads, cfg.mlp_ratio, cfg.bf16, name=f"vit{i}")(x, full)
         m = cfg.token_merge
         if m > 1:
             x = _space_to_depth(x.reshape(b * f, gh, gw, cfg.img_width), m)
         x = nn.LayerNorm(use_scale=False, use_bias=False, name="ln")(
             x.reshape(b, f, cfg.tokens_per_frame, -1))
-        x = Dense(cfg.width, name="proj")(x)
+        x = Dense(cfg.width, bf16=cfg.bf16, name="proj")(x)
         x = x + self.param("frame", nn.initializers.normal(0.02), (f, 1, cfg.width))
         return x.reshape(b, f * cfg.tokens_per_frame, cfg.width)
 
@@ -329,7 +375,7 @@ class VLA(nn.Module):
         std = 1 / math.sqrt(cfg.width) if cfg.scaled_embed else 0.02
         self.embed = nn.Embed(cfg.vocab_size, cfg.width, embedding_init=nn.initializers.normal(std))
         self.text_pos = self.param("text_pos", nn.initializers.normal(std), (cfg.max_text_len, cfg.width))
-        self.blocks = [Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)]
+        self.blocks = [Block(cfg.width, cfg.heads, cfg.mlp_ratio, cfg.bf16) for _ in range(cfg.layers)]
         self.ln_f = nn.LayerNorm()
         if cfg.num_embed:
             self.num_proj = self.param("num_proj", nn.initializers.zeros,

@@ -298,3 +298,50 @@ def test_median_pick_takes_the_middle_of_the_integers(tok):
         med(frames, texts, bias=bias[:, :2])
     with pytest.raises(ValueError, match="unknown pick rule 'mode'"):
         Decoder(params, cfg, tok, pick="mode")
+
+
+def test_bf16_matmul_and_its_gradients_follow_float32():
+    """matmul_bf16's custom VJP gives the float32 product's value and both gradients to
+    bfloat16's precision (8 bits of mantissa: a relative error near 2**-8 per operand)."""
+    from model.vla import matmul_bf16
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((40, 24), np.float32))
+    w = jnp.asarray(rng.standard_normal((24, 16), np.float32))
+    g = jnp.asarray(rng.standard_normal((40, 16), np.float32))
+
+    def loss(f):
+        return lambda x, w: jnp.sum(f(x, w) * g)
+
+    exact = jax.grad(loss(lambda a, b: jnp.dot(a, b, precision="highest")), argnums=(0, 1))(x, w)
+    got = jax.grad(loss(matmul_bf16), argnums=(0, 1))(x, w)
+    for e, a in zip(exact, got, strict=True):
+        assert a.dtype == jnp.float32
+        np.testing.assert_allclose(a, e, rtol=0.05, atol=0.05 * float(jnp.abs(e).max()))
+        assert not np.array_equal(a, e)  # it did multiply in bfloat16
+    np.testing.assert_allclose(matmul_bf16(x, w), x @ w, atol=0.1)
+
+
+def test_bf16_model_shares_parameters_and_decodes_like_float32(tok):
+    """matmul_dtype changes how the Dense layers multiply, not the parameters: the same init, and
+    the same greedy answers from the same (noisy) parameters on most rows."""
+    from model.vla import init_params
+
+    cfg = preset("tiny", vocab_size=len(tok))
+    cb = cfg.replace(matmul_dtype="bfloat16")
+    a, b = init_params(cfg), init_params(cb)
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                                    jax.tree_util.tree_leaves(b), strict=True))
+    params = noisy_params(cfg)
+    rng = np.random.default_rng(0)
+    texts = [prompts.action_prompt("push the red moon to the blue cube"), prompts.instruction_prompt()] * 4
+    frames = jnp.asarray(rng.integers(0, 256, (8, 2, 96, 128, 3), dtype=np.uint8))
+    prompt, lens, is_action = encode_prompts(tok, texts, 28)
+    steps = 6
+    allowed = jnp.asarray(allowed_tokens(tok, answer_slots(tok, cfg), steps))
+    out = [np.asarray(greedy(params, c, allowed, frames, jnp.asarray(prompt), jnp.asarray(lens),
+                             jnp.asarray(is_action), steps)) for c in (cfg, cb)]
+    assert (out[0] == out[1]).mean() >= 0.8
+    with pytest.raises(ValueError, match="matmul_dtype"):
+        preset("tiny", matmul_dtype="float16")

@@ -94,6 +94,25 @@ def test_training_lowers_loss_and_writes_metrics(run, tok):
     assert devices.startswith(f"{len(jax.devices())} x ")  # for the curve's axis
 
 
+def test_bf16_matmuls_train_like_float32(run, tmp_path, tok):
+    """`--set matmul_dtype=bfloat16` trains the same parameters: the same 8 steps lower the loss,
+    to within 1% of the float32 run's, and the checkpoint reloads as bfloat16."""
+    cfg = preset("tiny", matmul_dtype="bfloat16")
+    res = train(cfg, TCFG, tmp_path / "bf16", _factory(), tok=tok, progress=False)
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
+    arrays = to_device(tok, res["cfg"], next(iter(FakeLoader(8, 99))), mesh)
+
+    def loss(p, c):
+        return float(jax.jit(lambda p, b: loss_fn(p, c, b)[0])(p, arrays))
+
+    f32 = run[1]
+    before = loss(init_params(res["cfg"], TCFG.seed), res["cfg"])
+    after, ref = loss(res["params"], res["cfg"]), loss(f32["params"], f32["cfg"])
+    assert after < before - 0.5
+    assert abs(after - ref) < 0.01 * ref, (after, ref)
+    assert ckpt_lib.load(tmp_path / "bf16")[1].matmul_dtype == "bfloat16"
+
+
 def test_killed_run_resumes_at_same_step_and_data(run, tmp_path, tok):
     _, straight = run
     out = tmp_path / "killed"
