@@ -186,6 +186,10 @@ def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str =
     return out
 
 
+def _mean(trees: list) -> dict:
+    return jax.tree_util.tree_map(lambda *xs: np.mean(np.stack(xs), 0, dtype=np.float32), *trees)
+
+
 def average(path: str | Path, steps: list[int]):
     """The mean of a run's parameters at `steps` (a "model soup" of one run's checkpoints)
     -> (params float32, cfg, tok). Why: measured on three draws of the shipped stage, the
@@ -194,14 +198,30 @@ def average(path: str | Path, steps: list[int]):
     if len(steps) < 2 or len(set(steps)) != len(steps):
         raise CheckpointError(f"average: give two or more distinct steps, got {steps}")
     loaded = [load(path, step) for step in steps]
-    trees = [params for params, _, _ in loaded]
-    mean = jax.tree_util.tree_map(lambda *xs: np.mean(np.stack(xs), 0, dtype=np.float32), *trees)
-    return mean, loaded[0][1], loaded[0][2]
+    return _mean([params for params, _, _ in loaded]), loaded[0][1], loaded[0][2]
+
+
+def soup(paths: list[str | Path]):
+    """The mean of several runs' (or exports') parameters, each at its latest step: a uniform
+    model soup (Wortsman et al. 2022) of runs fine-tuned from one init -> (params float32, cfg,
+    tok). They must share the model config and the tokenizer. Why: two data orders of one
+    3,000-step stage from the shipped policy scored 65.3 and 55.5%, and their mean 68.5%
+    (README, "Which states hold the shipped figure?")."""
+    if len(paths) < 2 or len({str(Path(p).resolve()) for p in paths}) != len(paths):
+        raise CheckpointError(f"soup: give two or more distinct runs or exports, got {[str(p) for p in paths]}")
+    loaded = [load(p) for p in paths]
+    _, cfg, tok = loaded[0]
+    for p, (_, c, t) in zip(paths[1:], loaded[1:], strict=True):
+        if c != cfg:
+            raise CheckpointError(f"soup: {p} has another model config than {paths[0]}")
+        if t.pieces != tok.pieces:
+            raise CheckpointError(f"soup: {p} has another tokenizer than {paths[0]}")
+    return _mean([params for params, _, _ in loaded]), cfg, tok
 
 
 def main(argv: list[str] | None = None) -> int:
-    """python -m model.checkpoint RUN OUT [--dtype float16] [--step N | --average N,M,...]:
-    export a run for shipping."""
+    """python -m model.checkpoint RUN OUT [--dtype float16] [--step N | --average N,M,... |
+    --soup OTHER [OTHER ...]]: export a run for shipping."""
     ap = argparse.ArgumentParser(prog="python -m model.checkpoint",
                                  description="export a training run as a compact policy folder")
     ap.add_argument("run", help="run folder (langtable train --out)")
@@ -210,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
     which.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     which.add_argument("--average", default=None, metavar="N,M,...",
                        help="export the mean of the parameters at these steps (kept checkpoints)")
+    which.add_argument("--soup", nargs="+", default=None, metavar="OTHER",
+                       help="export the mean of RUN's and these runs' or exports' parameters, each "
+                            "at its latest step (runs fine-tuned from one init, same config)")
     ap.add_argument("--dtype", default="float16", choices=("float16", "float32"))
     args = ap.parse_args(argv)
     try:
@@ -219,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
             except ValueError:
                 raise CheckpointError(f"--average takes a comma list of steps, got {args.average!r}") from None
             params, cfg, tok = average(args.run, steps)
+        elif args.soup is not None:
+            params, cfg, tok = soup([args.run, *args.soup])
         else:
             params, cfg, tok = load(args.run, args.step)
     except CheckpointError as e:
@@ -228,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     extra = {"train": conf.get("train"), "source": str(args.run)}
     if args.average is not None:
         extra["averaged_steps"] = steps
+    if args.soup is not None:
+        extra["soup"] = [str(args.run), *args.soup]
     out = export(params, cfg, tok, args.out, args.dtype, extra=extra)
     size = (out / "params.msgpack").stat().st_size
     print(f"exported {args.run} -> {out} ({args.dtype}, {size / 1e6:.2f} MB of parameters)")

@@ -502,6 +502,29 @@ def test_export_average_of_checkpoints(run, tmp_path):
     assert not any((tmp_path / f"bad{b}").exists() for b in ("4", "4,4", "4,x", "4,5"))
 
 
+def test_soup_of_runs_and_exports(run, tmp_path, tok):
+    """--soup: the mean of several runs' or exports' latest parameters; a soup of checkpoints
+    with another model config or tokenizer is refused with the path named, and nothing is written."""
+    out, res = run
+    p4, cfg, _ = ckpt_lib.load(out, 4)
+    ckpt_lib.export(p4, cfg, tok, tmp_path / "at4", dtype="float32")
+    assert ckpt_lib.main([str(out), str(tmp_path / "soup"), "--soup", str(tmp_path / "at4"),
+                          "--dtype", "float32"]) == 0
+    soup, _, _ = ckpt_lib.load(tmp_path / "soup")
+    for a, b, m in zip(*(jax.tree_util.tree_leaves(t) for t in (res["params"], p4, soup)), strict=True):
+        np.testing.assert_allclose(m, (np.asarray(a) + np.asarray(b)) / 2, rtol=1e-6, atol=1e-7)
+    assert json.loads((tmp_path / "soup" / "config.json").read_text())["soup"] == [str(out), str(tmp_path / "at4")]
+    ckpt_lib.export(p4, dataclasses.replace(cfg, execute=1, chunk=2), tok, tmp_path / "other_cfg")
+    ckpt_lib.export(p4, cfg, Tokenizer([*tok.pieces[:-2], tok.pieces[-1], tok.pieces[-2]]), tmp_path / "other_tok")
+    for bad, why in (("other_cfg", "another model config"), ("other_tok", "another tokenizer")):
+        with pytest.raises(ckpt_lib.CheckpointError, match=f"{bad}.*{why}"):
+            ckpt_lib.soup([out, tmp_path / bad])
+        assert ckpt_lib.main([str(out), str(tmp_path / f"s_{bad}"), "--soup", str(tmp_path / bad)]) == 1
+        assert not (tmp_path / f"s_{bad}").exists()
+    with pytest.raises(ckpt_lib.CheckpointError, match="two or more distinct"):
+        ckpt_lib.soup([out, out])
+
+
 def test_ema_is_the_runs_parameters_and_resumes_exactly(run, tmp_path, tok):
     from model.train import ema_decay, ema_update
 
