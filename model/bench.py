@@ -247,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(e))
     child = ["--config", args.config, "--iters", str(args.iters), *sum((["--set", x] for x in args.set), [])]
     if args.part == "ceiling":
-        print(json.dumps({"ceiling": matmul_ceiling(), "ceiling_bf16": matmul_ceiling(dtype=jnp.bfloat16)}))
+        bf16 = {"ceiling_bf16": matmul_ceiling(dtype=jnp.bfloat16)} if cfg.bf16 else {}
+        print(json.dumps({"ceiling": matmul_ceiling(), **bf16}))
         return 0
     if args.part == "latency":
         print(json.dumps(bench_latency(cfg, tok, args.iters)))

@@ -204,9 +204,10 @@ def average(path: str | Path, steps: list[int]):
 def soup(paths: list[str | Path]):
     """The mean of several runs' (or exports') parameters, each at its latest step: a uniform
     model soup (Wortsman et al. 2022) of runs fine-tuned from one init -> (params float32, cfg,
-    tok). They must share the model config and the tokenizer. Why: two data orders of one
-    3,000-step stage from the shipped policy scored 65.3 and 55.5%, and their mean 68.5%
-    (README, "Which states hold the shipped figure?")."""
+    tok). They must share the model config (matmul_dtype included) and the tokenizer. Why: two
+    data orders of one 3,000-step stage from stage 11 scored 65.3 and 55.5%, and their mean
+    68.5%; four, 55.5-65.3% alone and 69.8% as a soup, which is stage 12 (README, "Which states
+    hold the shipped figure?")."""
     if len(paths) < 2 or len({str(Path(p).resolve()) for p in paths}) != len(paths):
         raise CheckpointError(f"soup: give two or more distinct runs or exports, got {[str(p) for p in paths]}")
     loaded = [load(p) for p in paths]

@@ -88,7 +88,7 @@ class VLAConfig:
     # starts at zero, so a run started from a checkpoint without it begins where that one was.
     num_embed: bool = False
     # "bfloat16": every Dense multiplies in bfloat16 with float32 accumulation (matmul_bf16);
-    # parameters, LayerNorms, attention, softmax and the loss stay float32. On this project's
+    # parameters, LayerNorms, attention, softmax, the tied output logits and the loss stay float32. On this project's
     # 2-core Xeon it is slower than float32 at `small`'s shapes (README, Speed); it is meant
     # for wider models and GPUs. Checkpoints store float32 parameters either way.
     matmul_dtype: str = "float32"
@@ -231,9 +231,10 @@ class Dense(nn.Dense):
     def __call__(self, x):
         rows = x.reshape(-1, x.shape[-1])
         if self.bf16:
-            kernel = self.param("kernel", self.kernel_init, (rows.shape[-1], self.features))
-            bias = self.param("bias", self.bias_init, (self.features,))
-            y = matmul_bf16(rows, kernel) + bias
+            kernel = self.param("kernel", self.kernel_init, (rows.shape[-1], self.features), self.param_dtype)
+            y = matmul_bf16(rows, kernel)
+            if self.use_bias:
+                y = y + self.param("bias", self.bias_init, (self.features,), self.param_dtype)
         else:
             y = super().__call__(rows)
         return y.reshape(*x.shape[:-1], self.features)

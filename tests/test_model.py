@@ -318,13 +318,20 @@ def test_bf16_matmul_and_its_gradients_follow_float32():
     for e, a in zip(exact, got, strict=True):
         assert a.dtype == jnp.float32
         np.testing.assert_allclose(a, e, rtol=0.05, atol=0.05 * float(jnp.abs(e).max()))
-        assert not np.array_equal(a, e)  # it did multiply in bfloat16
+    # the backward multiplies in bfloat16 too: its products are exactly the bfloat16 ones,
+    # the cotangent cast as well (JAX's own gradient would multiply it in float32)
+    bf = jnp.bfloat16
+    want = (jnp.dot(g.astype(bf), w.astype(bf).T, preferred_element_type=jnp.float32),
+            jnp.dot(x.astype(bf).T, g.astype(bf), preferred_element_type=jnp.float32))
+    for w_, a in zip(want, got, strict=True):
+        np.testing.assert_array_equal(a, w_)
     np.testing.assert_allclose(matmul_bf16(x, w), x @ w, atol=0.1)
 
 
 def test_bf16_model_shares_parameters_and_decodes_like_float32(tok):
-    """matmul_dtype changes how the Dense layers multiply, not the parameters: the same init, and
-    the same greedy answers from the same (noisy) parameters on most rows."""
+    """matmul_dtype changes how the Dense layers multiply, not the parameters: the same init,
+    logits that differ a little (every Dense of the image encoder and the blocks is in bfloat16),
+    and mostly the same greedy tokens from the same (noisy) parameters."""
     from model.vla import init_params
 
     cfg = preset("tiny", vocab_size=len(tok))
@@ -343,5 +350,16 @@ def test_bf16_model_shares_parameters_and_decodes_like_float32(tok):
     out = [np.asarray(greedy(params, c, allowed, frames, jnp.asarray(prompt), jnp.asarray(lens),
                              jnp.asarray(is_action), steps)) for c in (cfg, cb)]
     assert (out[0] == out[1]).mean() >= 0.8
+    from model.vla import VLA
+
+    args = (frames, jnp.asarray(rng.integers(0, len(tok), (8, 20)), jnp.int32),
+            jnp.tile(jnp.arange(20), (8, 1)), jnp.zeros((8, 20), bool), jnp.ones((8, 20), bool))
+    logits = [np.asarray(VLA(c).apply({"params": params}, *args)) for c in (cfg, cb)]
+    assert not np.array_equal(*logits)  # the bfloat16 path ran
+    np.testing.assert_allclose(*logits, atol=0.05 * float(np.abs(logits[0]).max()))
+    from model.vla import ImageEncoder  # the flag reaches the image encoder, not only the blocks
+
+    enc = [np.asarray(ImageEncoder(c).apply({"params": params["image"]}, frames)) for c in (cfg, cb)]
+    assert not np.array_equal(*enc)
     with pytest.raises(ValueError, match="matmul_dtype"):
         preset("tiny", matmul_dtype="float16")

@@ -110,6 +110,8 @@ def test_bf16_matmuls_train_like_float32(run, tmp_path, tok):
     after, ref = loss(res["params"], res["cfg"]), loss(f32["params"], f32["cfg"])
     assert after < before - 0.5
     assert abs(after - ref) < 0.01 * ref, (after, ref)
+    assert not all(np.array_equal(a, b) for a, b in zip(_leaves(res["params"]), _leaves(f32["params"]),
+                                                        strict=True))  # it trained in bfloat16
     assert ckpt_lib.load(tmp_path / "bf16")[1].matmul_dtype == "bfloat16"
 
 
