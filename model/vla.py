@@ -88,9 +88,10 @@ class VLAConfig:
     # starts at zero, so a run started from a checkpoint without it begins where that one was.
     num_embed: bool = False
     # "bfloat16": every Dense multiplies in bfloat16 with float32 accumulation (matmul_bf16);
-    # parameters, LayerNorms, attention, softmax, the tied output logits and the loss stay float32. On this project's
-    # 2-core Xeon it is slower than float32 at `small`'s shapes (README, Speed); it is meant
-    # for wider models and GPUs. Checkpoints store float32 parameters either way.
+    # parameters, LayerNorms, attention, softmax, the tied output logits and the loss stay
+    # float32. On this project's 2-core Xeon it is slower than float32 at `small`'s shapes
+    # (README, Speed); it is meant for wider models and GPUs. Checkpoints store float32
+    # parameters either way.
     matmul_dtype: str = "float32"
 
     def __post_init__(self):
@@ -202,7 +203,7 @@ def matmul_bf16(x: jnp.ndarray, w: jnp.ndarray) -> jnp.ndarray:
     A custom VJP so that the backward pass multiplies in bfloat16 too: JAX's own transpose of
     this dot casts the bfloat16 operands back to float32 and multiplies the float32 cotangent
     in float32 (seen in the compiled gradient)."""
-    return jnp.dot(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+    return _matmul_bf16_fwd(x, w)[0]
 
 
 def _matmul_bf16_fwd(x, w):

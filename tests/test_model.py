@@ -20,7 +20,17 @@ from model.decode import (
 )
 from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, UNK_ID, Tokenizer
 from model.train import encode_examples
-from model.vla import VLAConfig, attention_mask, flops, preset, train_mflop
+from model.vla import (
+    VLA,
+    ImageEncoder,
+    VLAConfig,
+    attention_mask,
+    flops,
+    init_params,
+    matmul_bf16,
+    preset,
+    train_mflop,
+)
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +156,6 @@ def test_cached_decode_equals_uncached(tok, variant):
 
 
 def test_fused_frames_one_token_set_that_sees_both_frames(tok):
-    from model.vla import ImageEncoder
     split, fused = (preset("tiny", vocab_size=len(tok), fuse_frames=f) for f in (False, True))
     assert fused.image_tokens == split.image_tokens // 2 == split.tokens_per_frame
     assert flops(fused, 24) < flops(split, 24)
@@ -182,8 +191,6 @@ def _conv_stem(params, frames, cfg):
 def test_stem_is_its_strided_convolutions(tok, fuse, stem):
     """The space-to-depth matmuls compute the non-overlapping convolutions the docstring
     names, over the fused image's frame-major channels or over each frame."""
-    from model.vla import ImageEncoder
-
     cfg = preset("tiny", vocab_size=len(tok), fuse_frames=fuse, stem=stem,
                  conv_channels=(8, 12), patch=32)
     frames = np.random.default_rng(1).integers(0, 256, (3, 2, 96, 128, 3), dtype=np.uint8)
@@ -303,8 +310,6 @@ def test_median_pick_takes_the_middle_of_the_integers(tok):
 def test_bf16_matmul_and_its_gradients_follow_float32():
     """matmul_bf16's custom VJP gives the float32 product's value and both gradients to
     bfloat16's precision (8 bits of mantissa: a relative error near 2**-8 per operand)."""
-    from model.vla import matmul_bf16
-
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.standard_normal((40, 24), np.float32))
     w = jnp.asarray(rng.standard_normal((24, 16), np.float32))
@@ -332,8 +337,6 @@ def test_bf16_model_shares_parameters_and_decodes_like_float32(tok):
     """matmul_dtype changes how the Dense layers multiply, not the parameters: the same init,
     logits that differ a little (every Dense of the image encoder and the blocks is in bfloat16),
     and mostly the same greedy tokens from the same (noisy) parameters."""
-    from model.vla import init_params
-
     cfg = preset("tiny", vocab_size=len(tok))
     cb = cfg.replace(matmul_dtype="bfloat16")
     a, b = init_params(cfg), init_params(cb)
@@ -350,15 +353,12 @@ def test_bf16_model_shares_parameters_and_decodes_like_float32(tok):
     out = [np.asarray(greedy(params, c, allowed, frames, jnp.asarray(prompt), jnp.asarray(lens),
                              jnp.asarray(is_action), steps)) for c in (cfg, cb)]
     assert (out[0] == out[1]).mean() >= 0.8
-    from model.vla import VLA
-
     args = (frames, jnp.asarray(rng.integers(0, len(tok), (8, 20)), jnp.int32),
             jnp.tile(jnp.arange(20), (8, 1)), jnp.zeros((8, 20), bool), jnp.ones((8, 20), bool))
     logits = [np.asarray(VLA(c).apply({"params": params}, *args)) for c in (cfg, cb)]
     assert not np.array_equal(*logits)  # the bfloat16 path ran
     np.testing.assert_allclose(*logits, atol=0.05 * float(np.abs(logits[0]).max()))
-    from model.vla import ImageEncoder  # the flag reaches the image encoder, not only the blocks
-
+    # the flag reaches the image encoder, not only the blocks
     enc = [np.asarray(ImageEncoder(c).apply({"params": params["image"]}, frames)) for c in (cfg, cb)]
     assert not np.array_equal(*enc)
     with pytest.raises(ValueError, match="matmul_dtype"):
