@@ -246,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stick", type=float, default=0.0, metavar="NATS",
                    help="checkpoint policies: subtract NATS per bin of distance from the env's last "
                         "executed action from the first action's logits (hysteresis; 0: off)")
+    p.add_argument("--ensemble", nargs="+", default=None, metavar="OTHER",
+                   help="checkpoint policies: more runs or exports (same config and tokenizer); each "
+                        "action is decoded from the mean of all members' distributions")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -270,8 +273,10 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
 
         if args.pick not in PICKS:
             raise ValueError(f"unknown --pick {args.pick!r}: expected one of {PICKS}")
-    elif args.pick != "argmax" or args.stick:
-        raise ValueError(f"--pick and --stick apply to checkpoint policies, not {args.policy!r}")
+        for other in args.ensemble or []:
+            check_checkpoint(other)
+    elif args.pick != "argmax" or args.stick or args.ensemble:
+        raise ValueError(f"--pick, --stick and --ensemble apply to checkpoint policies, not {args.policy!r}")
     if not (math.isfinite(args.stick) and args.stick >= 0):
         raise ValueError(f"--stick must be finite and >= 0, got {args.stick}")
     return families, split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)
@@ -285,6 +290,7 @@ def policy_kwargs(args: argparse.Namespace) -> dict:
     kw = {} if args.execute is None else {"execute": args.execute}
     kw = {**kw, "pick": args.pick} if args.pick != "argmax" else kw
     kw = {**kw, "stick": args.stick} if args.stick else kw
+    kw = {**kw, "ensemble": list(args.ensemble)} if args.ensemble else kw
     return {**kw, "true_plan": True} if args.true_plan else kw
 
 

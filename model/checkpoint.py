@@ -201,6 +201,22 @@ def average(path: str | Path, steps: list[int]):
     return _mean([params for params, _, _ in loaded]), loaded[0][1], loaded[0][2]
 
 
+def _load_alike(paths: list[str | Path], what: str) -> list:
+    """load() each of two or more distinct runs or exports, each at its latest step; they must
+    share the model config (matmul_dtype included) and the tokenizer. what names the caller
+    in the errors."""
+    if len(paths) < 2 or len({str(Path(p).resolve()) for p in paths}) != len(paths):
+        raise CheckpointError(f"{what}: give two or more distinct runs or exports, got {[str(p) for p in paths]}")
+    loaded = [load(p) for p in paths]
+    _, cfg, tok = loaded[0]
+    for p, (_, c, t) in zip(paths[1:], loaded[1:], strict=True):
+        if c != cfg:
+            raise CheckpointError(f"{what}: {p} has another model config than {paths[0]}")
+        if t.pieces != tok.pieces:
+            raise CheckpointError(f"{what}: {p} has another tokenizer than {paths[0]}")
+    return loaded
+
+
 def soup(paths: list[str | Path]):
     """The mean of several runs' (or exports') parameters, each at its latest step: a uniform
     model soup (Wortsman et al. 2022) of runs fine-tuned from one init -> (params float32, cfg,
@@ -208,16 +224,18 @@ def soup(paths: list[str | Path]):
     data orders of one 3,000-step stage from stage 11 scored 65.3 and 55.5%, and their mean
     68.5%; four, 55.5-65.3% alone and 69.8% as a soup, which is stage 12 (README, "Which states
     hold the shipped figure?")."""
-    if len(paths) < 2 or len({str(Path(p).resolve()) for p in paths}) != len(paths):
-        raise CheckpointError(f"soup: give two or more distinct runs or exports, got {[str(p) for p in paths]}")
-    loaded = [load(p) for p in paths]
-    _, cfg, tok = loaded[0]
-    for p, (_, c, t) in zip(paths[1:], loaded[1:], strict=True):
-        if c != cfg:
-            raise CheckpointError(f"soup: {p} has another model config than {paths[0]}")
-        if t.pieces != tok.pieces:
-            raise CheckpointError(f"soup: {p} has another tokenizer than {paths[0]}")
-    return _mean([params for params, _, _ in loaded]), cfg, tok
+    loaded = _load_alike(paths, "soup")
+    return _mean([params for params, _, _ in loaded]), loaded[0][1], loaded[0][2]
+
+
+def ensemble(paths: list[str | Path]):
+    """Several runs' (or exports') parameters stacked on a new leading axis, for decoding from
+    the mean of their distributions (model.decode.greedy's ensemble) -> (params float32 (E,
+    ...), cfg, tok); the same checks as `soup`. Unlike a soup, the members need not share an
+    init, and a decode costs E forward passes."""
+    loaded = _load_alike(paths, "ensemble")
+    stacked = jax.tree_util.tree_map(lambda *xs: np.stack(xs).astype(np.float32), *[p for p, _, _ in loaded])
+    return stacked, loaded[0][1], loaded[0][2]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -119,9 +119,21 @@ def _prefix(prompt, lens):
     return tokens, pos, mask_ar, valid
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "steps"))
+def _mixture(apply, in_axes):
+    """apply(params, *args) -> (logits (B, V), caches), vmapped over an ensemble's stacked
+    params (E, ...) and its caches (in_axes: 0 for those, None for shared arguments) -> (log of
+    the mean of the E members' probabilities, caches (E, ...)). A mixture, not a product: a
+    member that is sure cannot veto the others."""
+    def mixed(*args):
+        logits, caches = jax.vmap(apply, in_axes=in_axes)(*args)
+        e = logits.shape[0]
+        return jax.nn.logsumexp(jax.nn.log_softmax(logits, axis=-1), axis=0) - jnp.log(e), caches
+    return mixed
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "steps", "ensemble"))
 def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int, forced=None,
-           order=None, bias=None):
+           order=None, bias=None, ensemble: bool = False):
     """KV-cached decode -> int32 (B, steps) tokens (<pad> after <eos>).
 
     frames uint8 (B, F, H, W, 3); prompt int32 (B, P); lens (B,); is_action bool (B,);
@@ -129,14 +141,24 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
     to emit instead of choosing (a teacher-forced answer prefix), -1 where the model chooses;
     order (>=steps, K) from `ordinal_table` for the median rule, None for argmax; bias float32
     (B, steps, V) or None: added to step t's logits before choosing (the policy's `stick`).
+    ensemble: params is E models' params stacked on a leading axis (`stack_params`), and each
+    token is chosen from the mean of their distributions (`_mixture`).
     """
     model = VLA(cfg)
     b = prompt.shape[0]
     forced = jnp.full((b, steps), -1, jnp.int32) if forced is None else forced
     tokens, pos, mask_ar, valid = _prefix(prompt, lens)
     s0 = cfg.image_tokens + tokens.shape[1]
-    logits, caches = model.apply({"params": params}, frames, tokens, pos, mask_ar, valid,
-                                 s0 + steps, method=VLA.prefill)
+
+    def prefill(p):
+        return model.apply({"params": p}, frames, tokens, pos, mask_ar, valid, s0 + steps, method=VLA.prefill)
+
+    def step(p, caches, tok, lens_t, key_valid, i):
+        return model.apply({"params": p}, tok, lens_t, caches, key_valid, i, method=VLA.step)
+
+    if ensemble:
+        prefill, step = _mixture(prefill, 0), _mixture(step, (0, 0, None, None, None, None))
+    logits, caches = prefill(params)
     key_valid = jnp.concatenate([jnp.ones((b, cfg.image_tokens), bool), valid,
                                  jnp.zeros((b, steps), bool)], axis=1)
     row = (lambda t: None) if order is None else (lambda t: order[t])
@@ -147,8 +169,7 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
     def body(t, carry):  # feed token t-1, pick token t
         out, caches, key_valid, done = carry
         key_valid = key_valid.at[:, s0 + t - 1].set(True)
-        logits, caches = model.apply({"params": params}, out[:, t - 1], lens + t, caches,
-                                     key_valid, s0 + t - 1, method=VLA.step)
+        logits, caches = step(params, caches, out[:, t - 1], lens + t, key_valid, s0 + t - 1)
         tok, done = _pick(logits, allowed[:, t], is_action, done, forced[:, t], row(t), add(t))
         return out.at[:, t].set(tok), caches, key_valid, done
 
@@ -163,9 +184,10 @@ def _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, t):
 
 
 def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int,
-                    forced=None, order=None, bias=None):
+                    forced=None, order=None, bias=None, ensemble: bool = False):
     """Reference decode without a cache: the full forward pass at every step, over the
-    sequence [prompt padded; <bos>; generated so far; not-yet-valid slots]."""
+    sequence [prompt padded; <bos>; generated so far; not-yet-valid slots]. An ensemble's
+    members run one by one, their probabilities averaged here."""
     b, p = prompt.shape
     tokens, pos, mask_ar, valid = _prefix(jnp.asarray(prompt), jnp.asarray(lens))
     grow = jnp.zeros((b, steps), jnp.int32)
@@ -177,7 +199,14 @@ def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_ac
     forced = jnp.full((b, steps), -1, jnp.int32) if forced is None else jnp.asarray(forced)
     out = []
     for t in range(steps):
-        logits = _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, p + t)
+        if ensemble:
+            members = [jax.tree_util.tree_map(lambda x, i=i: x[i], params)
+                       for i in range(jax.tree_util.tree_leaves(params)[0].shape[0])]
+            probs = [jax.nn.softmax(_full_logits(m, cfg, frames, tokens, pos, mask_ar, valid, p + t), axis=-1)
+                     for m in members]
+            logits = jnp.log(sum(probs) / len(probs))
+        else:
+            logits = _full_logits(params, cfg, frames, tokens, pos, mask_ar, valid, p + t)
         tok, done = _pick(logits, allowed[:, t], jnp.asarray(is_action), done, forced[:, t],
                           None if order is None else jnp.asarray(order)[t],
                           None if bias is None else jnp.asarray(bias)[:, t])
@@ -192,10 +221,11 @@ class Decoder:
     """Text in, text out: prompts (list[str]) + frames -> decoded answers (list[str])."""
 
     def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, max_new: int = 24,
-                 prompt_len: int | None = None, pick: str = "argmax"):
+                 prompt_len: int | None = None, pick: str = "argmax", ensemble: bool = False):
         if pick not in PICKS:
             raise ValueError(f"unknown pick rule {pick!r}: expected one of {PICKS}")
         self.params, self.cfg, self.tok, self.pick = params, cfg, tok, pick
+        self.ensemble = bool(ensemble)  # params stacked (E, ...): model.checkpoint.ensemble
         self.max_new = max_new
         self.prompt_len = prompt_len  # fixed padding avoids recompiling per batch
         slots = answer_slots(tok, cfg)
@@ -228,7 +258,8 @@ class Decoder:
         return np.asarray(greedy(self.params, self.cfg, self.allowed, jnp.asarray(frames),
                                  jnp.asarray(prompt), jnp.asarray(lens), jnp.asarray(is_action),
                                  steps, jnp.asarray(force), self.order,
-                                 None if bias is None else jnp.asarray(bias, jnp.float32)))
+                                 None if bias is None else jnp.asarray(bias, jnp.float32),
+                                 self.ensemble))
 
     def __call__(self, frames, texts: list[str], forced: list[str] | None = None,
                  bias: np.ndarray | None = None) -> list[str]:

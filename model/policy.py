@@ -37,7 +37,8 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
 
 class VLAPolicy:
     def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, prompt_len: int = PROMPT_LEN,
-                 true_plan: bool = False, pick: str = "argmax", stick: float = 0.0):
+                 true_plan: bool = False, pick: str = "argmax", stick: float = 0.0,
+                 ensemble: tuple[str, ...] = ()):
         if true_plan and not cfg.plan:
             raise ValueError("true_plan needs a checkpoint trained with a plan (VLAConfig.plan)")
         self.cfg, self.tok = cfg, tok
@@ -50,7 +51,10 @@ class VLAPolicy:
         if not (math.isfinite(stick) and stick >= 0):
             raise ValueError(f"stick must be finite and >= 0, got {stick}")
         self.stick = float(stick)
-        self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len, pick=pick)
+        # ensemble: the paths of the members after the first; params are then stacked (E, ...)
+        self.ensemble = tuple(str(p) for p in ensemble)
+        self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len, pick=pick,
+                               ensemble=bool(self.ensemble))
         self.answer_ints = self.decoder.ints  # integers in an action answer (plan + 2k)
         self.reset(1)
 
@@ -117,13 +121,18 @@ class VLAPolicy:
 
 
 def load_policy(path: str | Path, step: int | None = None, execute: int | None = None,
-                true_plan: bool = False, pick: str = "argmax", stick: float = 0.0) -> VLAPolicy:
+                true_plan: bool = False, pick: str = "argmax", stick: float = 0.0,
+                ensemble: list[str | Path] | tuple = ()) -> VLAPolicy:
     """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem.
     execute: actions of each decoded chunk to run before asking again (default: the
     checkpoint's; at most its chunk). true_plan: force the scene's true plan (a diagnostic).
     pick: "argmax" or "median", how each action integer is decoded (model.decode). stick: the
-    hysteresis bias, nats per bin away from the env's previous action (VLAPolicy)."""
-    params, cfg, tok = ckpt_lib.load(path, step)
+    hysteresis bias, nats per bin away from the env's previous action (VLAPolicy). ensemble:
+    more runs or exports (same config and tokenizer, each at its latest step; not with step):
+    each action is decoded from the mean of all the members' distributions."""
+    if ensemble and step is not None:
+        raise ValueError("an ensemble loads each member at its latest step: give no step")
+    params, cfg, tok = (ckpt_lib.ensemble([path, *ensemble]) if ensemble else ckpt_lib.load(path, step))
     if execute is not None:
         cfg = cfg.replace(execute=int(execute))  # VLAConfig checks 1 <= execute <= chunk
-    return VLAPolicy(params, cfg, tok, true_plan=true_plan, pick=pick, stick=stick)
+    return VLAPolicy(params, cfg, tok, true_plan=true_plan, pick=pick, stick=stick, ensemble=tuple(ensemble))

@@ -155,6 +155,33 @@ def test_cached_decode_equals_uncached(tok, variant):
     assert cached[0, ints] == EOS_ID and cached[0, ints + 1] == PAD_ID  # the integers, <eos>, then pads
 
 
+def test_ensemble_decode_is_the_mean_of_its_members_distributions(tok):
+    """An ensemble (params stacked on a leading axis) decodes from the mean of its members'
+    probabilities: cached equals the uncached reference, which averages member by member; an
+    ensemble of one model twice decodes as that model; two different members give a third answer
+    on some rows."""
+    cfg = preset("tiny", vocab_size=len(tok), chunk=2)
+    a, b = noisy_params(cfg), noisy_params(cfg, seed=1)
+    rng = np.random.default_rng(0)
+    texts = [prompts.action_prompt("push the red moon to the blue cube"), prompts.instruction_prompt()] * 4
+    frames = jnp.asarray(rng.integers(0, 256, (8, 2, 96, 128, 3), dtype=np.uint8))
+    prompt, lens, is_action = encode_prompts(tok, texts, 28)
+    steps = len(answer_slots(tok, cfg)) + 3
+    allowed = jnp.asarray(allowed_tokens(tok, answer_slots(tok, cfg), steps))
+    args = (cfg, allowed, frames, jnp.asarray(prompt), jnp.asarray(lens), jnp.asarray(is_action), steps)
+
+    def stack(*trees):
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+    one = {k: np.asarray(greedy(p, *args)) for k, p in (("a", a), ("b", b))}
+    twice = np.asarray(greedy(stack(a, a), *args, ensemble=True))
+    np.testing.assert_array_equal(twice, one["a"])
+    both = np.asarray(greedy(stack(a, b), *args, ensemble=True))
+    np.testing.assert_array_equal(both, np.asarray(greedy_uncached(stack(a, b), *args, ensemble=True)))
+    assert not np.array_equal(one["a"], one["b"])
+    assert (both != one["a"]).any() and (both != one["b"]).any()
+
+
 def test_fused_frames_one_token_set_that_sees_both_frames(tok):
     split, fused = (preset("tiny", vocab_size=len(tok), fuse_frames=f) for f in (False, True))
     assert fused.image_tokens == split.image_tokens // 2 == split.tokens_per_frame

@@ -525,6 +525,15 @@ def test_soup_of_runs_and_exports(run, tmp_path, tok):
         assert not (tmp_path / f"s_{bad}").exists()
     with pytest.raises(ckpt_lib.CheckpointError, match="two or more distinct"):
         ckpt_lib.soup([out, out])
+    # an ensemble stacks the same members on a leading axis, with the same refusals
+    stacked, _, _ = ckpt_lib.ensemble([out, tmp_path / "at4"])
+    for a, b, e in zip(*(jax.tree_util.tree_leaves(t) for t in (res["params"], p4, stacked)), strict=True):
+        np.testing.assert_allclose(e, np.stack([a, b]), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ckpt_lib.CheckpointError, match="ensemble: .*other_cfg.*another model config"):
+        ckpt_lib.ensemble([out, tmp_path / "other_cfg"])
+    from model.policy import load_policy
+    with pytest.raises(ValueError, match="latest step: give no step"):
+        load_policy(out, step=4, ensemble=[tmp_path / "at4"])
 
 
 def test_ema_is_the_runs_parameters_and_resumes_exactly(run, tmp_path, tok):
