@@ -659,10 +659,20 @@ def main(argv: list[str] | None = None) -> int:
                        eval_batches=args.eval_batches, ckpt_every=args.ckpt_every,
                        keep_every=args.keep_every, ema=args.ema, distill=args.distill,
                        distill_weight=args.distill_weight, weights=tuple(weights.items()))
+    from data import store
     from data.loader import CotrainLoader
 
+    data = args.data.split(",")
+    if not all(d.strip() for d in data):
+        ap.error(f"--data {args.data!r}: an empty dataset path (give DIR or DIR,DIR,...)")
+    for d in data:  # before the run folder is made: a typo must not leave a half-made run
+        try:
+            store.load_manifest(d)
+        except (FileNotFoundError, store.ManifestError) as e:
+            ap.error(f"--data: {e}")
+
     def make_loader(split: str, seed: int):
-        return CotrainLoader(args.data.split(","), weights, batch_size=tcfg.batch, seed=seed, split=split,
+        return CotrainLoader(data, weights, batch_size=tcfg.batch, seed=seed, split=split,
                              chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt, history=cfg.history,
                              plan=cfg.plan, scenes=bool(args.distill) and split == "train")
 
@@ -672,7 +682,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(jax.devices())} device(s)", file=sys.stderr)
     try:
         res = train(cfg, tcfg, args.out, make_loader, tok=tok, init_from=args.init_from,
-                    provenance={"data": args.data.split(","), "command": sys.argv})
+                    provenance={"data": data, "command": sys.argv})
     except NonFiniteLoss as e:
         print(f"langtable train: {e}", file=sys.stderr)
         return 1

@@ -568,3 +568,19 @@ def test_ema_is_the_runs_parameters_and_resumes_exactly(run, tmp_path, tok):
     with pytest.raises(ValueError, match="ema=0.9, not 0.0: an EMA run resumes only with"):
         train(preset("tiny"), dataclasses.replace(tcfg, ema=0.0, steps=10), tmp_path / "ema", _factory(),
               tok=tok, progress=False)
+
+
+@pytest.mark.parametrize("data, message", [(",{ds}", "an empty dataset path"),
+                                           ("no/such/data", "no dataset at no/such/data"),
+                                           ("{ds}", "has format None")])
+def test_train_cli_names_a_bad_data_path_before_making_the_run(tmp_path, capsys, data, message):
+    from model.train import main
+
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    (ds / "manifest.json").write_text("{}")  # not a dataset's manifest
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as e:
+        main(["--data", data.format(ds=ds), "--out", str(out), "--config", "tiny", "--cpu-devices", "1"])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not out.exists()
