@@ -201,7 +201,7 @@ def average(path: str | Path, steps: list[int]):
     return _mean([params for params, _, _ in loaded]), loaded[0][1], loaded[0][2]
 
 
-def _load_alike(paths: list[str | Path], what: str) -> list:
+def load_alike(paths: list[str | Path], what: str) -> list:
     """load() each of two or more distinct runs or exports, each at its latest step; they must
     share the model config (matmul_dtype included) and the tokenizer. what names the caller
     in the errors."""
@@ -224,7 +224,7 @@ def soup(paths: list[str | Path]):
     data orders of one 3,000-step stage from stage 11 scored 65.3 and 55.5%, and their mean
     68.5%; four, 55.5-65.3% alone and 69.8% as a soup, which is stage 12 (README, "Which states
     hold the shipped figure?")."""
-    loaded = _load_alike(paths, "soup")
+    loaded = load_alike(paths, "soup")
     return _mean([params for params, _, _ in loaded]), loaded[0][1], loaded[0][2]
 
 
@@ -233,14 +233,24 @@ def ensemble(paths: list[str | Path]):
     the mean of their distributions (model.decode.greedy's ensemble) -> (params float32 (E,
     ...), cfg, tok); the same checks as `soup`. Unlike a soup, the members need not share an
     init, and a decode costs E forward passes."""
-    loaded = _load_alike(paths, "ensemble")
+    loaded = load_alike(paths, "ensemble")
     stacked = jax.tree_util.tree_map(lambda *xs: np.stack(xs).astype(np.float32), *[p for p, _, _ in loaded])
     return stacked, loaded[0][1], loaded[0][2]
 
 
+def extrapolate(base, params, scale: float):
+    """base + scale * (params - base), leaf by leaf, float32: scale 1 gives params back, and
+    scale > 1 goes further along the move from base (for a soup: its runs' mean move)."""
+    if not np.isfinite(scale):
+        raise CheckpointError(f"extrapolate: scale must be finite, got {scale}")
+    return jax.tree_util.tree_map(
+        lambda b, p: (np.asarray(b, np.float32) + scale * (np.asarray(p, np.float32) - np.asarray(b, np.float32))),
+        base, params)
+
+
 def main(argv: list[str] | None = None) -> int:
     """python -m model.checkpoint RUN OUT [--dtype float16] [--step N | --average N,M,... |
-    --soup OTHER [OTHER ...]]: export a run for shipping."""
+    --soup OTHER [OTHER ...]] [--base INIT --scale A]: export a run for shipping."""
     ap = argparse.ArgumentParser(prog="python -m model.checkpoint",
                                  description="export a training run as a compact policy folder")
     ap.add_argument("run", help="run folder (langtable train --out)")
@@ -252,8 +262,14 @@ def main(argv: list[str] | None = None) -> int:
     which.add_argument("--soup", nargs="+", default=None, metavar="OTHER",
                        help="export the mean of RUN's and these runs' or exports' parameters, each "
                             "at its latest step (runs fine-tuned from one init, same config)")
+    ap.add_argument("--base", default=None, metavar="INIT",
+                    help="with --scale: the runs' common init; export INIT + SCALE x (result - INIT)")
+    ap.add_argument("--scale", type=float, default=None, metavar="A",
+                    help="with --base: how far along the move from INIT to go (1: the result itself)")
     ap.add_argument("--dtype", default="float16", choices=("float16", "float32"))
     args = ap.parse_args(argv)
+    if (args.base is None) != (args.scale is None):
+        ap.error("--base and --scale go together")
     try:
         if args.average is not None:
             try:
@@ -265,6 +281,11 @@ def main(argv: list[str] | None = None) -> int:
             params, cfg, tok = soup([args.run, *args.soup])
         else:
             params, cfg, tok = load(args.run, args.step)
+        if args.base is not None:
+            base, base_cfg, base_tok = load(args.base)
+            if base_cfg != cfg or base_tok.pieces != tok.pieces:
+                raise CheckpointError(f"--base {args.base} has another model config or tokenizer than {args.run}")
+            params = extrapolate(base, params, args.scale)
     except CheckpointError as e:
         print(f"export: {e}", file=sys.stderr)
         return 1
@@ -274,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
         extra["averaged_steps"] = steps
     if args.soup is not None:
         extra["soup"] = [str(args.run), *args.soup]
+    if args.base is not None:
+        extra["extrapolated"] = {"base": str(args.base), "scale": args.scale}
     out = export(params, cfg, tok, args.out, args.dtype, extra=extra)
     size = (out / "params.msgpack").stat().st_size
     print(f"exported {args.run} -> {out} ({args.dtype}, {size / 1e6:.2f} MB of parameters)")

@@ -584,3 +584,38 @@ def test_train_cli_names_a_bad_data_path_before_making_the_run(tmp_path, capsys,
         main(["--data", data.format(ds=ds), "--out", str(out), "--config", "tiny", "--cpu-devices", "1"])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_moves_and_extrapolated_soup(run, tmp_path, tok):
+    """model.moves measures each run's move from the init and the cosines between moves;
+    --base/--scale exports init + scale x (soup - init), and scale 1 is the soup itself."""
+    from model import moves
+
+    init = {"w": np.zeros(3, np.float32), "b": np.ones(1, np.float32)}
+    runs = [{"w": np.array([3.0, 0, 0], np.float32), "b": np.array([1.0 + 4], np.float32)},
+            {"w": np.array([0, 2.0, 0], np.float32), "b": np.ones(1, np.float32)}]
+    res = moves.moves(init, runs)
+    np.testing.assert_allclose(res["norms"], [5.0, 2.0])
+    np.testing.assert_allclose(res["cosines"], [[1, 0], [0, 1]], atol=1e-12)
+    with pytest.raises(ValueError, match="not moved"):
+        moves.moves(init, [init, runs[0]])
+
+    out, res_run = run
+    p4, cfg, _ = ckpt_lib.load(out, 4)
+    ckpt_lib.export(p4, cfg, tok, tmp_path / "at4", dtype="float32")
+    ckpt_lib.export(noisy_params(cfg), cfg, tok, tmp_path / "init", dtype="float32")
+    assert moves.main([str(tmp_path / "init"), str(out), str(tmp_path / "at4")]) == 0
+    for scale in (1.0, 2.0):
+        assert ckpt_lib.main([str(out), str(tmp_path / f"x{scale}"), "--soup", str(tmp_path / "at4"),
+                              "--base", str(tmp_path / "init"), "--scale", str(scale), "--dtype", "float32"]) == 0
+    init_p, _, _ = ckpt_lib.load(tmp_path / "init")
+    x1, _, _ = ckpt_lib.load(tmp_path / "x1.0")
+    x2, _, _ = ckpt_lib.load(tmp_path / "x2.0")
+    for a, b, i, s1, s2 in zip(*(jax.tree_util.tree_leaves(t) for t in (res_run["params"], p4, init_p, x1, x2)), strict=True):
+        soup = (np.asarray(a) + np.asarray(b)) / 2
+        np.testing.assert_allclose(s1, soup, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(s2, np.asarray(i) + 2 * (soup - np.asarray(i)), rtol=1e-5, atol=1e-5)
+    assert json.loads((tmp_path / "x2.0" / "config.json").read_text())["extrapolated"]["scale"] == 2.0
+    with pytest.raises(SystemExit):
+        ckpt_lib.main([str(out), str(tmp_path / "bad"), "--scale", "2"])
+    assert not (tmp_path / "bad").exists()
