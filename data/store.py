@@ -399,6 +399,8 @@ def load_manifest(root: str | Path) -> dict:
 
 
 def check_schema(manifest: dict, path: str | Path) -> None:
+    if not isinstance(manifest, dict):
+        raise ManifestError(f"manifest {path} is not a JSON object (got {type(manifest).__name__})")
     if manifest.get("format") != FORMAT or manifest.get("schema") != SCHEMA_VERSION:
         raise ManifestError(
             f"manifest {path} has format {manifest.get('format')!r} schema version "

@@ -137,6 +137,8 @@ def load_checkpoint_policy(path: str | Path, **kw) -> Policy:
     try:
         policy = load_policy(str(p), **kw)
     except Exception as e:  # any failure to read it means it is not a checkpoint we can use
+        if kw.get("ensemble"):  # the problem may be any member's: the message names which
+            raise ValueError(f"--ensemble of {str(p)!r} and {kw['ensemble']}: {type(e).__name__}: {e}") from e
         raise ValueError(f"not a checkpoint: {str(p)!r}: {type(e).__name__}: {e}") from e
     return policy
 
@@ -170,13 +172,20 @@ def policy_config(policy: Any, spec: str) -> dict:
     for k in ("pick", "stick", "ensemble"):  # model.policy.VLAPolicy: how its actions are decoded
         if hasattr(policy, k):
             res[k] = getattr(policy, k)
-    manifest = Path(spec) / "manifest.json"
-    if spec not in SPECS and manifest.is_file():  # an exported checkpoint names its params' hash
-        try:
-            res["manifest"] = json.loads(manifest.read_text())
-        except ValueError:
-            pass
+    if spec not in SPECS:  # an exported checkpoint names its params' hash; so does each member
+        res.update({k: v for k, v in (("manifest", _manifest(spec)),) if v is not None})
+        if getattr(policy, "ensemble", ()):
+            res["ensemble_manifests"] = [_manifest(m) for m in policy.ensemble]
     return res
+
+
+def _manifest(path: str) -> dict | None:
+    """An export folder's manifest.json (its params' sha256), or None (a run folder, unreadable)."""
+    manifest = Path(path) / "manifest.json"
+    try:
+        return json.loads(manifest.read_text()) if manifest.is_file() else None
+    except ValueError:
+        return None
 
 
 def _accepts_seeds(fn) -> bool:

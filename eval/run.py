@@ -275,6 +275,10 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
             raise ValueError(f"unknown --pick {args.pick!r}: expected one of {PICKS}")
         for other in args.ensemble or []:
             check_checkpoint(other)
+        members = [str(Path(m).resolve()) for m in [args.policy, *(args.ensemble or [])]]
+        if len(set(members)) != len(members):
+            raise ValueError(f"--ensemble: every member must be another checkpoint, got {args.policy} "
+                             f"and {' '.join(args.ensemble)}")
     elif args.pick != "argmax" or args.stick or args.ensemble:
         raise ValueError(f"--pick, --stick and --ensemble apply to checkpoint policies, not {args.policy!r}")
     if not (math.isfinite(args.stick) and args.stick >= 0):
@@ -371,14 +375,15 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         "episodes": episodes,
     }
     _write_json(out / "results.json", results)
-    title = (f"**{args.policy}**, split `{args.split}`, {args.blocks}, {args.episodes} episodes x "
+    name = args.policy + (f" + {len(args.ensemble)} more (ensemble)" if args.ensemble else "")
+    title = (f"**{name}**, split `{args.split}`, {args.blocks}, {args.episodes} episodes x "
              f"{args.seeds} seeds per family, max {args.max_steps} steps")
     table = (metrics.markdown_table(summary, title) + "\n\nHow the failures failed (eval/failures.py):\n\n"
              + failures.markdown_failures(failed))
     (out / "table.md").write_text(table + "\n")
     from eval.plot import plot_success
 
-    plot_success([results], out / "success.png", labels=[f"{args.policy} ({args.split})"])
+    plot_success([results], out / "success.png", labels=[f"{name} ({args.split})"])
     log(table)
     if stats.env_steps:
         log(f"\nthroughput: {stats.env_steps} env steps in {stats.wall_s:.1f} s = {stats.steps_per_s:.0f} "

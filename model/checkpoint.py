@@ -208,13 +208,24 @@ def load_alike(paths: list[str | Path], what: str) -> list:
     if len(paths) < 2 or len({str(Path(p).resolve()) for p in paths}) != len(paths):
         raise CheckpointError(f"{what}: give two or more distinct runs or exports, got {[str(p) for p in paths]}")
     loaded = [load(p) for p in paths]
-    _, cfg, tok = loaded[0]
     for p, (_, c, t) in zip(paths[1:], loaded[1:], strict=True):
-        if c != cfg:
-            raise CheckpointError(f"{what}: {p} has another model config than {paths[0]}")
-        if t.pieces != tok.pieces:
-            raise CheckpointError(f"{what}: {p} has another tokenizer than {paths[0]}")
+        check_alike(loaded[0][1], loaded[0][2], c, t, f"{what}: {p}", paths[0])
     return loaded
+
+
+def check_alike(cfg: VLAConfig, tok: Tokenizer, other_cfg: VLAConfig, other_tok: Tokenizer, who: str,
+                than: str | Path) -> None:
+    """CheckpointError "<who> has another model config / tokenizer than <than>" unless alike."""
+    if other_cfg != cfg:
+        raise CheckpointError(f"{who} has another model config than {than}")
+    if other_tok.pieces != tok.pieces:
+        raise CheckpointError(f"{who} has another tokenizer than {than}")
+
+
+def stack_params(trees: list):
+    """Parameter trees of one structure -> one tree of float32 leaves (E, ...): an ensemble's
+    params for model.decode.greedy(..., ensemble=True)."""
+    return jax.tree_util.tree_map(lambda *xs: np.stack(xs).astype(np.float32), *trees)
 
 
 def soup(paths: list[str | Path]):
@@ -234,8 +245,7 @@ def ensemble(paths: list[str | Path]):
     ...), cfg, tok); the same checks as `soup`. Unlike a soup, the members need not share an
     init, and a decode costs E forward passes."""
     loaded = load_alike(paths, "ensemble")
-    stacked = jax.tree_util.tree_map(lambda *xs: np.stack(xs).astype(np.float32), *[p for p, _, _ in loaded])
-    return stacked, loaded[0][1], loaded[0][2]
+    return stack_params([p for p, _, _ in loaded]), loaded[0][1], loaded[0][2]
 
 
 def extrapolate(base, params, scale: float):
@@ -270,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if (args.base is None) != (args.scale is None):
         ap.error("--base and --scale go together")
+    if args.scale is not None and not np.isfinite(args.scale):
+        ap.error(f"--scale must be finite, got {args.scale}")
     try:
         if args.average is not None:
             try:
@@ -283,8 +295,7 @@ def main(argv: list[str] | None = None) -> int:
             params, cfg, tok = load(args.run, args.step)
         if args.base is not None:
             base, base_cfg, base_tok = load(args.base)
-            if base_cfg != cfg or base_tok.pieces != tok.pieces:
-                raise CheckpointError(f"--base {args.base} has another model config or tokenizer than {args.run}")
+            check_alike(cfg, tok, base_cfg, base_tok, f"--base {args.base}", args.run)
             params = extrapolate(base, params, args.scale)
     except CheckpointError as e:
         print(f"export: {e}", file=sys.stderr)

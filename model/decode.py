@@ -141,7 +141,7 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
     to emit instead of choosing (a teacher-forced answer prefix), -1 where the model chooses;
     order (>=steps, K) from `ordinal_table` for the median rule, None for argmax; bias float32
     (B, steps, V) or None: added to step t's logits before choosing (the policy's `stick`).
-    ensemble: params is E models' params stacked on a leading axis (`stack_params`), and each
+    ensemble: params is E models' params stacked on a leading axis (model.checkpoint.stack_params), and each
     token is chosen from the mean of their distributions (`_mixture`).
     """
     model = VLA(cfg)
@@ -198,10 +198,10 @@ def greedy_uncached(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_ac
     done = jnp.zeros(b, bool)
     forced = jnp.full((b, steps), -1, jnp.int32) if forced is None else jnp.asarray(forced)
     out = []
+    members = ([jax.tree_util.tree_map(lambda x, i=i: x[i], params)
+                for i in range(jax.tree_util.tree_leaves(params)[0].shape[0])] if ensemble else [])
     for t in range(steps):
         if ensemble:
-            members = [jax.tree_util.tree_map(lambda x, i=i: x[i], params)
-                       for i in range(jax.tree_util.tree_leaves(params)[0].shape[0])]
             probs = [jax.nn.softmax(_full_logits(m, cfg, frames, tokens, pos, mask_ar, valid, p + t), axis=-1)
                      for m in members]
             logits = jnp.log(sum(probs) / len(probs))

@@ -26,14 +26,15 @@ def flat(params) -> np.ndarray:
     return np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree_util.tree_leaves(params)])
 
 
-def moves(init, runs: list) -> dict:
-    """init: a parameter tree; runs: trees of the same structure -> {"init_norm": float,
-    "norms": [per run], "cosines": n x n list}, all of the moves run - init."""
+def moves(init, runs: list, names: list[str] | None = None) -> dict:
+    """init: a parameter tree; runs: trees of the same structure (names: theirs, for errors)
+    -> {"init_norm": float, "norms": [per run], "cosines": n x n list}, all of the moves run - init."""
     base = flat(init)
     d = np.stack([flat(r) - base for r in runs])
     norms = np.linalg.norm(d, axis=1)
     if not norms.all():
-        raise ValueError(f"run {int(np.argmin(norms))} has not moved from the init: no direction to compare")
+        i = int(np.argmin(norms))
+        raise ValueError(f"{names[i] if names else f'run {i}'} has not moved from the init: no direction to compare")
     cos = (d @ d.T) / np.outer(norms, norms)
     return {"init_norm": float(np.linalg.norm(base)), "norms": norms.tolist(), "cosines": cos.tolist()}
 
@@ -46,10 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     if len(args.runs) < 2:
         ap.error("give two or more runs to compare")
     try:
-        loaded = ckpt_lib.load_alike([args.init, *args.runs], "moves")
-        res = moves(loaded[0][0], [p for p, _, _ in loaded[1:]])
+        loaded = ckpt_lib.load_alike([args.init, *args.runs], "model.moves")
+        res = moves(loaded[0][0], [p for p, _, _ in loaded[1:]], args.runs)
     except (ckpt_lib.CheckpointError, ValueError) as e:
-        print(f"moves: {e}", file=sys.stderr)
+        print(e, file=sys.stderr)
         return 1
     print(f"init norm {res['init_norm']:.3f}")
     for path, n in zip(args.runs, res["norms"], strict=True):

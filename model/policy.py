@@ -51,8 +51,13 @@ class VLAPolicy:
         if not (math.isfinite(stick) and stick >= 0):
             raise ValueError(f"stick must be finite and >= 0, got {stick}")
         self.stick = float(stick)
-        # ensemble: the paths of the members after the first; params are then stacked (E, ...)
+        # ensemble: the paths of the members after the first, and then params must be all the
+        # members' stacked on a leading axis (E, ...; model.checkpoint.ensemble builds both)
         self.ensemble = tuple(str(p) for p in ensemble)
+        lead = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree_util.tree_leaves(params)}
+        if self.ensemble and lead != {len(self.ensemble) + 1}:
+            raise ValueError(f"an ensemble of {len(self.ensemble) + 1} needs params stacked on a leading "
+                             f"axis of that size (model.checkpoint.ensemble); got leading sizes {sorted(lead, key=str)}")
         self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len, pick=pick,
                                ensemble=bool(self.ensemble))
         self.answer_ints = self.decoder.ints  # integers in an action answer (plan + 2k)
@@ -123,7 +128,8 @@ class VLAPolicy:
 def load_policy(path: str | Path, step: int | None = None, execute: int | None = None,
                 true_plan: bool = False, pick: str = "argmax", stick: float = 0.0,
                 ensemble: list[str | Path] | tuple = ()) -> VLAPolicy:
-    """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem.
+    """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem
+    (ValueError for a bad option).
     execute: actions of each decoded chunk to run before asking again (default: the
     checkpoint's; at most its chunk). true_plan: force the scene's true plan (a diagnostic).
     pick: "argmax" or "median", how each action integer is decoded (model.decode). stick: the

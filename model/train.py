@@ -662,8 +662,8 @@ def main(argv: list[str] | None = None) -> int:
     from data import store
     from data.loader import CotrainLoader
 
-    data = args.data.split(",")
-    if not all(d.strip() for d in data):
+    data = [d.strip() for d in args.data.split(",")]
+    if not all(data):
         ap.error(f"--data {args.data!r}: an empty dataset path (give DIR or DIR,DIR,...)")
     for d in data:  # before the run folder is made: a typo must not leave a half-made run
         try:

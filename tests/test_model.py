@@ -10,6 +10,7 @@ from model_fakes import noisy_params
 
 from data import prompts
 from langtable import codec
+from model.checkpoint import stack_params
 from model.decode import (
     Decoder,
     allowed_tokens,
@@ -17,6 +18,7 @@ from model.decode import (
     encode_prompts,
     greedy,
     greedy_uncached,
+    ordinal_table,
 )
 from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, UNK_ID, Tokenizer
 from model.train import encode_examples
@@ -171,7 +173,7 @@ def test_ensemble_decode_is_the_mean_of_its_members_distributions(tok):
     args = (cfg, allowed, frames, jnp.asarray(prompt), jnp.asarray(lens), jnp.asarray(is_action), steps)
 
     def stack(*trees):
-        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+        return stack_params(list(trees))
 
     one = {k: np.asarray(greedy(p, *args)) for k, p in (("a", a), ("b", b))}
     twice = np.asarray(greedy(stack(a, a), *args, ensemble=True))
@@ -180,6 +182,12 @@ def test_ensemble_decode_is_the_mean_of_its_members_distributions(tok):
     np.testing.assert_array_equal(both, np.asarray(greedy_uncached(stack(a, b), *args, ensemble=True)))
     assert not np.array_equal(one["a"], one["b"])
     assert (both != one["a"]).any() and (both != one["b"]).any()
+    # the median rule and a logit bias act on the mixture the same way, cached or not
+    order = jnp.asarray(ordinal_table(answer_slots(tok, cfg), steps))
+    bias = jnp.asarray(rng.normal(0, 2, (8, steps, len(tok))), jnp.float32)
+    kw = {"order": order, "bias": bias, "ensemble": True}
+    np.testing.assert_array_equal(np.asarray(greedy(stack(a, b), *args, **kw)),
+                                  np.asarray(greedy_uncached(stack(a, b), *args, **kw)))
 
 
 def test_fused_frames_one_token_set_that_sees_both_frames(tok):

@@ -534,6 +534,18 @@ def test_soup_of_runs_and_exports(run, tmp_path, tok):
     from model.policy import load_policy
     with pytest.raises(ValueError, match="latest step: give no step"):
         load_policy(out, step=4, ensemble=[tmp_path / "at4"])
+    # a policy that is an ensemble of an export and its copy acts as the export alone
+    shutil.copytree(tmp_path / "at4", tmp_path / "at4_copy")
+    rng = np.random.default_rng(0)
+    obs = {"rgb": rng.integers(0, 256, (6, 96, 128, 3), dtype=np.uint8), "effector": rng.uniform(-0.2, 0.2, (6, 2)),
+           "instruction": ["push the red moon to the blue cube", "slide the star up"] * 3}
+    acts = []
+    for pol in (load_policy(tmp_path / "at4"), load_policy(tmp_path / "at4", ensemble=[tmp_path / "at4_copy"])):
+        pol.reset(6)
+        acts.append(pol(obs))
+    np.testing.assert_array_equal(*acts)
+    with pytest.raises(ValueError, match="an ensemble of 2 needs params stacked"):
+        type(pol)(p4, cfg, tok, ensemble=("at4_copy",))
 
 
 def test_ema_is_the_runs_parameters_and_resumes_exactly(run, tmp_path, tok):
@@ -586,7 +598,7 @@ def test_train_cli_names_a_bad_data_path_before_making_the_run(tmp_path, capsys,
     assert not out.exists()
 
 
-def test_moves_and_extrapolated_soup(run, tmp_path, tok):
+def test_moves_and_extrapolated_soup(run, tmp_path, tok, capsys):
     """model.moves measures each run's move from the init and the cosines between moves;
     --base/--scale exports init + scale x (soup - init), and scale 1 is the soup itself."""
     from model import moves
@@ -604,11 +616,15 @@ def test_moves_and_extrapolated_soup(run, tmp_path, tok):
     p4, cfg, _ = ckpt_lib.load(out, 4)
     ckpt_lib.export(p4, cfg, tok, tmp_path / "at4", dtype="float32")
     ckpt_lib.export(noisy_params(cfg), cfg, tok, tmp_path / "init", dtype="float32")
+    capsys.readouterr()
     assert moves.main([str(tmp_path / "init"), str(out), str(tmp_path / "at4")]) == 0
+    printed = json.loads(capsys.readouterr().out.splitlines()[-1])
+    init_p, _, _ = ckpt_lib.load(tmp_path / "init")
+    want = [np.linalg.norm(moves.flat(t) - moves.flat(init_p)) for t in (res_run["params"], p4)]
+    np.testing.assert_allclose(printed["norms"], want, rtol=1e-6)
     for scale in (1.0, 2.0):
         assert ckpt_lib.main([str(out), str(tmp_path / f"x{scale}"), "--soup", str(tmp_path / "at4"),
                               "--base", str(tmp_path / "init"), "--scale", str(scale), "--dtype", "float32"]) == 0
-    init_p, _, _ = ckpt_lib.load(tmp_path / "init")
     x1, _, _ = ckpt_lib.load(tmp_path / "x1.0")
     x2, _, _ = ckpt_lib.load(tmp_path / "x2.0")
     for a, b, i, s1, s2 in zip(*(jax.tree_util.tree_leaves(t) for t in (res_run["params"], p4, init_p, x1, x2)), strict=True):
@@ -616,6 +632,7 @@ def test_moves_and_extrapolated_soup(run, tmp_path, tok):
         np.testing.assert_allclose(s1, soup, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(s2, np.asarray(i) + 2 * (soup - np.asarray(i)), rtol=1e-5, atol=1e-5)
     assert json.loads((tmp_path / "x2.0" / "config.json").read_text())["extrapolated"]["scale"] == 2.0
-    with pytest.raises(SystemExit):
-        ckpt_lib.main([str(out), str(tmp_path / "bad"), "--scale", "2"])
+    for bad in (["--scale", "2"], ["--base", str(tmp_path / "init"), "--scale", "nan"]):
+        with pytest.raises(SystemExit):
+            ckpt_lib.main([str(out), str(tmp_path / "bad"), *bad])
     assert not (tmp_path / "bad").exists()
