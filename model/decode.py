@@ -141,8 +141,9 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
     to emit instead of choosing (a teacher-forced answer prefix), -1 where the model chooses;
     order (>=steps, K) from `ordinal_table` for the median rule, None for argmax; bias float32
     (B, steps, V) or None: added to step t's logits before choosing (the policy's `stick`).
-    ensemble: params is E models' params stacked on a leading axis (model.checkpoint.stack_params), and each
-    token is chosen from the mean of their distributions (`_mixture`).
+    ensemble: params is E models' params stacked on a leading axis
+    (model.checkpoint.stack_params), and each token is chosen from the mean of their
+    distributions (`_mixture`).
     """
     model = VLA(cfg)
     b = prompt.shape[0]
