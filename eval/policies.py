@@ -173,7 +173,9 @@ def policy_config(policy: Any, spec: str) -> dict:
         if hasattr(policy, k):
             res[k] = getattr(policy, k)
     if spec not in SPECS:  # an exported checkpoint names its params' hash; so does each member
-        res.update({k: v for k, v in (("manifest", _manifest(spec)),) if v is not None})
+        manifest = _manifest(spec)
+        if manifest is not None:
+            res["manifest"] = manifest
         if getattr(policy, "ensemble", ()):
             res["ensemble_manifests"] = [_manifest(m) for m in policy.ensemble]
     return res

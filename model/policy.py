@@ -54,10 +54,11 @@ class VLAPolicy:
         # ensemble: the paths of the members after the first, and then params must be all the
         # members' stacked on a leading axis (E, ...; model.checkpoint.ensemble builds both)
         self.ensemble = tuple(str(p) for p in ensemble)
-        lead = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree_util.tree_leaves(params)}
-        if self.ensemble and lead != {len(self.ensemble) + 1}:
-            raise ValueError(f"an ensemble of {len(self.ensemble) + 1} needs params stacked on a leading "
-                             f"axis of that size (model.checkpoint.ensemble); got leading sizes {sorted(lead, key=str)}")
+        if self.ensemble:
+            lead = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree_util.tree_leaves(params)}
+            if lead != {len(self.ensemble) + 1}:
+                raise ValueError(f"an ensemble of {len(self.ensemble) + 1} needs params stacked on a leading axis "
+                                 f"of that size (model.checkpoint.ensemble); got leading sizes {sorted(lead, key=str)}")
         self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len, pick=pick,
                                ensemble=bool(self.ensemble))
         self.answer_ints = self.decoder.ints  # integers in an action answer (plan + 2k)
