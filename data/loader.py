@@ -174,6 +174,15 @@ def scene_at(pool: Pool, f: int) -> Scene:
                  store.object_positions(pool.obj_xy[f], pool.names[ep]), pool.tasks[ep])
 
 
+def shift_frames(frames: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """frames (..., H, W, C) moved down dy and right dx pixels; the edge rows and columns fill
+    what is uncovered (the board's own edge colour, not black)."""
+    h, w = frames.shape[-3:-1]
+    rows = np.clip(np.arange(h) - dy, 0, h - 1)
+    cols = np.clip(np.arange(w) - dx, 0, w - 1)
+    return frames[..., rows[:, None], cols[None, :], :]
+
+
 @dataclass
 class Plan:
     """The examples drawn from one pool: task id, two pool frames, and what the target needs."""
@@ -183,6 +192,7 @@ class Plan:
     frame_b: np.ndarray  # int64 (n,)
     aux: np.ndarray  # int64 (n,): action: pool step; timesteps: gap; success: 1 yes / 0 no;
     #                  locate, relative: object index into the pool's obj_xy
+    shift: np.ndarray | None = None  # int64 (n, 2) (rows, cols) pixels the frames move (augmentation)
 
     def __len__(self) -> int:
         return int(self.task.shape[0])
@@ -265,13 +275,18 @@ class CotrainLoader:
     scenes: each batch also carries "scene", the true state (Scene) of every action example
     (None for the other tasks), for a teacher that labels from the state; it draws nothing, so
     the stream is the same with it on or off.
+    shift: augmentation: each action example's two frames move together by a random (rows,
+    cols) offset of up to `shift` pixels, edges replicated (DrQ's random shift). Only the action
+    task: its target is a relative push, which a shift of a pixel or two (5-9 mm) leaves right,
+    while the position and locate answers are 1.9-pixel grid cells that it would make wrong.
+    The offsets come from their own random stream, so the examples are those of shift=0.
     """
 
     def __init__(self, data_dir: str | Path | list[str | Path], weights: dict[str, float], batch_size: int, seed: int,
                  split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, history: bool = True,
                  plan: str = "", *,
                  pool_shards: int = 8, reuse: float = 4.0, skip_corrupt: bool = False, prefetch: bool = True,
-                 scenes: bool = False):
+                 scenes: bool = False, shift: int = 0):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: expected one of {SPLITS}")
         bad = sorted(set(weights) - set(prompts.TASKS))
@@ -298,6 +313,9 @@ class CotrainLoader:
         self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
         self.scenes = bool(scenes)
         self.hw = sizes.pop()
+        if not (isinstance(shift, (int, np.integer)) and 0 <= shift < min(self.hw) // 2):
+            raise ValueError(f"shift={shift!r}: must be a whole number of pixels in [0, {min(self.hw) // 2})")
+        self.shift = int(shift)
         self.shards = [(d, k) for d in range(len(self.roots)) for k in self._check_shards(d)]
         if not self.shards:
             raise ValueError(f"{', '.join(map(str, self.roots))}: no usable shards")
@@ -367,6 +385,10 @@ class CotrainLoader:
         pool = build_pool(shards, self.split, self.hw, self._alloc)
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, SPLITS.index(self.split), epoch, group, 1]))
         plan = draw_plan(pool, self.weights, int(round(self.reuse * pool.num_frames)), rng, self.history)
+        if self.shift:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, SPLITS.index(self.split), epoch, group, 2]))
+            offsets = rng.integers(-self.shift, self.shift + 1, size=(len(plan), 2))
+            plan.shift = np.where((plan.task == prompts.TASKS.index("action"))[:, None], offsets, 0)
         return pool, plan
 
     def _alloc(self, n: int) -> np.ndarray:
@@ -457,6 +479,10 @@ class CotrainLoader:
             for j, (a, b) in enumerate(zip(plan.frame_a[sl].tolist(), plan.frame_b[sl].tolist(), strict=True)):
                 frames[filled + j, 0] = src[a]  # per-frame copies beat fancy indexing (no temporary)
                 frames[filled + j, 1] = src[b]
+            if plan.shift is not None:
+                for j, (dy, dx) in enumerate(plan.shift[sl].tolist()):
+                    if dy or dx:
+                        frames[filled + j] = shift_frames(frames[filled + j], dy, dx)
             for t, fb, aux in zip(plan.task[sl].tolist(), plan.frame_b[sl].tolist(), plan.aux[sl].tolist(), strict=True):
                 p, y = self._text(pool, t, fb, aux)
                 prompt.append(p)
@@ -484,7 +510,8 @@ class CotrainLoader:
                 "seed": self.seed, "split": self.split, "chunk": self.chunk,
                 "effector_in_prompt": self.effector_in_prompt, "history": self.history, "pool_shards": self.pool_shards,
                 "reuse": self.reuse, "shards": [list(s) for s in self.shards],
-                **({"plan": self.plan} if self.plan else {})}  # absent when off: older states restore
+                **({"plan": self.plan} if self.plan else {}),  # absent when off: older states restore
+                **({"shift": self.shift} if self.shift else {})}
 
     def state(self) -> dict:
         """The stream position as JSON-able data (taken between batches)."""

@@ -94,6 +94,7 @@ class TrainConfig:
     ema: float = 0.0  # decay of the parameters' moving average (0: off); see the module docstring
     distill: str = ""  # a state-BC policy whose distributions are the action targets (""; off)
     distill_weight: float = 1.0  # the target is this much teacher, the rest the stored label
+    shift: int = 0  # augmentation: action examples' frames move up to this many pixels (data.loader)
     weights: tuple[tuple[str, float], ...] = tuple(DEFAULT_WEIGHTS.items())
 
 
@@ -632,6 +633,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--distill-weight", type=float, default=TrainConfig.distill_weight, metavar="W",
                     help="with --distill, the target is W x the teacher's distribution + (1 - W) x "
                          "the stored label (0 < W <= 1)")
+    ap.add_argument("--shift", type=int, default=TrainConfig.shift, metavar="PX",
+                    help="augment: move each training action example's two frames by a random offset "
+                         "of up to PX pixels per axis (0: off)")
     ap.add_argument("--cpu-devices", type=int, default=0,
                     help="on a CPU: data parallel over N single-threaded devices (0: one per core, "
                          "lowered to divide --batch; 1: one device threading over every core)")
@@ -658,7 +662,7 @@ def main(argv: list[str] | None = None) -> int:
                        seed=args.seed, log_every=args.log_every, eval_every=args.eval_every,
                        eval_batches=args.eval_batches, ckpt_every=args.ckpt_every,
                        keep_every=args.keep_every, ema=args.ema, distill=args.distill,
-                       distill_weight=args.distill_weight, weights=tuple(weights.items()))
+                       distill_weight=args.distill_weight, shift=args.shift, weights=tuple(weights.items()))
     from data import store
     from data.loader import CotrainLoader
 
@@ -667,14 +671,18 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--data {args.data!r}: an empty dataset path (give DIR or DIR,DIR,...)")
     for d in data:  # before the run folder is made: a typo must not leave a half-made run
         try:
-            store.load_manifest(d)
+            m = store.load_manifest(d)
         except (FileNotFoundError, store.ManifestError) as e:
             ap.error(f"--data: {e}")
+        if not 0 <= args.shift < min(m["args"]["obs_size"]) // 2:
+            ap.error(f"--shift {args.shift}: must be in [0, {min(m['args']['obs_size']) // 2}) pixels for {d}'s "
+                     f"{m['args']['obs_size']} frames")
 
     def make_loader(split: str, seed: int):
         return CotrainLoader(data, weights, batch_size=tcfg.batch, seed=seed, split=split,
                              chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt, history=cfg.history,
-                             plan=cfg.plan, scenes=bool(args.distill) and split == "train")
+                             plan=cfg.plan, scenes=bool(args.distill) and split == "train",
+                             shift=tcfg.shift if split == "train" else 0)
 
     tok = Tokenizer.build()
     print(f"model {args.config}: {param_count(init_params(cfg.replace(vocab_size=len(tok)))):,} "

@@ -9,7 +9,7 @@ import pytest
 from test_data_store import make_dataset, synthetic_episode
 
 from data import prompts, store
-from data.loader import CotrainLoader, is_val
+from data.loader import CotrainLoader, is_val, shift_frames
 from langtable import codec
 from langtable.objects import ALL_OBJECTS
 from langtable.tasks import Task, goal_point
@@ -200,6 +200,47 @@ def test_bad_arguments(ds):
         CotrainLoader(ds, ALL, 8, seed=0, split="test")
     with pytest.raises(ValueError, match="not all zero"):
         CotrainLoader(ds, {"action": 0.0}, 8, seed=0)
+
+
+def test_shift_frames_moves_content_and_replicates_the_edge():
+    x = np.arange(2 * 4 * 5 * 3, dtype=np.uint8).reshape(2, 4, 5, 3)
+    np.testing.assert_array_equal(shift_frames(x, 0, 0), x)
+    y = shift_frames(x, 1, -2)  # down one row, left two columns
+    np.testing.assert_array_equal(y[:, 1:, :3], x[:, :3, 2:])
+    np.testing.assert_array_equal(y[:, 0], y[:, 1])  # the uncovered top row repeats the edge
+    np.testing.assert_array_equal(y[:, :, 3], y[:, :, 2])
+    np.testing.assert_array_equal(y[:, :, 4], y[:, :, 2])
+
+
+def test_shift_moves_only_action_frames_and_keeps_the_stream(ds):
+    kw = {"weights": ALL, "batch_size": 32, "seed": 4, "pool_shards": 2, "reuse": 0.5}
+    plain, shifted = CotrainLoader(ds, **kw), CotrainLoader(ds, **kw, shift=2)
+    moved = actions = 0
+    for _ in range(12):  # several groups
+        a, b = next(plain), next(shifted)
+        assert a["prompt"] == b["prompt"] and a["target"] == b["target"] and a["task"] == b["task"]
+        for fa, fb, task in zip(a["frames"], b["frames"], a["task"], strict=True):
+            if task != "action":
+                np.testing.assert_array_equal(fa, fb)
+                continue
+            actions += 1
+            hits = [(dy, dx) for dy in range(-2, 3) for dx in range(-2, 3)
+                    if np.array_equal(shift_frames(fa, dy, dx), fb)]
+            assert hits, "an action example's frames are not a shift of at most 2 pixels"
+            moved += (0, 0) not in hits
+    assert actions > 30 and moved > 0.8 * actions, (moved, actions)  # 1 in 25 draws no offset
+    state = json.loads(json.dumps(shifted.state()))
+    want = [next(shifted) for _ in range(3)]
+    resumed = CotrainLoader(ds, **kw, shift=2).restore(state)
+    for w in want:
+        np.testing.assert_array_equal(next(resumed)["frames"], w["frames"])
+    with pytest.raises(ValueError, match="shift"):
+        CotrainLoader(ds, **kw).restore(state)
+    for loader in (plain, shifted, resumed):
+        loader.close()
+    for bad in (-1, 12, 1.5):  # the synthetic frames are 24 x 32: at most 11 pixels
+        with pytest.raises(ValueError, match="shift="):
+            CotrainLoader(ds, **kw, shift=bad)
 
 
 def test_action_text_table_is_codec_format_bins():

@@ -598,6 +598,21 @@ def test_train_cli_names_a_bad_data_path_before_making_the_run(tmp_path, capsys,
     assert not out.exists()
 
 
+def test_train_cli_refuses_a_bad_shift_before_making_the_run(tmp_path, capsys):
+    from test_data_store import make_dataset
+
+    from model.train import main
+
+    make_dataset(tmp_path / "ds", episodes=4, shard_size=2)  # 24 x 32 frames: shifts below 12
+    out = tmp_path / "run"
+    for bad in ("-1", "12"):
+        with pytest.raises(SystemExit) as e:
+            main(["--data", str(tmp_path / "ds"), "--out", str(out), "--config", "tiny", "--cpu-devices", "1",
+                  "--shift", bad])
+        assert e.value.code == 2 and f"--shift {bad}: must be in [0, 12)" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_moves_and_extrapolated_soup(run, tmp_path, tok, capsys):
     """model.moves measures each run's move from the init and the cosines between moves;
     --base/--scale exports init + scale x (soup - init), and scale 1 is the soup itself."""
