@@ -174,9 +174,15 @@ def scene_at(pool: Pool, f: int) -> Scene:
                  store.object_positions(pool.obj_xy[f], pool.names[ep]), pool.tasks[ep])
 
 
+def max_shift(hw: tuple[int, int]) -> int:
+    """The largest --shift (pixels) for frames of size hw: a quarter of the shorter side, beyond
+    which the replicated edge would fill much of the picture."""
+    return min(hw) // 4
+
+
 def shift_frames(frames: np.ndarray, dy: int, dx: int) -> np.ndarray:
-    """frames (..., H, W, C) moved down dy and right dx pixels; the edge rows and columns fill
-    what is uncovered (the board's own edge colour, not black)."""
+    """frames (..., H, W, C) moved down dy and right dx pixels; copies of the frame's edge pixels
+    fill what is uncovered (not black, which the model never sees)."""
     h, w = frames.shape[-3:-1]
     rows = np.clip(np.arange(h) - dy, 0, h - 1)
     cols = np.clip(np.arange(w) - dx, 0, w - 1)
@@ -275,11 +281,14 @@ class CotrainLoader:
     scenes: each batch also carries "scene", the true state (Scene) of every action example
     (None for the other tasks), for a teacher that labels from the state; it draws nothing, so
     the stream is the same with it on or off.
-    shift: augmentation: each action example's two frames move together by a random (rows,
-    cols) offset of up to `shift` pixels, edges replicated (DrQ's random shift). Only the action
-    task: its target is a relative push, which a shift of a pixel or two (5-9 mm) leaves right,
-    while the position and locate answers are 1.9-pixel grid cells that it would make wrong.
-    The offsets come from their own random stream, so the examples are those of shift=0.
+    shift: augmentation, in pixels (0 to max_shift(hw)): each action example's two frames move
+    together by one random (rows, cols) offset of up to `shift` per axis, edges replicated (DrQ's
+    random shift). Only the action task's frames move: its target is a relative push, which a
+    shift of a pixel or two leaves right (at 96 x 128, 1 px is 4.8 mm), while the position and
+    locate answers are grid cells of 1.9 x 2.6 px that it would make wrong. For the same reason
+    it is refused with plan="absolute" or effector_in_prompt, which put absolute cells in the
+    action example. The offsets come from their own random stream, so the examples are those of
+    shift=0.
     """
 
     def __init__(self, data_dir: str | Path | list[str | Path], weights: dict[str, float], batch_size: int, seed: int,
@@ -313,8 +322,12 @@ class CotrainLoader:
         self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
         self.scenes = bool(scenes)
         self.hw = sizes.pop()
-        if not (isinstance(shift, (int, np.integer)) and 0 <= shift < min(self.hw) // 2):
-            raise ValueError(f"shift={shift!r}: must be a whole number of pixels in [0, {min(self.hw) // 2})")
+        if isinstance(shift, bool) or not isinstance(shift, (int, np.integer)) or not 0 <= shift <= max_shift(self.hw):
+            raise ValueError(f"shift={shift!r}: must be a whole number of pixels from 0 to {max_shift(self.hw)} "
+                             f"for {self.hw[0]} x {self.hw[1]} frames")
+        if shift and (plan == "absolute" or effector_in_prompt):
+            raise ValueError(f"shift={shift} moves the frames but not the absolute grid cells that "
+                             "plan='absolute' and effector_in_prompt put in the action example")
         self.shift = int(shift)
         self.shards = [(d, k) for d in range(len(self.roots)) for k in self._check_shards(d)]
         if not self.shards:
@@ -479,7 +492,7 @@ class CotrainLoader:
             for j, (a, b) in enumerate(zip(plan.frame_a[sl].tolist(), plan.frame_b[sl].tolist(), strict=True)):
                 frames[filled + j, 0] = src[a]  # per-frame copies beat fancy indexing (no temporary)
                 frames[filled + j, 1] = src[b]
-            if plan.shift is not None:
+            if plan.shift is not None:  # a temporary per moved example: ~1% of a training step
                 for j, (dy, dx) in enumerate(plan.shift[sl].tolist()):
                     if dy or dx:
                         frames[filled + j] = shift_frames(frames[filled + j], dy, dx)
@@ -523,7 +536,8 @@ class CotrainLoader:
         if state.get("version") != STATE_VERSION:
             raise ValueError(f"loader state version {state.get('version')!r}, expected {STATE_VERSION}")
         if state["config"] != self._config():
-            diff = sorted(k for k in state["config"] if state["config"][k] != self._config().get(k))
+            ours = self._config()
+            diff = sorted(k for k in state["config"].keys() | ours.keys() if state["config"].get(k) != ours.get(k))
             raise ValueError(f"loader state is from a different loader config or dataset (differs in {diff})")
         self._epoch, self._group, self._pos = int(state["epoch"]), int(state["group"]), int(state["pos"])
         self._pool, self._plan = (None, None)

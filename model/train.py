@@ -94,7 +94,8 @@ class TrainConfig:
     ema: float = 0.0  # decay of the parameters' moving average (0: off); see the module docstring
     distill: str = ""  # a state-BC policy whose distributions are the action targets (""; off)
     distill_weight: float = 1.0  # the target is this much teacher, the rest the stored label
-    shift: int = 0  # augmentation: action examples' frames move up to this many pixels (data.loader)
+    shift: int = 0  # augmentation: action examples' frames move up to this many pixels (data.loader);
+    #                 make_loader's train loader must apply it (checked), the val loader must not
     weights: tuple[tuple[str, float], ...] = tuple(DEFAULT_WEIGHTS.items())
 
 
@@ -452,6 +453,9 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             raise ValueError(f"{out} was trained with {say(*was)} (--distill {saved.get('distill', '')!r}), "
                              f"not {say(*now)} (--distill {tcfg.distill!r}): a distillation run resumes only "
                              "with the same teacher file and --distill-weight; use a new --out")
+        if saved.get("shift", 0) != tcfg.shift:
+            raise ValueError(f"{out} was trained with --shift {saved.get('shift', 0)}, not {tcfg.shift}: "
+                             "a run resumes only with its own augmentation; use a new --out")
         # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots
         tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or saved.get("keep_every", 0))
     else:
@@ -473,6 +477,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     avg = jax.device_put(jax.tree_util.tree_map(jnp.copy, params), rep) if tcfg.ema else None
     ck = ckpt_lib.Checkpointer(out, keep_period=tcfg.keep_every or None)
     loader = make_loader("train", tcfg.seed)
+    if getattr(loader, "shift", 0) != tcfg.shift:  # a run must not claim an augmentation it does not do
+        raise ValueError(f"shift={tcfg.shift}, but the train loader shifts by {getattr(loader, 'shift', 0)}")
     start = ck.latest_step() or 0
     if start:
         if tcfg.ema:  # "params" holds the average, "opt" the optimizer and the raw parameters
@@ -635,7 +641,8 @@ def main(argv: list[str] | None = None) -> int:
                          "the stored label (0 < W <= 1)")
     ap.add_argument("--shift", type=int, default=TrainConfig.shift, metavar="PX",
                     help="augment: move each training action example's two frames by a random offset "
-                         "of up to PX pixels per axis (0: off)")
+                         "of up to PX pixels per axis, at most a quarter of the frame's shorter side "
+                         "(0: off; not with plan=absolute or effector_in_prompt; a resume needs the same PX)")
     ap.add_argument("--cpu-devices", type=int, default=0,
                     help="on a CPU: data parallel over N single-threaded devices (0: one per core, "
                          "lowered to divide --batch; 1: one device threading over every core)")
@@ -658,13 +665,16 @@ def main(argv: list[str] | None = None) -> int:
         cfg = preset(args.config, **parse_overrides(args.set))
     except ValueError as e:
         ap.error(str(e))
+    if args.shift and (cfg.plan == "absolute" or cfg.effector_in_prompt):
+        ap.error("--shift moves the frames but not the absolute grid cells that plan=absolute and "
+                 "effector_in_prompt put in the action example")
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
                        seed=args.seed, log_every=args.log_every, eval_every=args.eval_every,
                        eval_batches=args.eval_batches, ckpt_every=args.ckpt_every,
                        keep_every=args.keep_every, ema=args.ema, distill=args.distill,
                        distill_weight=args.distill_weight, shift=args.shift, weights=tuple(weights.items()))
     from data import store
-    from data.loader import CotrainLoader
+    from data.loader import CotrainLoader, max_shift
 
     data = [d.strip() for d in args.data.split(",")]
     if not all(data):
@@ -674,9 +684,9 @@ def main(argv: list[str] | None = None) -> int:
             m = store.load_manifest(d)
         except (FileNotFoundError, store.ManifestError) as e:
             ap.error(f"--data: {e}")
-        if not 0 <= args.shift < min(m["args"]["obs_size"]) // 2:
-            ap.error(f"--shift {args.shift}: must be in [0, {min(m['args']['obs_size']) // 2}) pixels for {d}'s "
-                     f"{m['args']['obs_size']} frames")
+        if not 0 <= args.shift <= max_shift(m["args"]["obs_size"]):
+            ap.error(f"--shift {args.shift}: must be from 0 to {max_shift(m['args']['obs_size'])} pixels for "
+                     f"{d}'s {m['args']['obs_size']} frames")
 
     def make_loader(split: str, seed: int):
         return CotrainLoader(data, weights, batch_size=tcfg.batch, seed=seed, split=split,

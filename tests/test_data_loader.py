@@ -216,6 +216,7 @@ def test_shift_moves_only_action_frames_and_keeps_the_stream(ds):
     kw = {"weights": ALL, "batch_size": 32, "seed": 4, "pool_shards": 2, "reuse": 0.5}
     plain, shifted = CotrainLoader(ds, **kw), CotrainLoader(ds, **kw, shift=2)
     moved = actions = 0
+    extreme = False
     for _ in range(12):  # several groups
         a, b = next(plain), next(shifted)
         assert a["prompt"] == b["prompt"] and a["target"] == b["target"] and a["task"] == b["task"]
@@ -228,7 +229,12 @@ def test_shift_moves_only_action_frames_and_keeps_the_stream(ds):
                     if np.array_equal(shift_frames(fa, dy, dx), fb)]
             assert hits, "an action example's frames are not a shift of at most 2 pixels"
             moved += (0, 0) not in hits
+            extreme |= any(2 in (abs(dy), abs(dx)) for dy, dx in hits)
     assert actions > 30 and moved > 0.8 * actions, (moved, actions)  # 1 in 25 draws no offset
+    assert extreme  # offsets reach the bound
+    assert "shift" not in plain.state()["config"]  # states saved before the option still restore
+    with pytest.raises(ValueError, match=r"differs in \['shift'\]"):
+        CotrainLoader(ds, **kw, shift=2).restore(plain.state())
     state = json.loads(json.dumps(shifted.state()))
     want = [next(shifted) for _ in range(3)]
     resumed = CotrainLoader(ds, **kw, shift=2).restore(state)
@@ -238,9 +244,12 @@ def test_shift_moves_only_action_frames_and_keeps_the_stream(ds):
         CotrainLoader(ds, **kw).restore(state)
     for loader in (plain, shifted, resumed):
         loader.close()
-    for bad in (-1, 12, 1.5):  # the synthetic frames are 24 x 32: at most 11 pixels
+    for bad in (-1, 7, 1.5, True):  # the synthetic frames are 24 x 32: at most 6 pixels
         with pytest.raises(ValueError, match="shift="):
             CotrainLoader(ds, **kw, shift=bad)
+    for option in ({"plan": "absolute"}, {"effector_in_prompt": True}):
+        with pytest.raises(ValueError, match="absolute grid cells"):
+            CotrainLoader(ds, **kw, shift=1, **option)
 
 
 def test_action_text_table_is_codec_format_bins():

@@ -598,19 +598,50 @@ def test_train_cli_names_a_bad_data_path_before_making_the_run(tmp_path, capsys,
     assert not out.exists()
 
 
-def test_train_cli_refuses_a_bad_shift_before_making_the_run(tmp_path, capsys):
+def test_train_cli_shift_reaches_the_train_loader_only(tmp_path, capsys, monkeypatch):
     from test_data_store import make_dataset
 
-    from model.train import main
+    import model.train as mt
 
-    make_dataset(tmp_path / "ds", episodes=4, shard_size=2)  # 24 x 32 frames: shifts below 12
+    make_dataset(tmp_path / "ds", episodes=80, shard_size=10)  # 24 x 32 frames: shifts of 0 to 6; a val split
     out = tmp_path / "run"
-    for bad in ("-1", "12"):
+    base = ["--data", str(tmp_path / "ds"), "--out", str(out), "--config", "tiny", "--cpu-devices", "1"]
+    for bad, message in (("-1", "--shift -1: must be from 0 to 6"), ("7", "--shift 7: must be from 0 to 6")):
         with pytest.raises(SystemExit) as e:
-            main(["--data", str(tmp_path / "ds"), "--out", str(out), "--config", "tiny", "--cpu-devices", "1",
-                  "--shift", bad])
-        assert e.value.code == 2 and f"--shift {bad}: must be in [0, 12)" in capsys.readouterr().err
+            mt.main([*base, "--shift", bad])
+        assert e.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mt.main([*base, "--shift", "1", "--set", "effector_in_prompt=true"])
+    assert "absolute grid cells" in capsys.readouterr().err
     assert not out.exists()
+
+    seen = {}
+
+    def fake_train(cfg, tcfg, out, make_loader, **kw):
+        seen.update(tcfg=tcfg, train=make_loader("train", 0).shift, val=make_loader("val", 0).shift)
+        return {"step": 0, "val": {}}
+
+    monkeypatch.setattr(mt, "train", fake_train)
+    assert mt.main([*base, "--shift", "2"]) == 0
+    assert (seen["tcfg"].shift, seen["train"], seen["val"]) == (2, 2, 0)
+
+
+def test_a_run_resumes_only_with_its_own_shift(tmp_path, tok):
+    """train() refuses to resume with another --shift, and to run with a loader that does not
+    shift as TrainConfig says."""
+    import types
+
+    tcfg = TrainConfig(steps=1, batch=4, warmup=1, log_every=1, eval_every=100, ckpt_every=1)
+    out = tmp_path / "run"
+    train(preset("tiny"), tcfg, out, _factory(), tok=tok, progress=False)
+    with pytest.raises(ValueError, match="trained with --shift 0, not 2"):
+        train(preset("tiny"), dataclasses.replace(tcfg, steps=2, shift=2), out, _factory(), tok=tok, progress=False)
+
+    def unshifted(split, seed):
+        return types.SimpleNamespace(shift=0)
+
+    with pytest.raises(ValueError, match="shift=2, but the train loader shifts by 0"):
+        train(preset("tiny"), dataclasses.replace(tcfg, shift=2), tmp_path / "new", unshifted, tok=tok, progress=False)
 
 
 def test_moves_and_extrapolated_soup(run, tmp_path, tok, capsys):
