@@ -210,6 +210,11 @@ def test_shift_frames_moves_content_and_replicates_the_edge():
     np.testing.assert_array_equal(y[:, 0], y[:, 1])  # the uncovered top row repeats the edge
     np.testing.assert_array_equal(y[:, :, 3], y[:, :, 2])
     np.testing.assert_array_equal(y[:, :, 4], y[:, :, 2])
+    rows, cols = np.arange(4), np.arange(5)
+    for dy in range(-3, 4):
+        for dx in range(-4, 5):  # against the definition: out[r, c] = x[clip(r - dy), clip(c - dx)]
+            want = x[:, np.clip(rows - dy, 0, 3)[:, None], np.clip(cols - dx, 0, 4)[None, :]]
+            np.testing.assert_array_equal(shift_frames(x, dy, dx), want)
 
 
 def test_shift_moves_only_action_frames_and_keeps_the_stream(ds):
