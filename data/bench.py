@@ -20,6 +20,7 @@ import numpy as np
 
 from data import prompts, store
 from data.loader import CotrainLoader
+from langtable import provenance
 
 DEFAULT_WEIGHTS = prompts.DEFAULT_WEIGHTS  # the training default mixture
 
@@ -90,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, store.ManifestError, store.CorruptShardError) as e:
         print(f"langtable bench-data: error: {e}", file=sys.stderr)
         return 2
+    print(provenance.machine_line(provenance.machine()))
     print(f"frame decode: {dec['frames_per_s']:,.0f} frames/s (one core, best of 3), {dec['bytes_per_frame']:,.0f} B/frame stored")
     print(f"naive loader (decode 2 frames per example): {naive['examples_per_s']:,.0f} examples/s")
     print(f"CotrainLoader (pool {a.pool_shards} shards, up to {fast['pool_mb']:.0f} MB decoded, reuse {a.reuse}, "

@@ -371,6 +371,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         "failures": failed,
         "throughput": {**stats.to_dict(), "num_envs": args.num_envs, "workers": args.workers,
                        "episodes_run": len(todo), "total_s": wall},
+        "machine": provenance.machine(),  # what the throughput was measured on
         "videos": videos,
         "episodes": episodes,
     }

@@ -201,6 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_peer:
         peer = args.peer_python or ensure_peer(args.peer_venv)
 
+    from langtable import provenance
+
+    print(provenance.machine_line(provenance.machine()))
     pin = f"pinned to CPU {cpu}" if cpu >= 0 else "not pinned"
     print(f"langtable bench-sim: random actions, {args.rounds} alternating rounds of {args.seconds:g} s, {pin}")
     ours, theirs, peer_mem = [], [], None

@@ -4,6 +4,8 @@
                            --set FIELD=VALUE]
 
 Prints, all measured in this run on this machine:
+- the machine (langtable.provenance.machine: CPU, its AVX-512 / AMX units, library versions),
+  since every figure below depends on it;
 - the float32 matmul ceiling: a (1024 x 2048) @ (2048 x 2048) matmul through JAX, GFLOP/s,
   best of 10, taken as the best of three runtimes: one device threading over every core (in a
   child process), the training's devices with the rows sharded over them, and one of those
@@ -39,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from data import prompts
-from langtable import codec
+from langtable import codec, provenance
 from model.decode import Decoder
 from model.tokenizer import Tokenizer
 from model.train import (
@@ -276,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         extra = {"matmul_ceiling_bf16_gflops": bf16_ceiling,
                  "mfu_bf16": mfu * ceiling / bf16_ceiling}
     res = {"config": args.config, "overrides": args.set, "params": param_count(init_params(cfg)),
-           "devices": f"{ndev} x {jax.devices()[0].platform}",
+           "machine": provenance.machine(), "devices": f"{ndev} x {jax.devices()[0].platform}",
            "matmul_ceiling_gflops": ceiling, "ceiling_threaded_gflops": threaded,
            **tr, "mfu": mfu, "dense_rows": rows, "dense_gflops": dense,
            "one_device_ceiling_gflops": one_device, **extra, **lat}
@@ -284,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res))
         return 0
     print(f"config {args.config} {' '.join(args.set)}: {res['params']:,} params; training on {res['devices']}")
+    print(provenance.machine_line(res["machine"]))
     print(f"matmul ceiling (f32 1024x2048x2048): {ceiling:.1f} GFLOP/s "
           f"(one threaded device: {threaded:.1f})")
     print(f"training: batch {tr['batch']}, text length {tr['text_len']}: "

@@ -68,6 +68,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from data import prompts
 from langtable import codec
 from langtable.progress import progress_bar
+from langtable.provenance import machine
 from model import checkpoint as ckpt_lib
 from model.decode import Decoder
 from model.tokenizer import BOS_ID, EOS_ID, PAD_ID, Tokenizer
@@ -700,7 +701,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(jax.devices())} device(s)", file=sys.stderr)
     try:
         res = train(cfg, tcfg, args.out, make_loader, tok=tok, init_from=args.init_from,
-                    provenance={"data": data, "command": sys.argv})
+                    provenance={"data": data, "machine": machine(),
+                                "command": ["langtable", "train", *(sys.argv[1:] if argv is None else argv)]})
     except NonFiniteLoss as e:
         print(f"langtable train: {e}", file=sys.stderr)
         return 1

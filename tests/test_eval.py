@@ -30,8 +30,9 @@ def _eval(tmp_path, *extra, name="out", policy="oracle"):
 def test_results_schema_and_outputs(tmp_path, capsys):
     out, res = _eval(tmp_path)
     for key in ("schema", "policy", "split", "env", "families", "episodes_per_family", "seeds",
-                "version", "command", "summary", "overall", "throughput", "episodes"):
+                "version", "command", "summary", "overall", "throughput", "machine", "episodes"):
         assert key in res, key
+    assert res["machine"]["cpus"] >= 1 and "jax" in res["machine"]["packages"]  # what the throughput ran on
     assert res["policy"]["spec"] == "oracle" and res["split"] == "seen"
     assert res["env"]["odd_objects"] is False and res["env"]["instruction_split"] == "train"
     assert res["version"]["langtable"] and "--episodes 2" in res["command"]

@@ -618,12 +618,16 @@ def test_train_cli_shift_reaches_the_train_loader_only(tmp_path, capsys, monkeyp
     seen = {}
 
     def fake_train(cfg, tcfg, out, make_loader, **kw):
-        seen.update(tcfg=tcfg, train=make_loader("train", 0).shift, val=make_loader("val", 0).shift)
+        seen.update(tcfg=tcfg, train=make_loader("train", 0).shift, val=make_loader("val", 0).shift,
+                    provenance=kw["provenance"])
         return {"step": 0, "val": {}}
 
     monkeypatch.setattr(mt, "train", fake_train)
     assert mt.main([*base, "--shift", "2"]) == 0
     assert (seen["tcfg"].shift, seen["train"], seen["val"]) == (2, 2, 0)
+    # config.json records the machine: a run's minutes mean nothing without it
+    assert seen["provenance"]["machine"]["cpus"] >= 1
+    assert seen["provenance"]["command"] == ["langtable", "train", *base, "--shift", "2"]
 
 
 def test_a_run_resumes_only_with_its_own_shift(tmp_path, tok):
