@@ -267,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     before = here()
     tr = bench_train(cfg, tok, args.batch, args.steps, profile=args.profile)
     # best of every runtime and both times: MFU is never flattered by a slow ceiling
-    ceiling = max(threaded, before, here())
+    after = here()
+    ceiling = max(threaded, before, after)
     rows = args.batch // ndev * (cfg.image_tokens + tr["text_len"])  # one device's token rows
     one_device, dense = matmul_ceiling(), dense_gflops(cfg, rows)
     lat = default_runtime([*child, "--part", "latency"])
@@ -280,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     res = {"config": args.config, "overrides": args.set, "params": param_count(init_params(cfg)),
            "machine": provenance.machine(), "devices": f"{ndev} x {jax.devices()[0].platform}",
            "matmul_ceiling_gflops": ceiling, "ceiling_threaded_gflops": threaded,
+           "ceiling_before_after_gflops": [before, after],  # far apart: a shared or throttled machine
            **tr, "mfu": mfu, "dense_rows": rows, "dense_gflops": dense,
            "one_device_ceiling_gflops": one_device, **extra, **lat}
     if args.json:
@@ -288,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"config {args.config} {' '.join(args.set)}: {res['params']:,} params; training on {res['devices']}")
     print(provenance.machine_line(res["machine"]))
     print(f"matmul ceiling (f32 1024x2048x2048): {ceiling:.1f} GFLOP/s "
-          f"(one threaded device: {threaded:.1f})")
+          f"(one threaded device: {threaded:.1f}; the training's devices before and after the timing: "
+          f"{before:.1f}, {after:.1f})")
     print(f"training: batch {tr['batch']}, text length {tr['text_len']}: "
           f"{tr['examples_per_s']:.0f} examples/s; {tr['train_mflop_per_example']:.1f} train MFLOP/example "
           f"(XLA counts {tr['xla_mflop_per_example']:.1f}); MFU {100 * mfu:.1f}% of the ceiling")
