@@ -18,6 +18,9 @@ Prints, all measured in this run on this machine:
   and XLA's own FLOP count of the compiled step, and MFU = achieved model FLOP/s / ceiling;
   with `--set matmul_dtype=bfloat16` also the bfloat16 ceiling (the same matmul with bfloat16
   operands and float32 sums, the best of the same runtimes) and the MFU against it;
+- the blocks' four dense matmuls alone and one block's attention core alone (forward and
+  backward, beside its two batched matmuls without mask and softmax), at the step's shapes on
+  one device: which kernels the step's time goes to;
 - action latency at batch 1 (p50, p99 over --iters calls of the constrained greedy decoder,
   frames to "X Y") and actions/s at batch 32, in a child process with JAX's default runtime,
   the one `langtable eval` and the policy use.
@@ -53,7 +56,7 @@ from model.train import (
     start_cpu_devices,
     to_device,
 )
-from model.vla import init_params, param_count, preset, train_mflop
+from model.vla import attend, init_params, param_count, preset, train_mflop
 
 INSTRUCTIONS = ("push the red moon to the blue cube", "move the green star to the top left corner",
                 "slide the yellow pentagon towards the left side of the board")
@@ -97,6 +100,39 @@ def dense_gflops(cfg, rows: int, reps: int = 10) -> dict[str, float]:
     step's own rate."""
     dtype = jnp.bfloat16 if cfg.bf16 else jnp.float32
     return {name: matmul_gflops(*shape, reps, dtype=dtype) for name, shape in block_dense_shapes(cfg, rows).items()}
+
+
+def _best_ms(f, args, reps: int) -> float:
+    f(*args)
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t)
+    return 1e3 * best
+
+
+def attention_timing(cfg, examples: int, tokens: int, reps: int = 10) -> dict[str, float]:
+    """Forward + backward of one block's attention core (model.vla.attend) alone, on the default
+    device, at the step's shapes (examples x tokens per device, full mask): best-of-reps ms,
+    beside its two batched matmuls alone (the same einsums without the mask and softmax), and
+    GFLOP/s of those matmuls' 3 x 2 x 2 x examples x tokens^2 x width FLOPs in either."""
+    hd = cfg.width // cfg.heads
+    key = jax.random.split(jax.random.PRNGKey(0), 3)
+    q, k, v = (jax.random.normal(kk, (examples, cfg.heads, tokens, hd), jnp.float32) for kk in key)
+    mask = jnp.ones((examples, tokens, tokens), bool)
+
+    def matmuls(q, k, v, mask):
+        return jnp.einsum("bhts,bhsd->bhtd", jnp.einsum("bhtd,bhsd->bhts", q, k), v)
+
+    out = {}
+    for name, f in (("attention", attend), ("matmuls", matmuls)):
+        grad = jax.jit(jax.grad(lambda q, k, v, f=f: (f(q, k, v, mask) ** 2).sum(), argnums=(0, 1, 2)))
+        out[f"{name}_ms"] = _best_ms(grad, (q, k, v), reps)
+    flop = 3 * 2 * 2 * examples * tokens * tokens * cfg.width
+    out["attention_gflops"] = flop / out["attention_ms"] / 1e6
+    out["matmuls_gflops"] = flop / out["matmuls_ms"] / 1e6
+    return out
 
 
 def synthetic_batch(batch: int, cfg, rng: np.random.Generator) -> dict:
@@ -271,6 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     ceiling = max(threaded, before, after)
     rows = args.batch // ndev * (cfg.image_tokens + tr["text_len"])  # one device's token rows
     one_device, dense = matmul_ceiling(), dense_gflops(cfg, rows)
+    att = attention_timing(cfg, args.batch // ndev, cfg.image_tokens + tr["text_len"])
     lat = default_runtime([*child, "--part", "latency"])
     mfu = tr["examples_per_s"] * tr["train_mflop_per_example"] * 1e6 / (ceiling * 1e9)
     extra = {}
@@ -283,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
            "matmul_ceiling_gflops": ceiling, "ceiling_threaded_gflops": threaded,
            "ceiling_before_after_gflops": [before, after],  # far apart: a shared or throttled machine
            **tr, "mfu": mfu, "dense_rows": rows, "dense_gflops": dense,
-           "one_device_ceiling_gflops": one_device, **extra, **lat}
+           "one_device_ceiling_gflops": one_device, "attention_alone": att, **extra, **lat}
     if args.json:
         print(json.dumps(res))
         return 0
@@ -301,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"the blocks' dense matmuls alone, one device, {rows} rows: "
           + ", ".join(f"{k} {v:.0f}" for k, v in dense.items())
           + f" GFLOP/s (that device's 1024x2048x2048 ceiling: {one_device:.0f})")
+    print(f"one block's attention alone, one device, {args.batch // ndev} examples x "
+          f"{cfg.image_tokens + tr['text_len']} tokens, forward + backward: {att['attention_ms']:.1f} ms; "
+          f"its two batched matmuls alone {att['matmuls_ms']:.1f} ms ({att['matmuls_gflops']:.0f} GFLOP/s)")
     if args.profile:
         total = sum(tr["profile_ms"].values())
         print(f"where a step's time goes ({total:.1f} ms of op time per step, summed over the "

@@ -241,6 +241,17 @@ class Dense(nn.Dense):
         return y.reshape(*x.shape[:-1], self.features)
 
 
+def attend(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """The attention core: q (B, heads, T, hd), k and v (B, heads, S, hd), mask (B, T, S) bool
+    over keys -> (B, heads, T, hd). Heads-major operands make both matmuls plain batched ones."""
+    logits = jnp.einsum("bhtd,bhsd->bhts", q, k) / math.sqrt(q.shape[-1])
+    logits = jnp.where(mask[:, None], logits, jnp.finfo(logits.dtype).min)
+    # softmax, normalised after the value matmul: one pass fewer over the (B, heads, T, S)
+    # logits, forward and backward (the max is a constant shift and needs no gradient)
+    e = jnp.exp(logits - jax.lax.stop_gradient(logits.max(-1, keepdims=True)))
+    return jnp.einsum("bhts,bhsd->bhtd", e, v) / e.sum(-1, keepdims=True)
+
+
 class Block(nn.Module):
     """Pre-LN transformer block. x (B, T, D); mask (B, T, S) bool over keys; optional KV cache.
 
@@ -267,12 +278,7 @@ class Block(nn.Module):
             ck, cv = cache
             k = jax.lax.dynamic_update_slice(ck, k, (0, 0, index, 0))
             v = jax.lax.dynamic_update_slice(cv, v, (0, 0, index, 0))
-        logits = jnp.einsum("bhtd,bhsd->bhts", q, k) / math.sqrt(hd)
-        logits = jnp.where(mask[:, None], logits, jnp.finfo(logits.dtype).min)
-        # softmax, normalised after the value matmul: one pass fewer over the (B, heads, T, S)
-        # logits, forward and backward (the max is a constant shift and needs no gradient)
-        e = jnp.exp(logits - jax.lax.stop_gradient(logits.max(-1, keepdims=True)))
-        att = jnp.einsum("bhts,bhsd->bhtd", e, v) / e.sum(-1, keepdims=True)
+        att = attend(q, k, v, mask)
         x = x + Dense(d, bf16=self.bf16, name="out")(att.transpose(0, 2, 1, 3).reshape(b, t, d))
         h = nn.LayerNorm(use_scale=False, use_bias=False, name="ln2")(x)
         h = Dense(self.mlp_ratio * d, bf16=self.bf16, name="fc1")(h)

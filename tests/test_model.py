@@ -26,6 +26,7 @@ from model.vla import (
     VLA,
     ImageEncoder,
     VLAConfig,
+    attend,
     attention_mask,
     flops,
     init_params,
@@ -90,6 +91,24 @@ def test_attention_mask_prefix_lm():
                      [1, 1, 0, 1, 1, 0],   # answer: causal
                      [1, 1, 0, 1, 1, 0]], bool)
     np.testing.assert_array_equal(m, want)
+
+
+def test_attend_is_masked_softmax_attention_and_its_gradient():
+    """The attention core (normalised after the value matmul) against the textbook form, values
+    and gradients, with a prefix-LM mask that leaves some rows one key."""
+    rng = np.random.default_rng(0)
+    q, k, v = (jnp.asarray(rng.standard_normal((2, 3, 5, 4), np.float32)) for _ in range(3))
+    mask = attention_mask(jnp.array([[0, 0, 1, 1, 1], [0, 1, 1, 1, 1]]), jnp.ones((2, 5), bool))
+
+    def textbook(q, k, v, mask):
+        logits = jnp.einsum("bhtd,bhsd->bhts", q, k) / 2.0 + jnp.where(mask[:, None], 0.0, -jnp.inf)
+        return jnp.einsum("bhts,bhsd->bhtd", jax.nn.softmax(logits, axis=-1), v)
+
+    np.testing.assert_allclose(attend(q, k, v, mask), textbook(q, k, v, mask), rtol=1e-5, atol=1e-6)
+    loss = [jax.grad(lambda q, k, v, f=f: (f(q, k, v, mask) ** 3).sum(), argnums=(0, 1, 2))
+            for f in (attend, textbook)]
+    for a, b in zip(loss[0](q, k, v), loss[1](q, k, v), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_encode_examples_layout(tok):

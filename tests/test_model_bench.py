@@ -36,3 +36,11 @@ def test_block_dense_shapes_follow_the_config():
     assert shapes == {"qkv": (5120, 64, 192), "out": (5120, 64, 64), "fc1": (5120, 64, 128), "fc2": (5120, 128, 64)}
     rates = dense_gflops(preset("tiny", vocab_size=100), rows=16, reps=1)
     assert set(rates) == set(shapes) and all(v > 0 for v in rates.values())
+
+
+def test_attention_timing_reports_both_parts():
+    from model.bench import attention_timing
+
+    res = attention_timing(preset("tiny", vocab_size=100), examples=2, tokens=8, reps=1)
+    assert set(res) == {"attention_ms", "matmuls_ms", "attention_gflops", "matmuls_gflops"}
+    assert all(v > 0 for v in res.values())
