@@ -209,6 +209,9 @@ def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: Ro
     finally:
         bar.close()
         for p in procs:
+            # a worker that sent "done" is still exiting: let it, or the semaphores it made
+            # (its queue's, tqdm's lock) are reported leaked at shutdown; kill it on an error
+            p.join(timeout=30 if running == 0 else 0)
             if p.is_alive():
                 p.terminate()
             p.join()
