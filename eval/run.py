@@ -207,17 +207,19 @@ def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: Ro
             else:
                 raise RuntimeError(f"an eval worker failed:\n{payload}")
     finally:
+        stats.wall_s = time.perf_counter() - t0  # the rollouts' time, not the workers' exit
         bar.close()
+        # a worker that sent "done" is still exiting: let it (within 30 s for all), or the
+        # semaphores it made (its queue's, tqdm's lock) are reported leaked at shutdown; on an
+        # error, or when the caller stops early, kill the workers at once
+        deadline = time.monotonic() + (30.0 if running == 0 else 0.0)
         for p in procs:
-            # a worker that sent "done" is still exiting: let it, or the semaphores it made
-            # (its queue's, tqdm's lock) are reported leaked at shutdown; kill it on an error
-            p.join(timeout=30 if running == 0 else 0)
+            p.join(timeout=max(0.0, deadline - time.monotonic()))
             if p.is_alive():
                 p.terminate()
             p.join()
         queue.close()
         queue.join_thread()
-        stats.wall_s = time.perf_counter() - t0
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from langtable import provenance
+
 PEER_PACKAGE = "gym-pusht"
 PEER_SCRIPT = r"""
 import json, os, sys, time
@@ -191,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.seconds <= 0 or args.rounds < 1 or args.envs < 1:
         p.error("--seconds must be > 0, --rounds and --envs >= 1")
 
+    machine = provenance.machine()  # before pinning: the machine, not the one CPU left to us
     cpu = args.cpu
     if cpu >= 0:
         os.sched_setaffinity(0, {cpu})
@@ -201,9 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_peer:
         peer = args.peer_python or ensure_peer(args.peer_venv)
 
-    from langtable import provenance
-
-    print(provenance.machine_line(provenance.machine()))
+    print(provenance.machine_line(machine))
     pin = f"pinned to CPU {cpu}" if cpu >= 0 else "not pinned"
     print(f"langtable bench-sim: random actions, {args.rounds} alternating rounds of {args.seconds:g} s, {pin}")
     ours, theirs, peer_mem = [], [], None

@@ -36,7 +36,7 @@ def code_version(paths: tuple[str, ...] = ()) -> dict:
 # The CPU features that move our speed figures: vector width (AVX2, AVX-512) and the AMX
 # matrix units (bfloat16 matmuls, model.vla.matmul_bf16).
 ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
-PACKAGES = ("jax", "jaxlib", "flax", "numpy", "pymunk", "opencv-python-headless")
+PACKAGES = ("jax", "jaxlib", "flax", "numpy", "pymunk", "opencv-python-headless", "opencv-python")
 
 
 def parse_cpuinfo(text: str) -> dict:
@@ -53,10 +53,11 @@ def parse_cpuinfo(text: str) -> dict:
 
 
 def machine(cpuinfo: str | Path = "/proc/cpuinfo") -> dict:
-    """The machine a figure was measured on: {"cpu", "isa", "cpus" (usable logical CPUs),
-    "python", "packages": {name: version or None}}. Outside Linux, "cpu" is
-    platform.processor() and "isa" is empty. Reads no package's code (versions come from its
-    installed metadata), so it is cheap to call before JAX starts."""
+    """The machine a figure was measured on: {"cpu", "isa", "cpus" (usable logical CPUs, None
+    if unknown), "python", "packages": {name: version or None}}. Where cpuinfo is missing or
+    names no model (outside Linux; ARM Linux), "cpu" is platform.processor() or None; "isa" is
+    empty without cpuinfo. Reads no package's code (versions come from its installed
+    metadata), so it is cheap to call before JAX starts."""
     try:
         info = parse_cpuinfo(Path(cpuinfo).read_text())
     except OSError:
@@ -76,4 +77,4 @@ def machine_line(m: dict) -> str:
     """machine() as one line for a benchmark's output."""
     isa = ", ".join(m["isa"]) or "none of " + "/".join(ISA_FLAGS)
     pkgs = " ".join(f"{k} {v}" for k, v in m["packages"].items() if v)
-    return f"machine: {m['cpu'] or 'unknown CPU'}, {m['cpus']} CPUs; {isa}; Python {m['python']}; {pkgs}"
+    return f"machine: {m['cpu'] or 'unknown CPU'}, {m['cpus'] or '?'} CPUs; {isa}; Python {m['python']}; {pkgs}"

@@ -56,7 +56,15 @@ from model.train import (
     start_cpu_devices,
     to_device,
 )
-from model.vla import attend, init_params, param_count, preset, train_mflop
+from model.vla import (
+    VLAConfig,
+    attend,
+    attention_mask,
+    init_params,
+    param_count,
+    preset,
+    train_mflop,
+)
 
 INSTRUCTIONS = ("push the red moon to the blue cube", "move the green star to the top left corner",
                 "slide the yellow pentagon towards the left side of the board")
@@ -103,7 +111,7 @@ def dense_gflops(cfg, rows: int, reps: int = 10) -> dict[str, float]:
 
 
 def _best_ms(f, args, reps: int) -> float:
-    f(*args)
+    jax.block_until_ready(f(*args))  # compile and warm up outside the timing
     best = float("inf")
     for _ in range(reps):
         t = time.perf_counter()
@@ -112,23 +120,26 @@ def _best_ms(f, args, reps: int) -> float:
     return 1e3 * best
 
 
-def attention_timing(cfg, examples: int, tokens: int, reps: int = 10) -> dict[str, float]:
+def attention_timing(cfg: VLAConfig, examples: int, tokens: int, reps: int = 10) -> dict[str, float]:
     """Forward + backward of one block's attention core (model.vla.attend) alone, on the default
-    device, at the step's shapes (examples x tokens per device, full mask): best-of-reps ms,
-    beside its two batched matmuls alone (the same einsums without the mask and softmax), and
-    GFLOP/s of those matmuls' 3 x 2 x 2 x examples x tokens^2 x width FLOPs in either."""
+    device, at the step's shapes (examples x tokens per device, with a prefix-LM mask whose last
+    8 tokens are autoregressive, passed as an input as in the step, so XLA cannot fold it
+    away): best-of-reps ms, beside its two batched matmuls alone (the same einsums without the
+    mask and softmax), and GFLOP/s of those matmuls' 3 x 2 x 2 x examples x tokens^2 x width
+    FLOPs in either."""
     hd = cfg.width // cfg.heads
     key = jax.random.split(jax.random.PRNGKey(0), 3)
     q, k, v = (jax.random.normal(kk, (examples, cfg.heads, tokens, hd), jnp.float32) for kk in key)
-    mask = jnp.ones((examples, tokens, tokens), bool)
+    mask_ar = jnp.broadcast_to(jnp.arange(tokens) >= tokens - min(8, tokens - 1), (examples, tokens))
+    mask = attention_mask(mask_ar.astype(jnp.int32), jnp.ones((examples, tokens), bool))
 
     def matmuls(q, k, v, mask):
         return jnp.einsum("bhts,bhsd->bhtd", jnp.einsum("bhtd,bhsd->bhts", q, k), v)
 
     out = {}
     for name, f in (("attention", attend), ("matmuls", matmuls)):
-        grad = jax.jit(jax.grad(lambda q, k, v, f=f: (f(q, k, v, mask) ** 2).sum(), argnums=(0, 1, 2)))
-        out[f"{name}_ms"] = _best_ms(grad, (q, k, v), reps)
+        grad = jax.jit(jax.grad(lambda q, k, v, m, f=f: (f(q, k, v, m) ** 2).sum(), argnums=(0, 1, 2)))
+        out[f"{name}_ms"] = _best_ms(grad, (q, k, v, mask), reps)
     flop = 3 * 2 * 2 * examples * tokens * tokens * cfg.width
     out["attention_gflops"] = flop / out["attention_ms"] / 1e6
     out["matmuls_gflops"] = flop / out["matmuls_ms"] / 1e6
@@ -324,8 +335,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(res))
         return 0
-    print(f"config {args.config} {' '.join(args.set)}: {res['params']:,} params; training on {res['devices']}")
     print(provenance.machine_line(res["machine"]))
+    print(f"config {args.config} {' '.join(args.set)}: {res['params']:,} params; training on {res['devices']}")
     print(f"matmul ceiling (f32 1024x2048x2048): {ceiling:.1f} GFLOP/s "
           f"(one threaded device: {threaded:.1f}; the training's devices before and after the timing: "
           f"{before:.1f}, {after:.1f})")

@@ -234,8 +234,9 @@ def test_rendering_colours_sizes_and_render_frame():
 @pytest.mark.parametrize("mode", ["sync", "async"])
 def test_make_vec_runs_and_matches_single_envs(mode):
     # gymnasium 1.x reads Text observations from shared memory only once (blank instructions),
-    # so async vector envs need shared_memory=False
-    kwargs = {"shared_memory": False} if mode == "async" else {}
+    # so async vector envs need shared_memory=False; spawn, not fork, because other tests have
+    # started JAX's threads in this process by now (a forked child may deadlock on their locks)
+    kwargs = {"shared_memory": False, "context": "spawn"} if mode == "async" else {}
     venv = gym.make_vec(langtable.ENV_ID, num_envs=2, vectorization_mode=mode, vector_kwargs=kwargs,
                         task="block2absolutelocation", blocks="block4")
     single = [LanguageTableEnv(task="block2absolutelocation", blocks="block4") for _ in range(2)]

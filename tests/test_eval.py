@@ -32,7 +32,8 @@ def test_results_schema_and_outputs(tmp_path, capsys):
     for key in ("schema", "policy", "split", "env", "families", "episodes_per_family", "seeds",
                 "version", "command", "summary", "overall", "throughput", "machine", "episodes"):
         assert key in res, key
-    assert res["machine"]["cpus"] >= 1 and "jax" in res["machine"]["packages"]  # what the throughput ran on
+    assert set(res["machine"]) == {"cpu", "isa", "cpus", "python", "packages"}  # what the throughput ran on
+    assert res["machine"]["packages"]["jax"] and res["machine"]["packages"]["numpy"]
     assert res["policy"]["spec"] == "oracle" and res["split"] == "seen"
     assert res["env"]["odd_objects"] is False and res["env"]["instruction_split"] == "train"
     assert res["version"]["langtable"] and "--episodes 2" in res["command"]
