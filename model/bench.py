@@ -70,6 +70,17 @@ INSTRUCTIONS = ("push the red moon to the blue cube", "move the green star to th
                 "slide the yellow pentagon towards the left side of the board")
 
 
+def _best_ms(f, args, reps: int) -> float:
+    """Best-of-reps milliseconds of f(*args), compiled and warmed up first."""
+    jax.block_until_ready(f(*args))  # compile and warm up outside the timing
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t)
+    return 1e3 * best
+
+
 def matmul_gflops(m: int, k: int, n: int, reps: int = 10, mesh=None, dtype=jnp.float32) -> float:
     """Best-of-reps GFLOP/s of an (m x k) @ (k x n) matmul through JAX (mesh: with the rows
     sharded over its devices; else on the default device). dtype: the operands' (bfloat16:
@@ -81,13 +92,7 @@ def matmul_gflops(m: int, k: int, n: int, reps: int = 10, mesh=None, dtype=jnp.f
         a = jax.device_put(a, jax.sharding.NamedSharding(mesh, spec("data")))
         b = jax.device_put(b, jax.sharding.NamedSharding(mesh, spec()))
     f = jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=jnp.float32))
-    f(a, b).block_until_ready()
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        f(a, b).block_until_ready()
-        best = min(best, time.perf_counter() - t)
-    return 2 * m * k * n / best / 1e9
+    return 2 * m * k * n / _best_ms(f, (a, b), reps) / 1e6
 
 
 def matmul_ceiling(reps: int = 10, mesh=None, dtype=jnp.float32) -> float:
@@ -108,16 +113,6 @@ def dense_gflops(cfg, rows: int, reps: int = 10) -> dict[str, float]:
     step's own rate."""
     dtype = jnp.bfloat16 if cfg.bf16 else jnp.float32
     return {name: matmul_gflops(*shape, reps, dtype=dtype) for name, shape in block_dense_shapes(cfg, rows).items()}
-
-
-def _best_ms(f, args, reps: int) -> float:
-    jax.block_until_ready(f(*args))  # compile and warm up outside the timing
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t)
-    return 1e3 * best
 
 
 def attention_timing(cfg: VLAConfig, examples: int, tokens: int, reps: int = 10) -> dict[str, float]:
