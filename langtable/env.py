@@ -146,6 +146,8 @@ class LanguageTableEnv(gym.Env):
         self.config = EnvConfig(task, blocks, tuple(obs_size), int(max_steps), bool(odd_objects),
                                 instruction_split, block_split)
         self.render_mode = render_mode
+        # get_state's "config" (its obs_size is copied per call); built once: asdict is slow
+        self._config_dict = {**asdict(self.config), "dt": physics.DT, "substeps": physics.SUBSTEPS}
         h, w = self.config.obs_size
         # float32 bounds that still contain every float64 board point once cast
         lo = np.nextafter(board.BOUNDS[0].astype(np.float32), np.float32(-np.inf))
@@ -248,8 +250,7 @@ class LanguageTableEnv(gym.Env):
         objs = [{"name": n, "x": float(p[0]), "y": float(p[1]), "angle": float(p[2]),
                  "vx": float(v[0]), "vy": float(v[1]), "w": float(v[2])}
                 for n, p, v in zip(s.names, s.poses, s.velocities, strict=True)]
-        config = {**asdict(self.config), "obs_size": list(self.config.obs_size),
-                  "dt": physics.DT, "substeps": physics.SUBSTEPS}
+        config = {**self._config_dict, "obs_size": list(self.config.obs_size)}
         return {
             "version": STATE_VERSION, "objects": objs, "fallen": list(s.fallen),
             "effector": [float(v) for v in s.effector], "effector_vel": [float(v) for v in s.effector_vel],

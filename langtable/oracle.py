@@ -62,65 +62,121 @@ _RING = 8  # waypoints per obstacle in the visibility graph
 _REACHED = 1.2 * codec.BIN  # a waypoint this close counts as reached
 _CORRIDOR = 0.08  # m: discs farther than this from the straight segment are left out
 _RING_DIRS = np.stack([np.cos(np.arange(_RING) * 2 * np.pi / _RING), np.sin(np.arange(_RING) * 2 * np.pi / _RING)], 1)
+_COS = np.cos(np.pi / _RING)
+_INF = float("inf")
+
+# Both distance functions below share one formula: segment a -> b crosses the disc (c, r) when
+# the point of the segment closest to c, a + s (b - a) with s clipped to [0, 1], lies closer
+# than r. They are written operation for operation in the same order (floats are not
+# associative), so the scalar and the vectorised one agree to the bit, and so do the oracle's
+# labels with those of the datasets made before (tests/test_oracle.py checks both against one
+# whole-array reference).
 
 
-def _blocked(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray, per_disc: bool = False) -> np.ndarray:
-    """Whether segments a[i]->b[j] cross discs: a (n, 2), b (k, 2), discs (m,) -> bool (n, k),
-    or (n, k, m) with per_disc."""
-    ab = b[None, :, :] - a[:, None, :]  # (n, k, 2)
-    length2 = np.maximum((ab**2).sum(-1), 1e-12)
-    rel = centres[None, None, :, :] - a[:, None, None, :]  # (n, 1, m, 2)
-    s = np.clip((rel * ab[:, :, None, :]).sum(-1) / length2[:, :, None], 0.0, 1.0)  # (n, k, m)
-    closest = a[:, None, None, :] + s[..., None] * ab[:, :, None, :]
-    d2 = ((closest - centres[None, None]) ** 2).sum(-1)
-    hit = d2 < radii[None, None] ** 2
-    return hit if per_disc else hit.any(-1)
+def _segment_d2(a: tuple[float, float], b: tuple[float, float], cx: list[float], cy: list[float]) -> list[float]:
+    """Squared distances (m^2) from m disc centres (cx, cy) to one segment a -> b (metres).
+
+    Plain Python floats: for one segment and a few discs, cheaper than numpy's per-call cost.
+    """
+    ax, ay = a
+    abx, aby = b[0] - ax, b[1] - ay
+    length2 = max(abx * abx + aby * aby, 1e-12)
+    d2 = []
+    for x, y in zip(cx, cy, strict=True):
+        s = min(max(((x - ax) * abx + (y - ay) * aby) / length2, 0.0), 1.0)
+        dx, dy = (ax + s * abx) - x, (ay + s * aby) - y
+        d2.append(dx * dx + dy * dy)
+    return d2
+
+
+def _pairs_d2(nodes: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Squared distances (m^2) from each disc centre to every segment nodes[i] -> nodes[j]:
+    nodes (n, 2), centres (m, 2) metres -> (m, n * n), pair (i, j) at column i * n + j.
+
+    Discs outermost, so each numpy loop runs over the n * n pairs, not over the few discs.
+    """
+    x, y = nodes[:, 0], nodes[:, 1]
+    n = len(x)
+    abx = (x[None, :] - x[:, None]).ravel()
+    aby = (y[None, :] - y[:, None]).ravel()
+    ax, ay = np.repeat(x, n), np.repeat(y, n)
+    length2 = np.maximum(abx * abx + aby * aby, 1e-12)
+    cx, cy = centres[:, :1], centres[:, 1:]
+    s = (cx - ax) * abx
+    s += (cy - ay) * aby
+    s /= length2
+    np.clip(s, 0.0, 1.0, out=s)
+    dx = s * abx
+    dx += ax
+    dx -= cx
+    dy = s * aby
+    dy += ay
+    dy -= cy
+    dx *= dx
+    dy *= dy
+    dx += dy
+    return dx
 
 
 def plan_next(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """First waypoint of the shortest path from start to goal around discs (a visibility graph).
 
     start, goal (2,) metres; discs: centres (m, 2), radii (m,). Discs that contain the start or
-    the start or the goal shrink to leave it just outside (the pusher may already touch a
-    block, a goal may sit beside one): such an object is still passed around, not pushed
-    through.
+    the goal shrink to leave it just outside (the pusher may already touch a block, a goal may
+    sit beside one): such an object is still passed around, not pushed through.
     A shortest path is consistent from step to step, so re-planning every step does not
     oscillate between detours. Returns the goal itself when the straight segment is free.
     """
     # shrink so that start and goal lie outside each disc's ring octagon, not only the disc,
     # else the chords from the start to the neighbouring ring points clip the disc
     near = np.minimum(np.hypot(*(centres - start).T), np.hypot(*(centres - goal).T))
-    radii = np.minimum(radii, (near - 2e-3) * np.cos(np.pi / _RING) - 1e-3)
+    radii = np.minimum(radii, (near - 2e-3) * _COS - 1e-3)
     # only discs near the straight segment can lie on a shortest path worth taking
-    keep = (radii > 0.005) & (_blocked(start[None], goal[None], centres, radii + _CORRIDOR, per_disc=True)[0, 0])
-    centres, radii = centres[keep], radii[keep]
-    if len(centres) == 0 or not _blocked(start[None], goal[None], centres, radii)[0, 0]:
+    a, b = (float(start[0]), float(start[1])), (float(goal[0]), float(goal[1]))
+    cx, cy, r = centres[:, 0].tolist(), centres[:, 1].tolist(), radii.tolist()
+    d2 = _segment_d2(a, b, cx, cy)
+    keep = [i for i, ri in enumerate(r) if ri > 0.005 and d2[i] < (ri + _CORRIDOR) * (ri + _CORRIDOR)]
+    if not any(d2[i] < r[i] * r[i] for i in keep):
         return goal
+    centres, radii = centres[keep], radii[keep]
     # ring points just outside each disc, so that the polygon between them clears the disc
-    ring = (centres[:, None, :] + (radii[:, None, None] / np.cos(np.pi / _RING) + 1e-3) * _RING_DIRS[None]).reshape(-1, 2)
+    ring = (centres[:, None, :] + (radii[:, None, None] / _COS + 1e-3) * _RING_DIRS[None]).reshape(-1, 2)
     outside = (np.hypot(ring[:, None, 0] - centres[None, :, 0], ring[:, None, 1] - centres[None, :, 1]) >= radii[None]).all(1)
     ring = ring[outside & board.inside(ring)]
     nodes = np.concatenate([start[None], goal[None], ring])  # node 0 start, node 1 goal
     n = len(nodes)
     weight = np.hypot(nodes[:, None, 0] - nodes[None, :, 0], nodes[:, None, 1] - nodes[None, :, 1])
-    weight[_blocked(nodes, nodes, centres, radii)] = np.inf
-    # Dijkstra from the goal, so the answer is the start's best neighbour
-    dist = np.full(n, np.inf)
+    weight[(_pairs_d2(nodes, centres) < (radii * radii)[:, None]).any(0).reshape(n, n)] = np.inf
+    # Dijkstra from the goal, so the answer is the start's best neighbour. Lists, not arrays: a
+    # graph of ~30 nodes costs numpy more in calls than in arithmetic. A settled node's distance
+    # never decreases again (weights are >= 0), so only the unsettled ones are relaxed.
+    w = weight.tolist()
+    dist = [_INF] * n
     dist[1] = 0.0
-    done = np.zeros(n, dtype=bool)
-    for _ in range(n):
-        u = int(np.argmin(np.where(done, np.inf, dist)))
-        if not np.isfinite(dist[u]) or u == 0:
+    todo = list(range(n))
+    while todo:
+        u, du = -1, _INF
+        for i in todo:  # the first of the nearest, as argmin picks
+            if dist[i] < du:
+                u, du = i, dist[i]
+        if u <= 0:  # the start is settled, or nothing left is reachable
             break
-        done[u] = True
-        dist = np.minimum(dist, dist[u] + weight[u])
-    if not np.isfinite(dist[0]):
+        todo.remove(u)
+        wu = w[u]
+        for v in todo:
+            d = du + wu[v]
+            if d < dist[v]:
+                dist[v] = d
+    if dist[0] == _INF:
         return goal  # no free path: push on and let the physics sort it out
-    cost = weight[0] + dist
-    # the start itself, or a waypoint within about a bin: reached (else quantisation stalls there)
-    cost[2:][weight[0, 2:] < _REACHED] = np.inf
-    cost[0] = np.inf
-    return nodes[int(np.argmin(cost))]
+    # the cheapest first hop; the start itself, or a waypoint within about a bin, is reached
+    # already (else quantisation stalls there)
+    best, hop = _INF, 0
+    for i in range(1, n):
+        cost = w[0][i] + dist[i]
+        if cost < best and (i == 1 or w[0][i] >= _REACHED):
+            best, hop = cost, i
+    return nodes[hop]
 
 
 class Oracle:

@@ -159,21 +159,32 @@ def _xy(positions: dict, name: str | None) -> np.ndarray | None:
     return np.asarray(positions[name], dtype=np.float64)
 
 
-def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    ab = b - a
-    t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-18), 0.0, 1.0)
-    return float(np.linalg.norm(p - (a + t * ab)))
+def _success_segment(t: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """block2blockrelativelocation's success segment t + [0.5, 1.1] x offset: (start a (2,),
+    a -> end (2,), its squared length) metres, for `_segment_distance`."""
+    lo, hi = BLOCK_RELATIVE_SEGMENT
+    a = t + lo * offset
+    ab = (t + hi * offset) - a
+    return a, ab, max(np.dot(ab, ab), 1e-18)
+
+
+def _segment_distance(p: np.ndarray, segment: tuple[np.ndarray, np.ndarray, float]) -> float:
+    """Distance (metres) from p (2,) to a segment given as `_success_segment` returns it."""
+    a, ab, length2 = segment
+    t = min(max(np.dot(p - a, ab) / length2, 0.0), 1.0)
+    d = p - (a + t * ab)
+    return math.sqrt(d.dot(d))  # np.linalg.norm's own arithmetic for a (2,) float64
 
 
 def _beside(p: np.ndarray, t: np.ndarray, offset: np.ndarray) -> bool:
     """block2blockrelativelocation: is p within 4 cm of the segment t + [0.5, 1.1] x offset?"""
-    lo, hi = BLOCK_RELATIVE_SEGMENT
-    return _segment_distance(p, t + lo * offset, t + hi * offset) < BLOCK_RELATIVE_SUCCESS
+    return _segment_distance(p, _success_segment(t, offset)) < BLOCK_RELATIVE_SUCCESS
 
 
 def absolute_threshold(goal) -> float:
     """Success radius (metres) for a block2absolutelocation goal: smaller at the centre."""
-    is_center = np.allclose(goal, LOCATIONS["center"], rtol=0.0, atol=1e-9)
+    cx, cy = LOCATIONS["center"]
+    is_center = abs(goal[0] - cx) <= 1e-9 and abs(goal[1] - cy) <= 1e-9
     return ABSOLUTE_CENTER_SUCCESS if is_center else ABSOLUTE_SUCCESS
 
 
@@ -225,8 +236,13 @@ def _name(rng: np.random.Generator, names: dict[str, tuple[str, ...]], obj: str)
     return _choice(rng, list(names[obj]))
 
 
+_GOAL_LO, _GOAL_HI = (board.BOUNDS[0] + GOAL_INSET).tolist(), (board.BOUNDS[1] - GOAL_INSET).tolist()
+
+
 def _goal_ok(goal: np.ndarray) -> bool:
-    return bool(board.inside(goal, inset=GOAL_INSET))
+    """board.inside(goal, inset=GOAL_INSET) for one point, in Python floats (called ~500 times
+    per posed task)."""
+    return bool(_GOAL_LO[0] <= goal[0] <= _GOAL_HI[0] and _GOAL_LO[1] <= goal[1] <= _GOAL_HI[1])
 
 
 def block_relative_offset(direction: str) -> np.ndarray:
@@ -301,8 +317,9 @@ def sample_task(family: str, positions: dict[str, np.ndarray], rng: np.random.Ge
         return pose(task, instructions.block2block(_name(rng, phrases, a), _name(rng, phrases, b)))
 
     if family == "block2absolutelocation":
+        radius = {loc: absolute_threshold(g) for loc, g in LOCATIONS.items()}
         options = [(a, loc) for a, loc in itertools.product(names, LOCATIONS)
-                   if np.linalg.norm(xy[a] - LOCATIONS[loc]) >= absolute_threshold(LOCATIONS[loc])]
+                   if np.linalg.norm(xy[a] - LOCATIONS[loc]) >= radius[loc]]
         if not options:
             return None
         a, loc = _choice(rng, options)
@@ -310,10 +327,13 @@ def sample_task(family: str, positions: dict[str, np.ndarray], rng: np.random.Ge
         return pose(task, instructions.block2absolutelocation(_name(rng, phrases, a), loc))
 
     if family == "block2relativelocation":
+        moves = {}  # (direction, near) -> the move (2,) metres, computed once per call
+        for d, near in itertools.product(instructions.DIRECTIONS, (True, False)):
+            v = direction_vector(d)
+            moves[d, near] = (RELATIVE_NEAR if near else RELATIVE_FAR) * v / np.linalg.norm(v)
         options = []
         for a, d, near in itertools.product(names, instructions.DIRECTIONS, (True, False)):
-            v = direction_vector(d)
-            goal = xy[a] + (RELATIVE_NEAR if near else RELATIVE_FAR) * v / np.linalg.norm(v)
+            goal = xy[a] + moves[d, near]
             if _goal_ok(goal):
                 options.append((a, d, near, goal))
         if not options:
@@ -324,9 +344,12 @@ def sample_task(family: str, positions: dict[str, np.ndarray], rng: np.random.Ge
 
     if family == "block2blockrelativelocation":
         offsets = {d: block_relative_offset(d) for d in instructions.DIRECTIONS}
-        options = [(a, b, d) for a, b in itertools.permutations(names, 2)
-                   for d, off in offsets.items()
-                   if _goal_ok(xy[b] + off) and not _beside(xy[a], xy[b], off)]
+        # per (reference, direction), once: is the goal on the board, and the success segment
+        segments = {(b, d): _success_segment(xy[b], off) for b in names for d, off in offsets.items()
+                    if _goal_ok(xy[b] + off)}
+        options = [(a, b, d) for a, b in itertools.permutations(names, 2) for d in offsets
+                   if (b, d) in segments
+                   and not _segment_distance(xy[a], segments[b, d]) < BLOCK_RELATIVE_SUCCESS]
         if not options:
             return None
         a, b, d = _choice(rng, options)

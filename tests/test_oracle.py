@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import langtable
-from langtable import codec
+from langtable import board, codec
 from langtable.oracle import Oracle, plan_next
 from langtable.tasks import FAMILIES
 
@@ -72,3 +72,119 @@ def test_noise_perturbs_the_executed_action_but_never_the_label():
     clean = Oracle().act(s).tolist()
     assert all(label.tolist() == clean for _, label in pairs)
     assert any(executed.tolist() != clean for executed, _ in pairs)
+
+
+def _reference_d2(a, b, centres):
+    """Squared distances (n, k, m) from discs to segments a[i] -> b[j], as one broadcast
+    expression (the oracle's first version)."""
+    ab = b[None, :, :] - a[:, None, :]
+    length2 = np.maximum((ab**2).sum(-1), 1e-12)
+    rel = centres[None, None, :, :] - a[:, None, None, :]
+    s = np.clip((rel * ab[:, :, None, :]).sum(-1) / length2[:, :, None], 0.0, 1.0)
+    closest = a[:, None, None, :] + s[..., None] * ab[:, :, None, :]
+    return ((closest - centres[None, None]) ** 2).sum(-1)
+
+
+def _reference_blocked(a, b, centres, radii, per_disc=False):
+    hit = _reference_d2(a, b, centres) < radii[None, None] ** 2
+    return hit if per_disc else hit.any(-1)
+
+
+def _reference_plan_next(start, goal, centres, radii):
+    """plan_next written with whole-array numpy and a numpy Dijkstra (the oracle's first version,
+    which made the datasets before the fast one): the fast one must agree to the bit."""
+    ring_n = 8
+    dirs = np.stack([np.cos(np.arange(ring_n) * 2 * np.pi / ring_n), np.sin(np.arange(ring_n) * 2 * np.pi / ring_n)], 1)
+    near = np.minimum(np.hypot(*(centres - start).T), np.hypot(*(centres - goal).T))
+    radii = np.minimum(radii, (near - 2e-3) * np.cos(np.pi / ring_n) - 1e-3)
+    keep = (radii > 0.005) & (_reference_blocked(start[None], goal[None], centres, radii + 0.08, per_disc=True)[0, 0])
+    centres, radii = centres[keep], radii[keep]
+    if len(centres) == 0 or not _reference_blocked(start[None], goal[None], centres, radii)[0, 0]:
+        return goal
+    ring = (centres[:, None, :] + (radii[:, None, None] / np.cos(np.pi / ring_n) + 1e-3) * dirs[None]).reshape(-1, 2)
+    outside = (np.hypot(ring[:, None, 0] - centres[None, :, 0], ring[:, None, 1] - centres[None, :, 1]) >= radii[None]).all(1)
+    ring = ring[outside & board.inside(ring)]
+    nodes = np.concatenate([start[None], goal[None], ring])
+    n = len(nodes)
+    weight = np.hypot(nodes[:, None, 0] - nodes[None, :, 0], nodes[:, None, 1] - nodes[None, :, 1])
+    weight[_reference_blocked(nodes, nodes, centres, radii)] = np.inf
+    dist = np.full(n, np.inf)
+    dist[1] = 0.0
+    done = np.zeros(n, dtype=bool)
+    for _ in range(n):
+        u = int(np.argmin(np.where(done, np.inf, dist)))
+        if not np.isfinite(dist[u]) or u == 0:
+            break
+        done[u] = True
+        dist = np.minimum(dist, dist[u] + weight[u])
+    if not np.isfinite(dist[0]):
+        return goal
+    cost = weight[0] + dist
+    cost[2:][weight[0, 2:] < 1.2 * codec.BIN] = np.inf
+    cost[0] = np.inf
+    return nodes[int(np.argmin(cost))]
+
+
+def _plan_cases():
+    """Random scenes on the board (0-8 discs of block-like radii, start and goal anywhere, some
+    inside discs or on top of each other), then the planning queries of real oracle rollouts."""
+    rng = np.random.default_rng(0)
+    cases = []
+    for i in range(300):
+        m = int(rng.integers(0, 9))
+        centres = rng.uniform(board.BOUNDS[0], board.BOUNDS[1], size=(m, 2))
+        radii = rng.uniform(0.02, 0.09, size=m)
+        start, goal = rng.uniform(board.BOUNDS[0], board.BOUNDS[1], size=(2, 2))
+        if m and i % 5 == 0:
+            start = centres[0] + rng.normal(0, 0.01, 2)  # start inside a disc
+        if m and i % 7 == 0:
+            goal = centres[-1].copy()  # goal on a disc's centre
+        if i % 11 == 0:
+            goal = start.copy()
+        cases.append((start, goal, centres, radii))
+    return cases
+
+
+def test_plan_next_matches_the_reference_to_the_bit(monkeypatch):
+    """The fast planner reorders no arithmetic: on random scenes and on every query of a few
+    oracle rollouts (all families), its waypoint equals the whole-array version's bit for bit,
+    so the oracle's labels, and datasets made before it, are unchanged."""
+    from langtable import oracle as oracle_module
+
+    cases = _plan_cases()
+    real = oracle_module.plan_next
+
+    def record(start, goal, centres, radii):
+        cases.append((start.copy(), goal.copy(), centres.copy(), radii.copy()))
+        return real(start, goal, centres, radii)
+
+    monkeypatch.setattr(oracle_module, "plan_next", record)
+    for seed, family in enumerate(FAMILIES):
+        _rollout(family, seed, Oracle(noise=0.01, seed=seed), max_steps=40)
+    assert len(cases) > 400
+    detours = 0
+    for start, goal, centres, radii in cases:
+        want = _reference_plan_next(start, goal, centres, radii)
+        got = real(start, goal, centres, radii)
+        assert got.tobytes() == want.tobytes(), (start, goal, centres, radii)
+        detours += not np.array_equal(want, goal)
+    assert detours > 50  # the graph search itself was exercised, not only the straight path
+
+
+def test_segment_distances_match_the_reference_to_the_bit():
+    """The scalar and the pairwise squared distances equal the broadcast expression's, bit for bit
+    (any reordering of their arithmetic shows here, where a hit test would rarely flip)."""
+    from langtable.oracle import _pairs_d2, _segment_d2
+
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        n, m = int(rng.integers(1, 12)), int(rng.integers(1, 9))
+        nodes = rng.uniform(board.BOUNDS[0], board.BOUNDS[1], size=(n, 2))
+        nodes[rng.random(n) < 0.2] = nodes[0]  # zero-length segments too
+        centres = rng.uniform(board.BOUNDS[0], board.BOUNDS[1], size=(m, 2))
+        want = _reference_d2(nodes, nodes, centres)  # (n, n, m)
+        got = _pairs_d2(nodes, centres).reshape(m, n, n).transpose(1, 2, 0)
+        assert got.tobytes() == np.ascontiguousarray(want).tobytes()
+        a, b = tuple(nodes[0].tolist()), tuple(nodes[-1].tolist())
+        scalar = _segment_d2(a, b, centres[:, 0].tolist(), centres[:, 1].tolist())
+        assert np.array(scalar).tobytes() == want[0, n - 1].tobytes()

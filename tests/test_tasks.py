@@ -390,3 +390,27 @@ def test_parse_families():
     for bad in ("block2moon", "block2block,moon", " , "):
         with pytest.raises(ValueError, match="unknown task"):
             parse_families(bad)
+
+
+def test_fast_geometry_helpers_match_numpys_textbook_forms_to_the_bit():
+    """sample_task's helpers, rewritten for speed, keep numpy's arithmetic (so layouts pose the
+    same tasks as before): the segment distance equals clip + np.linalg.norm bit for bit, the
+    goal box board.inside, the centre test np.allclose."""
+    rng = np.random.default_rng(0)
+    lo, hi = tasks.BLOCK_RELATIVE_SEGMENT
+    for _ in range(2000):
+        p, t = rng.uniform(board.BOUNDS[0], board.BOUNDS[1], size=(2, 2))
+        off = tasks.block_relative_offset(str(rng.choice(instructions.DIRECTIONS)))
+        a, b = t + lo * off, t + hi * off
+        ab = b - a
+        s = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-18), 0.0, 1.0)
+        want = float(np.linalg.norm(p - (a + s * ab)))
+        assert tasks._segment_distance(p, tasks._success_segment(t, off)) == want
+        goal = rng.uniform(board.BOUNDS[0] - 0.01, board.BOUNDS[1] + 0.01)
+        assert tasks._goal_ok(goal) == bool(board.inside(goal, inset=tasks.GOAL_INSET))
+    for edge in (board.BOUNDS[0] + tasks.GOAL_INSET, board.BOUNDS[1] - tasks.GOAL_INSET):
+        assert tasks._goal_ok(edge) and not tasks._goal_ok(np.nextafter(edge, edge + np.sign(edge - board.CENTER)))
+    centre = tasks.LOCATIONS["center"]
+    for g in (centre, centre + 5e-10, centre + [0.0, 2e-9], tasks.LOCATIONS["top"]):
+        is_centre = np.allclose(g, centre, rtol=0.0, atol=1e-9)
+        assert tasks.absolute_threshold(g) == (tasks.ABSOLUTE_CENTER_SUCCESS if is_centre else tasks.ABSOLUTE_SUCCESS)
