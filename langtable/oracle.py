@@ -150,23 +150,23 @@ def plan_next(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: n
     # Dijkstra from the goal, so the answer is the start's best neighbour. Lists, not arrays: a
     # graph of ~30 nodes costs numpy more in calls than in arithmetic. A settled node's distance
     # never decreases again (weights are >= 0), so only the unsettled ones are relaxed.
+    # Each pass relaxes the unsettled nodes from u and finds the next u in the same loop.
     w = weight.tolist()
     dist = [_INF] * n
     dist[1] = 0.0
-    todo = list(range(n))
-    while todo:
-        u, du = -1, _INF
-        for i in todo:  # the first of the nearest, as argmin picks
-            if dist[i] < du:
-                u, du = i, dist[i]
-        if u <= 0:  # the start is settled, or nothing left is reachable
-            break
-        todo.remove(u)
-        wu = w[u]
+    todo = [0] + list(range(2, n))  # unsettled, in index order
+    u, du = 1, 0.0
+    while u > 0:  # until the start is settled, or nothing left is reachable (u = -1)
+        wu, nxt, dn = w[u], -1, _INF
         for v in todo:
             d = du + wu[v]
             if d < dist[v]:
                 dist[v] = d
+            if dist[v] < dn:  # the first of the nearest, as argmin picks
+                nxt, dn = v, dist[v]
+        if nxt > 0:
+            todo.remove(nxt)
+        u, du = nxt, dn
     if dist[0] == _INF:
         return goal  # no free path: push on and let the physics sort it out
     # the cheapest first hop; the start itself, or a waypoint within about a bin, is reached
