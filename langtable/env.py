@@ -146,7 +146,7 @@ class LanguageTableEnv(gym.Env):
         self.config = EnvConfig(task, blocks, tuple(obs_size), int(max_steps), bool(odd_objects),
                                 instruction_split, block_split)
         self.render_mode = render_mode
-        # get_state's "config" (its obs_size is copied per call); built once: asdict is slow
+        # get_state's "config", built once (asdict is slow); get_state swaps its obs_size tuple for a list
         self._config_dict = {**asdict(self.config), "dt": physics.DT, "substeps": physics.SUBSTEPS}
         h, w = self.config.obs_size
         # float32 bounds that still contain every float64 board point once cast

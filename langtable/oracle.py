@@ -62,7 +62,7 @@ _RING = 8  # waypoints per obstacle in the visibility graph
 _REACHED = 1.2 * codec.BIN  # a waypoint this close counts as reached
 _CORRIDOR = 0.08  # m: discs farther than this from the straight segment are left out
 _RING_DIRS = np.stack([np.cos(np.arange(_RING) * 2 * np.pi / _RING), np.sin(np.arange(_RING) * 2 * np.pi / _RING)], 1)
-_COS = np.cos(np.pi / _RING)
+_RING_COS = np.cos(np.pi / _RING)  # a ring octagon's inradius / circumradius
 _INF = float("inf")
 
 # Both distance functions below share one formula: segment a -> b crosses the disc (c, r) when
@@ -130,7 +130,7 @@ def plan_next(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: n
     # shrink so that start and goal lie outside each disc's ring octagon, not only the disc,
     # else the chords from the start to the neighbouring ring points clip the disc
     near = np.minimum(np.hypot(*(centres - start).T), np.hypot(*(centres - goal).T))
-    radii = np.minimum(radii, (near - 2e-3) * _COS - 1e-3)
+    radii = np.minimum(radii, (near - 2e-3) * _RING_COS - 1e-3)
     # only discs near the straight segment can lie on a shortest path worth taking
     a, b = (float(start[0]), float(start[1])), (float(goal[0]), float(goal[1]))
     cx, cy, r = centres[:, 0].tolist(), centres[:, 1].tolist(), radii.tolist()
@@ -140,43 +140,53 @@ def plan_next(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: n
         return goal
     centres, radii = centres[keep], radii[keep]
     # ring points just outside each disc, so that the polygon between them clears the disc
-    ring = (centres[:, None, :] + (radii[:, None, None] / _COS + 1e-3) * _RING_DIRS[None]).reshape(-1, 2)
+    ring = (centres[:, None, :] + (radii[:, None, None] / _RING_COS + 1e-3) * _RING_DIRS[None]).reshape(-1, 2)
     outside = (np.hypot(ring[:, None, 0] - centres[None, :, 0], ring[:, None, 1] - centres[None, :, 1]) >= radii[None]).all(1)
     ring = ring[outside & board.inside(ring)]
     nodes = np.concatenate([start[None], goal[None], ring])  # node 0 start, node 1 goal
     n = len(nodes)
     weight = np.hypot(nodes[:, None, 0] - nodes[None, :, 0], nodes[:, None, 1] - nodes[None, :, 1])
     weight[(_pairs_d2(nodes, centres) < (radii * radii)[:, None]).any(0).reshape(n, n)] = np.inf
-    # Dijkstra from the goal, so the answer is the start's best neighbour. Lists, not arrays: a
-    # graph of ~30 nodes costs numpy more in calls than in arithmetic. A settled node's distance
-    # never decreases again (weights are >= 0), so only the unsettled ones are relaxed.
-    # Each pass relaxes the unsettled nodes from u and finds the next u in the same loop.
-    w = weight.tolist()
+    hop = _first_hop(weight.tolist())
+    return goal if hop is None else nodes[hop]  # None: no free path, push on and let physics sort it out
+
+
+def _first_hop(w: list[list[float]]) -> int | None:
+    """The start's next node on a shortest path to the goal: w (n, n) edge lengths in metres
+    (inf: blocked; node 0 the start, node 1 the goal) -> node index, or None when no path.
+
+    Dijkstra from the goal. Lists, not arrays: a graph of ~30 nodes costs numpy more in calls
+    than in arithmetic. A settled node's distance never decreases again (weights are >= 0), so
+    only the unsettled ones are relaxed, and each pass relaxes them from u and finds the next u
+    in the same loop, the first of the nearest as argmin picks. It stops when the start is
+    picked (nothing is relaxed from it) or nothing left is reachable.
+    """
+    n = len(w)
     dist = [_INF] * n
     dist[1] = 0.0
     todo = [0] + list(range(2, n))  # unsettled, in index order
     u, du = 1, 0.0
-    while u > 0:  # until the start is settled, or nothing left is reachable (u = -1)
+    while u > 0:  # u = 0: the start was picked; u = -1: nothing left is reachable
         wu, nxt, dn = w[u], -1, _INF
         for v in todo:
             d = du + wu[v]
             if d < dist[v]:
                 dist[v] = d
-            if dist[v] < dn:  # the first of the nearest, as argmin picks
+            if dist[v] < dn:
                 nxt, dn = v, dist[v]
         if nxt > 0:
             todo.remove(nxt)
         u, du = nxt, dn
     if dist[0] == _INF:
-        return goal  # no free path: push on and let the physics sort it out
+        return None
     # the cheapest first hop; the start itself, or a waypoint within about a bin, is reached
-    # already (else quantisation stalls there)
+    # already (else quantisation stalls there); all costs inf: node 0, as argmin gives
     best, hop = _INF, 0
     for i in range(1, n):
         cost = w[0][i] + dist[i]
         if cost < best and (i == 1 or w[0][i] >= _REACHED):
             best, hop = cost, i
-    return nodes[hop]
+    return hop
 
 
 class Oracle:

@@ -160,8 +160,9 @@ def _xy(positions: dict, name: str | None) -> np.ndarray | None:
 
 
 def _success_segment(t: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """block2blockrelativelocation's success segment t + [0.5, 1.1] x offset: (start a (2,),
-    a -> end (2,), its squared length) metres, for `_segment_distance`."""
+    """block2blockrelativelocation's success segment t + [0.5, 1.1] x offset, for
+    `_segment_distance`: (start a (2,) metres, a -> end (2,) metres, its squared length in m^2,
+    at least 1e-18)."""
     lo, hi = BLOCK_RELATIVE_SEGMENT
     a = t + lo * offset
     ab = (t + hi * offset) - a
@@ -176,9 +177,14 @@ def _segment_distance(p: np.ndarray, segment: tuple[np.ndarray, np.ndarray, floa
     return math.sqrt(d.dot(d))  # np.linalg.norm's own arithmetic for a (2,) float64
 
 
+def _within(p: np.ndarray, segment: tuple[np.ndarray, np.ndarray, float]) -> bool:
+    """block2blockrelativelocation's rule: is p within 4 cm of its success segment?"""
+    return _segment_distance(p, segment) < BLOCK_RELATIVE_SUCCESS
+
+
 def _beside(p: np.ndarray, t: np.ndarray, offset: np.ndarray) -> bool:
     """block2blockrelativelocation: is p within 4 cm of the segment t + [0.5, 1.1] x offset?"""
-    return _segment_distance(p, _success_segment(t, offset)) < BLOCK_RELATIVE_SUCCESS
+    return _within(p, _success_segment(t, offset))
 
 
 def absolute_threshold(goal) -> float:
@@ -348,8 +354,7 @@ def sample_task(family: str, positions: dict[str, np.ndarray], rng: np.random.Ge
         segments = {(b, d): _success_segment(xy[b], off) for b in names for d, off in offsets.items()
                     if _goal_ok(xy[b] + off)}
         options = [(a, b, d) for a, b in itertools.permutations(names, 2) for d in offsets
-                   if (b, d) in segments
-                   and not _segment_distance(xy[a], segments[b, d]) < BLOCK_RELATIVE_SUCCESS]
+                   if (b, d) in segments and not _within(xy[a], segments[b, d])]
         if not options:
             return None
         a, b, d = _choice(rng, options)

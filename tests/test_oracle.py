@@ -76,7 +76,7 @@ def test_noise_perturbs_the_executed_action_but_never_the_label():
 
 def _reference_d2(a, b, centres):
     """Squared distances (n, k, m) from discs to segments a[i] -> b[j], as one broadcast
-    expression (the oracle's first version)."""
+    expression (the oracle's code before session 17, commit 81e8dc7)."""
     ab = b[None, :, :] - a[:, None, :]
     length2 = np.maximum((ab**2).sum(-1), 1e-12)
     rel = centres[None, None, :, :] - a[:, None, None, :]
@@ -91,8 +91,9 @@ def _reference_blocked(a, b, centres, radii, per_disc=False):
 
 
 def _reference_plan_next(start, goal, centres, radii):
-    """plan_next written with whole-array numpy and a numpy Dijkstra (the oracle's first version,
-    which made the datasets before the fast one): the fast one must agree to the bit."""
+    """plan_next written with whole-array numpy and a numpy Dijkstra (the oracle's code before
+    session 17, commit 81e8dc7, which made the datasets before): the fast one must agree to the
+    bit."""
     ring_n = 8
     dirs = np.stack([np.cos(np.arange(ring_n) * 2 * np.pi / ring_n), np.sin(np.arange(ring_n) * 2 * np.pi / ring_n)], 1)
     near = np.minimum(np.hypot(*(centres - start).T), np.hypot(*(centres - goal).T))
@@ -105,9 +106,15 @@ def _reference_plan_next(start, goal, centres, radii):
     outside = (np.hypot(ring[:, None, 0] - centres[None, :, 0], ring[:, None, 1] - centres[None, :, 1]) >= radii[None]).all(1)
     ring = ring[outside & board.inside(ring)]
     nodes = np.concatenate([start[None], goal[None], ring])
-    n = len(nodes)
     weight = np.hypot(nodes[:, None, 0] - nodes[None, :, 0], nodes[:, None, 1] - nodes[None, :, 1])
     weight[_reference_blocked(nodes, nodes, centres, radii)] = np.inf
+    hop = _reference_first_hop(weight)
+    return goal if hop is None else nodes[hop]
+
+
+def _reference_first_hop(weight):
+    """The numpy Dijkstra and first-hop choice of the code before session 17."""
+    n = len(weight)
     dist = np.full(n, np.inf)
     dist[1] = 0.0
     done = np.zeros(n, dtype=bool)
@@ -118,11 +125,11 @@ def _reference_plan_next(start, goal, centres, radii):
         done[u] = True
         dist = np.minimum(dist, dist[u] + weight[u])
     if not np.isfinite(dist[0]):
-        return goal
+        return None
     cost = weight[0] + dist
     cost[2:][weight[0, 2:] < 1.2 * codec.BIN] = np.inf
     cost[0] = np.inf
-    return nodes[int(np.argmin(cost))]
+    return int(np.argmin(cost))
 
 
 def _plan_cases():
@@ -188,3 +195,24 @@ def test_segment_distances_match_the_reference_to_the_bit():
         a, b = tuple(nodes[0].tolist()), tuple(nodes[-1].tolist())
         scalar = _segment_d2(a, b, centres[:, 0].tolist(), centres[:, 1].tolist())
         assert np.array(scalar).tobytes() == want[0, n - 1].tobytes()
+
+
+def test_first_hop_breaks_ties_as_the_reference_does():
+    """On graphs whose edge lengths are whole multiples of the reach radius, ties are everywhere
+    (equal distances, equal first-hop costs, hops exactly at the reach radius); the list
+    Dijkstra must pick as numpy's argmin does, and agree on no path (None) and on node 0 when
+    every first hop is excluded."""
+    from langtable.oracle import _REACHED, _first_hop
+
+    rng = np.random.default_rng(2)
+    seen = {"none": 0, "start": 0, "goal": 0, "waypoint": 0}
+    for _ in range(3000):
+        n = int(rng.integers(2, 9))
+        w = rng.integers(0, 4, size=(n, n)) * _REACHED
+        if rng.random() < 0.5:
+            w = np.minimum(w, w.T)  # symmetric, as the planner's lengths are
+        w[rng.random((n, n)) < 0.3] = np.inf
+        want = _reference_first_hop(w)
+        assert _first_hop(w.tolist()) == want, w
+        seen["none" if want is None else "start" if want == 0 else "goal" if want == 1 else "waypoint"] += 1
+    assert min(seen.values()) > 50, seen
