@@ -13,6 +13,8 @@ Every prompt and answer comes from data/prompts.py (its table documents them); p
   Only from episodes the oracle solved, or from any relabelled episode (its labels are oracle
   actions whatever the executing policy did). With plan ("relative" or "absolute") the target
   starts with prompts.plan_answer at frame t: where the named block and the goal are.
+- goal: the frames of an action example + its instruction -> prompts.goal_answer at frame t
+  (the grid cell the named block must reach).
 - instruction: (first, last) frame of a solved episode -> its instruction.
 - position: frames (t-1, t) of any episode -> position_answer(effector at t).
 - timesteps: frames (t, t+g) of one episode, g uniform in 1..min(MAX_TIMESTEPS, T) -> "g".
@@ -204,7 +206,7 @@ class Plan:
     task: np.ndarray  # int64 (n,) index into prompts.TASKS
     frame_a: np.ndarray  # int64 (n,)
     frame_b: np.ndarray  # int64 (n,)
-    aux: np.ndarray  # int64 (n,): action: pool step; timesteps: gap; success: 1 yes / 0 no;
+    aux: np.ndarray  # int64 (n,): action, goal: pool step; timesteps: gap; success: 1 yes / 0 no;
     #                  locate, relative: object index into the pool's obj_xy
     shift: np.ndarray | None = None  # int64 (n, 2) (rows, cols) pixels the frames move (augmentation)
 
@@ -223,7 +225,8 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator,
     neg_frames = np.flatnonzero(~pool.success & later)
     located = np.flatnonzero(~np.isnan(pool.obj_xy[:, :, 0]).all(axis=1))  # frames with an object
     available = np.array([steps.size > 0, solved.size > 0, pool.num_frames > 0, multi.size > 0,
-                          pos_frames.size + neg_frames.size > 0, located.size > 0, located.size > 0])
+                          pos_frames.size + neg_frames.size > 0, located.size > 0, located.size > 0,
+                          steps.size > 0])
     w = np.where(available, weights, 0.0)
     if n == 0 or w.sum() == 0:
         z = np.zeros(0, np.int64)
@@ -237,12 +240,13 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator,
             return frames, frames
         return np.where(pool.frame_t[frames] > 0, frames - 1, frames), frames
 
-    i = idx["action"]
-    s = steps[rng.integers(steps.size, size=i.size)] if i.size else i
-    ep = pool.step_ep[s]
-    cur = pool.ep_frame0[ep] + (s - pool.ep_step0[ep])
-    fa[i], fb[i] = prev_cur(cur)
-    aux[i] = s
+    for name in ("action", "goal"):  # goal: an action example's frame, asked where the block goes
+        i = idx[name]
+        if i.size:
+            s = steps[rng.integers(steps.size, size=i.size)]
+            ep = pool.step_ep[s]
+            fa[i], fb[i] = prev_cur(pool.ep_frame0[ep] + (s - pool.ep_step0[ep]))
+            aux[i] = s
     i = idx["instruction"]
     ep = solved[rng.integers(solved.size, size=i.size)] if i.size else i
     fa[i], fb[i] = pool.ep_frame0[ep], pool.ep_frame0[ep] + pool.ep_len[ep]
@@ -478,6 +482,9 @@ class CotrainLoader:
             return prompts.position_prompt(), prompts.position_answer(pool.effector[fb].astype(np.float64))
         if name == "timesteps":
             return prompts.timesteps_prompt(), str(int(aux))
+        if name == "goal":
+            scene = store.object_positions(pool.obj_xy[fb], pool.names[ep])
+            return prompts.goal_prompt(instr), prompts.goal_answer(pool.tasks[ep], scene)
         if name in ("locate", "relative"):
             xy = pool.obj_xy[fb, aux].astype(np.float64)
             phrase = pool.phrases[ep][aux]

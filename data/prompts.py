@@ -13,6 +13,7 @@ disagree. Each example is (two frames, prompt, target):
 | success     | first, later                   | `Q: did the robot <instr>? A:`                                | `yes` / `no`      |
 | locate      | previous, current              | `Q: where is the <object>? A:`                                | `R C` (grid cell) |
 | relative    | previous, current              | `Q: where is the <object> from the arm? A:`                   | `dR dC`           |
+| goal        | previous, current              | `Q: where should the robot take the block to <instr>? A:`     | `R C` (grid cell) |
 
 The first five are RT-2's Language-Table co-training tasks. `locate` is ours and off by default
 (weight 0): a referring-expression question, the kind of grounding data RT-2 gets from web VQA,
@@ -20,6 +21,12 @@ asked of a uniformly chosen on-table object with its full name ("red moon"), ans
 grid as the arm. `relative` (ours, off by default) asks the same of the object's offset from
 the arm, in REL_UNIT steps clipped to [-10, 10] (the action's integer tokens): the
 subtraction that turns "where is the block" and "where is the arm" into an action.
+`goal` (ours, off by default) asks, for an action example's frame and its full instruction,
+where the named block must go: the grid cell of tasks.goal_point (the reference block's centre
+for block2block, plus the offset for block2blockrelativelocation, the fixed goal otherwise).
+`locate` names one object; `goal` makes the model pick the reference object out of a
+two-object instruction, the binding a policy that pushes the block at the wrong block lacks
+(eval/failures.py's "pushed it at another object").
 
 With the plan option (model.vla.VLAConfig.plan), the action target starts with a chain of thought
 in RT-2's plan-then-act form (its section 4.4), four integers, then the action:
@@ -42,7 +49,7 @@ import numpy as np
 from langtable import board, codec
 from langtable.tasks import Task, goal_point
 
-TASKS = ("action", "instruction", "position", "timesteps", "success", "locate", "relative")
+TASKS = ("action", "instruction", "position", "timesteps", "success", "locate", "relative", "goal")
 # RT-2 weights robot data at about half of each batch; the four other RT-2 tasks share the rest.
 DEFAULT_WEIGHTS = {"action": 0.5, "instruction": 0.125, "position": 0.125, "timesteps": 0.125,
                    "success": 0.125}
@@ -84,6 +91,16 @@ def locate_prompt(phrase: str) -> str:
 
 def relative_prompt(phrase: str) -> str:
     return f"Q: where is the {phrase} from the arm? A:"
+
+
+def goal_prompt(instruction: str) -> str:
+    return f"Q: where should the robot take the block to {instruction}? A:"
+
+
+def goal_answer(task: Task, positions: dict[str, np.ndarray]) -> str:
+    """The goal task's answer: the grid cell of tasks.goal_point for the object centres
+    {name: (2,) metres} of the example's frame."""
+    return position_answer(np.asarray(goal_point(task, positions), np.float64))
 
 
 def relative_answer(xy: np.ndarray, effector: np.ndarray) -> str:

@@ -16,6 +16,14 @@ too. An episode record then carries
     action_pairs  consecutive action pairs (int): reversals / action_pairs is how often the
                   policy turns back on itself
 
+    aimed_at      the object the named block's net move (from reset to its last position on
+                  the board, if at least AIM_MIN_M) points at most nearly: the one whose direction
+                  from the block's start is closest in angle to it (None: it moved less)
+    aimed_angle   that angle, degrees
+    aim_chance    the chance that a move in a uniformly random direction would point within
+                  AIM_DEG of some object other than the task's target, on the same reset scene
+                  (the baseline of "pushed at another object" below)
+
 and each failed episode falls in one of three modes:
 
     never_pushed  the named block never moved: the policy did not find it, or pushed others
@@ -24,7 +32,10 @@ and each failed episode falls in one of three modes:
 
 How many failures lost the named or the reference object is reported beside the modes (for
 records written before these fields existed, any fallen object counts). Such records have mode
-"unrecorded".
+"unrecorded". So is how many failures pushed the named block *at another object* (aimed_at is
+not the target, within AIM_DEG), with the count that random directions would give (the sum
+of aim_chance): for the families whose goal is a block, it tells a policy that brings the
+block to the wrong block from one that pushes it nowhere in particular.
 
 Where the arm starts matters to the oracle: its pre-push point is behind the block, so an arm
 that starts between the block and the goal must go round it. `approach_angle` measures that at
@@ -49,6 +60,9 @@ from langtable.tasks import Task, goal_point
 MIN_MOVE_M = 0.01  # an object moved this far in one step was pushed, not jostled
 WRONG_WAY_DEG = 60.0
 MODES = ("never_pushed", "wrong_way", "right_way")
+AIM_MIN_M = 0.03  # a net move shorter than this aims at nothing
+AIM_DEG = 10.0  # a move within this of an object's direction points at it
+_AIM_RAYS = np.radians(np.arange(3600) / 10.0)  # aim_chance's directions, 0.1 degree apart
 
 
 def _angle_deg(u: np.ndarray, v: np.ndarray) -> float | None:
@@ -72,6 +86,45 @@ def step_push(task: Task, before: dict[str, np.ndarray], after: dict[str, np.nda
     return angle, other
 
 
+def aim(start: dict[str, np.ndarray], block: str, end: np.ndarray | None) -> tuple[str | None, float | None]:
+    """(the object the named block's move points at, the angle in degrees) from the reset object
+    centres {name: (2,) metres} and the block's last on-board centre (2,) metres: of the other
+    objects, the one whose direction from the block's start is closest in angle to the move.
+    (None, None) when the block moved less than AIM_MIN_M, or was not on the board at reset."""
+    b = start.get(block)
+    if b is None or end is None or np.hypot(*(end - b)) < AIM_MIN_M:
+        return None, None
+    angles = [(a, n) for n, p in start.items() if n != block and (a := _angle_deg(end - b, p - b)) is not None]
+    if not angles:
+        return None, None
+    a, n = min(angles)
+    return n, a
+
+
+def aimed_elsewhere(aimed_at: str | None, aimed_angle: float | None, target: str | None) -> bool:
+    """The move points, within AIM_DEG, at an object that is not the task's target."""
+    return aimed_at is not None and aimed_at != target and aimed_angle <= AIM_DEG
+
+
+def aim_chance(start: dict[str, np.ndarray], block: str, target: str | None) -> float | None:
+    """The fraction of directions (on a 0.1 degree grid) whose most nearly aimed-at object, as
+    `aim` picks it from the reset centres {name: (2,) metres}, is not `target` and lies within
+    AIM_DEG: what "pushed at another object" would be for a move in a random direction."""
+    b = start.get(block)
+    if b is None:
+        return None
+    others = [(n, p - b) for n, p in start.items() if n != block and np.hypot(*(p - b)) > 0]
+    if not others:
+        return 0.0
+    bearing = np.array([math.atan2(v[1], v[0]) for _, v in others])
+    diff = np.abs((_AIM_RAYS[:, None] - bearing[None, :] + np.pi) % (2 * np.pi) - np.pi)
+    nearest = diff.argmin(axis=1)
+    names = [n for n, _ in others]
+    hit = [aimed_elsewhere(names[k], math.degrees(d), target)
+           for k, d in zip(nearest, diff[np.arange(len(_AIM_RAYS)), nearest], strict=True)]
+    return float(np.mean(hit))
+
+
 class PushTracker:
     """Accumulates one episode's pushes: `step(before, after)` per env step, then `record()`."""
 
@@ -83,6 +136,8 @@ class PushTracker:
         self.last: np.ndarray | None = None
         self.reversals = 0
         self.pairs = 0
+        self.start: dict[str, np.ndarray] | None = None  # the centres before the first step
+        self.end: np.ndarray | None = None  # the named block's last centre on the board
 
     def step(self, before: dict[str, np.ndarray], after: dict[str, np.ndarray],
              action: np.ndarray | None = None) -> None:
@@ -94,6 +149,10 @@ class PushTracker:
                 self.pairs += 1
                 self.reversals += float(action @ self.last) < 0
             self.last = action
+        if self.start is None:
+            self.start = {n: np.array(p, np.float64) for n, p in before.items()}
+        if self.task.block in after:
+            self.end = np.array(after[self.task.block], np.float64)
         angle, other = step_push(self.task, before, after)
         if angle is not None:
             self.angles.append(angle)
@@ -102,8 +161,12 @@ class PushTracker:
 
     def record(self) -> dict:
         median = float(np.median(self.angles)) if self.angles else None
+        start = self.start or {}
+        aimed_at, aimed_angle = aim(start, self.task.block, self.end)
         return {"pushes": len(self.angles), "push_angle": median, "other_pushes": self.other, "lost": self.lost,
-                "reversals": self.reversals, "action_pairs": self.pairs}
+                "reversals": self.reversals, "action_pairs": self.pairs, "aimed_at": aimed_at,
+                "aimed_angle": aimed_angle, "aimed_elsewhere": aimed_elsewhere(aimed_at, aimed_angle, self.task.target),
+                "aim_chance": aim_chance(start, self.task.block, self.task.target)}
 
 
 def failure_mode(episode: dict) -> str:
@@ -135,8 +198,11 @@ def _reversal_rate(episodes: list[dict]) -> float | None:
 def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
     """Per family and "all": episodes, failures, the count of each mode (and "unrecorded"),
     failures that lost the named or the reference object ("fell"), the median push angle of
-    successful and of failed episodes (degrees; None without pushes), and their action reversal
-    rates (reversals / action pairs; None without pairs, as in records made before them)."""
+    successful and of failed episodes (degrees; None without pushes), their action reversal
+    rates (reversals / action pairs; None without pairs, as in records made before them), the
+    failures that pushed the named block at another object ("aimed_elsewhere"), the count random
+    directions would give ("aimed_elsewhere_chance", a float), and how many failures carry the
+    aim fields ("aim_recorded"; older records do not)."""
     fams = list(families)
     groups = [(f, [e for e in episodes if e["family"] == f]) for f in fams]
     groups.append(("all", [e for e in episodes if e["family"] in fams]))
@@ -147,6 +213,10 @@ def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
         out[name] = {"episodes": len(eps), "failures": len(fails),
                      **{m: modes.count(m) for m in (*MODES, "unrecorded")},
                      "fell": sum(_lost(e) for e in fails),
+                     "aimed_elsewhere": sum(bool(e.get("aimed_elsewhere")) for e in fails),
+                     "aimed_elsewhere_chance": sum(e["aim_chance"] for e in fails
+                                                   if e.get("aimed_at") is not None and e.get("aim_chance") is not None),
+                     "aim_recorded": sum("aimed_at" in e for e in fails),
                      "push_angle_success": _median_angle([e for e in eps if e["success"]]),
                      "push_angle_failure": _median_angle(fails),
                      "reversals_success": _reversal_rate([e for e in eps if e["success"]]),
@@ -156,7 +226,8 @@ def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
 
 def markdown_failures(summary: dict) -> str:
     """family | failures | never pushed | pushed the wrong way | pushed the right way | fell |
-    median push angle (successes, failures) | action reversals (successes, failures)."""
+    pushed at another object (and by chance) | median push angle (successes, failures) | action
+    reversals (successes, failures)."""
     def pct(k: int, n: int) -> str:
         return f"{k} ({100 * k / n:.0f}%)" if n else "0"
 
@@ -166,14 +237,21 @@ def markdown_failures(summary: dict) -> str:
     def rate(x) -> str:
         return "n/a" if x is None else f"{100 * x:.1f}%"
 
+    def aimed(v: dict) -> str:
+        if not v.get("aim_recorded"):
+            return "n/a"
+        return f"{pct(v['aimed_elsewhere'], v['failures'])} / {v['aimed_elsewhere_chance']:.1f}"
+
     rows = ["| family | failures | never pushed the named block | pushed it the wrong way "
             f"(> {WRONG_WAY_DEG:.0f}°) | pushed it the right way | the named or reference object fell off | "
+            f"pushed it at another object (within {AIM_DEG:.0f}°): observed / random directions | "
             "median push angle: successes / failures | consecutive actions reversed: successes / failures |",
-            "|---|---|---|---|---|---|---|---|"]
+            "|---|---|---|---|---|---|---|---|---|"]
     for name, v in summary.items():
         n = v["failures"]
         rows.append(f"| {'**all**' if name == 'all' else name} | {n} of {v['episodes']} | {pct(v['never_pushed'], n)} "
                     f"| {pct(v['wrong_way'], n)} | {pct(v['right_way'], n)} | {pct(v['fell'], n)} "
+                    f"| {aimed(v)} "
                     f"| {deg(v['push_angle_success'])} / {deg(v['push_angle_failure'])} "
                     f"| {rate(v.get('reversals_success'))} / {rate(v.get('reversals_failure'))} |")
     if any(v["unrecorded"] for v in summary.values()):

@@ -103,6 +103,10 @@ class EpisodeResult:
     lost: bool = False  # the named or the reference object fell off the board
     reversals: int = 0  # consecutive executed actions more than 90 degrees apart
     action_pairs: int = 0  # consecutive executed action pairs
+    aimed_at: str | None = None  # the object the named block's net move points at (eval/failures.py)
+    aimed_angle: float | None = None  # degrees between that move and the object's direction
+    aimed_elsewhere: bool = False  # it points within failures.AIM_DEG at an object not the target
+    aim_chance: float | None = None  # aimed_elsewhere's chance for a random direction, same scene
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -66,6 +66,7 @@ def default_corpus() -> list[str]:
         prompts.position_prompt(),
         prompts.timesteps_prompt(),
         prompts.success_prompt(""),
+        prompts.goal_prompt(""),
         prompts.YES,
         prompts.NO,
     ]

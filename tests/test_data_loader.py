@@ -30,7 +30,7 @@ def _episodes(n: int = 80) -> dict[str, store.Episode]:
 
 
 def _instr(prompt: str) -> str:
-    for head in ("what action should the robot take to ", "did the robot "):
+    for head in ("what action should the robot take to ", "did the robot ", "take the block to "):
         if head in prompt:
             return prompt.split(head)[1].rsplit("? A:", 1)[0]
     raise AssertionError(prompt)
@@ -75,6 +75,14 @@ def test_examples_are_well_formed_and_true(ds):
                 gap = _find(f[1], ep) - _find(f[0], ep)
                 assert p == prompts.timesteps_prompt() and y == str(gap)
                 assert 1 <= gap <= prompts.MAX_TIMESTEPS
+            elif task == "goal":  # an action example's frames, asked where the named block goes
+                ep = eps[_instr(p)]
+                t = _find(f[1], ep)
+                assert p == prompts.goal_prompt(ep.instruction) and _find(f[0], ep) == max(t - 1, 0)
+                xy = ep.poses[t, :, :2].astype(np.float64)
+                on = {n: q for n, q in zip(ep.names, xy, strict=True) if not np.isnan(q[0])}
+                want = goal_point(Task.from_dict(ep.task), on)
+                assert y == prompts.position_answer(want) and ep.success
             elif task in ("locate", "relative"):
                 ep = next(e for e in eps.values() if any(np.array_equal(f[1], x) for x in e.frames))
                 t = _find(f[1], ep)

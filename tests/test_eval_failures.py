@@ -58,8 +58,11 @@ def test_tracker_and_modes():
     for dx in (0.02, 0.02, -0.02):  # twice toward the target, once away: median 0 degrees
         t.step(_pos((0.3, 0.1)), _pos((0.3 + dx, 0.1)))
     rec = t.record()
+    chance = rec.pop("aim_chance")
     assert rec == {"pushes": 3, "push_angle": 0.0, "other_pushes": 0, "lost": False, "reversals": 0,
-                   "action_pairs": 0}  # no actions given: none counted
+                   "action_pairs": 0,  # no actions given: none counted
+                   "aimed_at": None, "aimed_angle": None, "aimed_elsewhere": False}  # net move 2 cm: no aim
+    assert chance == failures.aim_chance(_pos((0.3, 0.1)), "red_moon", "blue_cube")
     distractor_fell = _pos((0.3, 0.1))
     del distractor_fell["green_star"]
     t.step(_pos((0.3, 0.1)), distractor_fell)
@@ -77,17 +80,55 @@ def test_tracker_and_modes():
     eps = [{**base, "pushes": 4, "push_angle": 120.0, "fallen": ["red_moon"]},  # old record: any fall
            {**base, "pushes": 2, "push_angle": 10.0, "fallen": ["green_star"], "lost": False,
             "reversals": 3, "action_pairs": 10},
-           {**base, "pushes": 0, "push_angle": None, "reversals": 1, "action_pairs": 10},
+           {**base, "pushes": 0, "push_angle": None, "reversals": 1, "action_pairs": 10,
+            "aimed_at": "green_star", "aimed_angle": 2.0, "aimed_elsewhere": True, "aim_chance": 0.25},
            {**base, "success": True, "pushes": 5, "push_angle": 10.0},
            {**base, "family": "separate"}]
     s = failures.failure_summary(eps, ["block2block", "separate"])
     assert s["block2block"] == {"episodes": 4, "failures": 3, "never_pushed": 1, "wrong_way": 1, "right_way": 1,
                                 "unrecorded": 0, "fell": 1, "push_angle_success": 10.0, "push_angle_failure": 65.0,
-                                "reversals_success": None, "reversals_failure": 0.2}
+                                "reversals_success": None, "reversals_failure": 0.2, "aimed_elsewhere": 1,
+                                "aimed_elsewhere_chance": 0.25, "aim_recorded": 1}
     assert s["all"]["failures"] == 4 and s["all"]["unrecorded"] == 1
     table = failures.markdown_failures(s)
-    assert "| block2block | 3 of 4 | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) | 10° / 65° | n/a / 20.0% |" in table
+    assert "| block2block | 3 of 4 | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) / 0.2 | 10° / 65° | n/a / 20.0% |" in table
+    assert "| separate | 1 of 1 | 0 (0%) | 0 (0%) | 0 (0%) | 0 (0%) | n/a |" in table  # no aim recorded: n/a
     assert "before push tracking" in table
+
+
+def test_aim_names_the_object_the_net_move_points_at():
+    start = _pos((0.3, 0.1))  # the target blue_cube at (0.4, 0.1) is +x; green_star at (0.5, -0.2)
+    assert failures.aim(start, "red_moon", np.array([0.35, 0.1])) == ("blue_cube", 0.0)
+    star_dir = np.array([0.2, -0.3]) / np.hypot(0.2, -0.3)
+    name, angle = failures.aim(start, "red_moon", np.array([0.3, 0.1]) + 0.1 * star_dir)
+    assert name == "green_star" and angle == pytest.approx(0.0, abs=1e-6)
+    assert failures.aimed_elsewhere(name, angle, "blue_cube")
+    assert not failures.aimed_elsewhere("blue_cube", 0.0, "blue_cube")  # the target is not elsewhere
+    assert not failures.aimed_elsewhere("green_star", failures.AIM_DEG + 1, "blue_cube")  # too far off
+    assert failures.aimed_elsewhere("green_star", 3.0, None)  # a location family: any object
+    assert failures.aim(start, "red_moon", np.array([0.32, 0.1])) == (None, None)  # under AIM_MIN_M
+    assert failures.aim(start, "red_moon", None) == (None, None)  # off the board at the end
+    # a move away from both objects points at the nearer one in angle, far off
+    name, angle = failures.aim(start, "red_moon", np.array([0.3, 0.2]))
+    assert name == "blue_cube" and angle == pytest.approx(90.0)
+
+
+def test_aim_chance_is_the_share_of_directions_pointing_at_a_non_target():
+    start = _pos((0.3, 0.1))
+    # two objects more than 2 * AIM_DEG apart in bearing: each owns a 2 * AIM_DEG arc
+    arc = 2 * failures.AIM_DEG / 360
+    assert failures.aim_chance(start, "red_moon", "blue_cube") == pytest.approx(arc, abs=1e-3)
+    assert failures.aim_chance(start, "red_moon", None) == pytest.approx(2 * arc, abs=1e-3)
+    assert failures.aim_chance({"red_moon": np.zeros(2)}, "red_moon", None) == 0.0  # nothing to aim at
+    assert failures.aim_chance({}, "red_moon", None) is None
+    # it agrees with aim() on every direction of its grid
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        sc = {n: rng.uniform(-0.3, 0.3, 2) for n in ("red_moon", "blue_cube", "green_star", "red_cube", "blue_star")}
+        rays = np.radians(np.arange(0, 3600, 7) / 10.0)
+        hits = [failures.aimed_elsewhere(*failures.aim(sc, "red_moon", sc["red_moon"] + 0.1 * np.array(
+            [np.cos(t), np.sin(t)])), "blue_cube") for t in rays]
+        assert failures.aim_chance(sc, "red_moon", "blue_cube") == pytest.approx(np.mean(hits), abs=0.01)
 
 
 def test_tracker_counts_action_reversals():
@@ -106,6 +147,9 @@ def test_evaluation_records_pushes_and_the_oracle_pushes_toward_the_goal(tmp_pat
     for e in res["episodes"]:
         assert e["success"] and e["pushes"] > 0 and e["push_angle"] < failures.WRONG_WAY_DEG, e
         assert e["action_pairs"] == e["steps"] - 1 and 0 <= e["reversals"] <= e["action_pairs"]
+        assert 0 <= e["aim_chance"] < 1 and not e["aimed_elsewhere"], e  # the oracle aims at its goal
+        if e["family"] == "block2block" and e["aimed_at"] is not None:
+            assert e["aimed_angle"] <= failures.AIM_DEG
     assert res["failures"]["all"]["failures"] == 0
     assert "How the failures failed" in (tmp_path / "table.md").read_text()
     # the approach angles come from the rebuilt scenes, which must be the evaluated ones

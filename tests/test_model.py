@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -66,6 +68,17 @@ def test_unseen_words_spell_out_and_stay_distinct(tok):
     assert tok.decode(a) == "scoot the purple banana"
     assert len(tok.encode("zebra")) == 1 + len("zebra")  # space marker + one token per letter
     assert tok.decode(tok.encode("héllo")) == "h\ufffdllo"  # non-ASCII: <unk>, never a crash
+
+
+def test_every_prompt_word_is_one_token_of_the_shipped_vocabulary(tok):
+    """Each task's prompt is spelled in whole words of the default vocabulary, and that vocabulary
+    is still the shipped policy's, so a new task (goal) trains from the shipped checkpoint."""
+    instr = "push the red moon to the blue cube"
+    for p in (prompts.action_prompt(instr), prompts.goal_prompt(instr), prompts.locate_prompt("red moon"),
+              prompts.relative_prompt("red moon"), prompts.position_prompt(), prompts.timesteps_prompt()):
+        assert not any(tok.pieces[i].isalpha() and len(tok.pieces[i]) == 1 for i in tok.encode(p)), p  # none spelled out
+    shipped = Tokenizer.load(Path(__file__).parents[1] / "model/checkpoints/default/tokenizer.json")
+    assert shipped.pieces == tok.pieces
 
 
 def test_tokenizer_json_round_trip(tok, tmp_path):
