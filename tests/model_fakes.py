@@ -1,6 +1,6 @@
 """A stand-in for data.loader.CotrainLoader in model tests: the same batch format, a tiny pool.
 
-The pool is 10 examples (every task) with random frames, repeated in a fixed shuffled order, so
+The pool is 11 examples (every task) with random frames, repeated in a fixed shuffled order, so
 a few training steps can fit it; .state()/.restore() count batches, as the real loader's do.
 """
 
@@ -35,6 +35,7 @@ def examples(chunk: int = 1, effector: bool = False, h: int = 96, w: int = 128, 
         ("locate", prompts.locate_prompt("red moon"), prompts.position_answer(np.array([0.3, 0.2]))),
         ("relative", prompts.relative_prompt("blue cube"),
          prompts.relative_answer(np.array([0.3, 0.2]), np.array([0.4, -0.1]))),
+        ("goal", prompts.goal_prompt(INSTR[0]), prompts.position_answer(np.array([0.35, 0.25]))),
     ]
     frames = rng.integers(0, 256, size=(len(rows), 2, h, w, 3), dtype=np.uint8)
     return rows, frames

@@ -283,6 +283,9 @@ def test_loader_on_generated_data_is_well_formed(reference):
             elif task == "relative":
                 assert p.endswith(" from the arm? A:")
                 assert all(-codec.N <= int(v) <= codec.N for v in y.split(" "))
+            elif task == "goal":
+                assert p.startswith("Q: where should the robot take the block to ") and p.endswith("? A:")
+                assert all(0 <= int(v) < prompts.POS_GRID for v in y.split(" "))
             else:
                 assert task == "instruction" and y and p == prompts.instruction_prompt()
 
