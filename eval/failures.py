@@ -20,6 +20,7 @@ too. An episode record then carries
                   the board, if at least AIM_MIN_M) points at most nearly: the one whose direction
                   from the block's start is closest in angle to it (None: it moved less)
     aimed_angle   that angle, degrees
+    aimed_elsewhere  it points within AIM_DEG at an object that is not the task's target (bool)
     aim_chance    the chance that a move in a uniformly random direction would point within
                   AIM_DEG of some object other than the task's target, on the same reset scene
                   (the baseline of "pushed at another object" below)
@@ -201,8 +202,9 @@ def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
     successful and of failed episodes (degrees; None without pushes), their action reversal
     rates (reversals / action pairs; None without pairs, as in records made before them), the
     failures that pushed the named block at another object ("aimed_elsewhere"), the count random
-    directions would give ("aimed_elsewhere_chance", a float), and how many failures carry the
-    aim fields ("aim_recorded"; older records do not)."""
+    directions would give over the failures whose block moved at least AIM_MIN_M
+    ("aimed_elsewhere_chance", a float), and how many failures carry the aim fields
+    ("aim_recorded"; older records do not)."""
     fams = list(families)
     groups = [(f, [e for e in episodes if e["family"] == f]) for f in fams]
     groups.append(("all", [e for e in episodes if e["family"] in fams]))
