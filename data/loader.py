@@ -15,6 +15,11 @@ Every prompt and answer comes from data/prompts.py (its table documents them); p
   starts with prompts.plan_answer at frame t: where the named block and the goal are.
 - goal: the frames of an action example + its instruction -> prompts.goal_answer at frame t
   (the grid cell the named block must reach).
+- counterfactual: the frames of an action example, another task of its family posed on frame
+  t's layout (tasks.sample_task, seeded per example; the episode's own task when none can be
+  posed), its instruction in the action prompt -> the oracle's action for it at frame t
+  (Oracle.delta_for on the stored arm, target and object centres). chunk must be 1: the oracle
+  labels one state, not the steps after it.
 - instruction: (first, last) frame of a solved episode -> its instruction.
 - position: frames (t-1, t) of any episode -> position_answer(effector at t).
 - timesteps: frames (t, t+g) of one episode, g uniform in 1..min(MAX_TIMESTEPS, T) -> "g".
@@ -50,7 +55,8 @@ import numpy as np
 from data import prompts, store
 from langtable import codec
 from langtable.objects import ALL_OBJECTS
-from langtable.tasks import Task
+from langtable.oracle import Oracle
+from langtable.tasks import Task, sample_task
 
 VAL_EVERY = 20
 SPLITS = ("train", "val")
@@ -176,6 +182,14 @@ def scene_at(pool: Pool, f: int) -> Scene:
                  store.object_positions(pool.obj_xy[f], pool.names[ep]), pool.tasks[ep])
 
 
+def counterfactual_scene(pool: Pool, f: int, seed: int) -> Scene:
+    """The Scene of pool frame f with a task of its episode's family posed on the frame's layout
+    (tasks.sample_task with default_rng(seed); the episode's own task when none can be posed)."""
+    sc = scene_at(pool, f)
+    posed = sample_task(sc.task.family, sc.positions, np.random.default_rng(seed))
+    return Scene(sc.effector, sc.target, sc.positions, posed or sc.task)
+
+
 def max_shift(hw: tuple[int, int]) -> int:
     """The largest --shift (pixels) for frames of size hw: a quarter of the shorter side, beyond
     which the replicated edge would fill much of the picture."""
@@ -207,7 +221,8 @@ class Plan:
     frame_a: np.ndarray  # int64 (n,)
     frame_b: np.ndarray  # int64 (n,)
     aux: np.ndarray  # int64 (n,): action, goal: pool step; timesteps: gap; success: 1 yes / 0 no;
-    #                  locate, relative: object index into the pool's obj_xy
+    #                  locate, relative: object index into the pool's obj_xy; counterfactual: the
+    #                  seed of the task posed on the frame
     shift: np.ndarray | None = None  # int64 (n, 2) (rows, cols) pixels the frames move (augmentation)
 
     def __len__(self) -> int:
@@ -226,7 +241,7 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator,
     located = np.flatnonzero(~np.isnan(pool.obj_xy[:, :, 0]).all(axis=1))  # frames with an object
     available = np.array([steps.size > 0, solved.size > 0, pool.num_frames > 0, multi.size > 0,
                           pos_frames.size + neg_frames.size > 0, located.size > 0, located.size > 0,
-                          steps.size > 0])
+                          steps.size > 0, steps.size > 0])
     w = np.where(available, weights, 0.0)
     if n == 0 or w.sum() == 0:
         z = np.zeros(0, np.int64)
@@ -275,6 +290,12 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator,
         fa[i], fb[i] = prev_cur(f)
         on_table = ~np.isnan(pool.obj_xy[f, :, 0])  # (n, K), at least one True per row
         aux[i] = np.argmax(np.where(on_table, rng.random(on_table.shape), -1.0), axis=1)
+    i = idx["counterfactual"]  # drawn last, so that every other task's draws stay as they were
+    if i.size:
+        s = steps[rng.integers(steps.size, size=i.size)]
+        ep = pool.step_ep[s]
+        fa[i], fb[i] = prev_cur(pool.ep_frame0[ep] + (s - pool.ep_step0[ep]))
+        aux[i] = rng.integers(2**62, size=i.size)
     return Plan(task, fa, fb, aux)
 
 
@@ -290,9 +311,9 @@ class CotrainLoader:
     start with prompts.plan_answer (model.vla.VLAConfig.plan).
     pool_shards: shards decoded at a time; reuse: examples drawn per decoded frame;
     skip_corrupt: warn and skip a damaged shard instead of raising CorruptShardError.
-    scenes: each batch also carries "scene", the true state (Scene) of every action example
-    (None for the other tasks), for a teacher that labels from the state; it draws nothing, so
-    the stream is the same with it on or off.
+    scenes: each batch also carries "scene", the true state (Scene) of every action and
+    counterfactual example (with the posed task; None for the other tasks), for a teacher that
+    labels from the state; it draws nothing, so the stream is the same with it on or off.
     shift: augmentation, in pixels (0 to max_shift(hw)): each action example's two frames move
     together by one random (rows, cols) offset of up to `shift` per axis, edges replicated (DrQ's
     random shift). Only the action task's frames move: its target is a relative push, which a
@@ -337,6 +358,10 @@ class CotrainLoader:
         if isinstance(shift, bool) or not isinstance(shift, (int, np.integer)) or not 0 <= shift <= max_shift(self.hw):
             raise ValueError(f"shift={shift!r}: must be a whole number of pixels from 0 to {max_shift(self.hw)} "
                              f"for {self.hw[0]} x {self.hw[1]} frames")
+        if self.weights[prompts.TASKS.index("counterfactual")] > 0 and self.chunk > 1:
+            raise ValueError(f"the counterfactual task needs chunk=1 (got {chunk}): the oracle labels "
+                             "the frame's state, not the steps after it")
+        self._oracle = Oracle()
         if shift and (plan == "absolute" or effector_in_prompt):
             raise ValueError(f"shift={shift} moves the frames but not the absolute grid cells that "
                              "plan='absolute' and effector_in_prompt put in the action example")
@@ -485,6 +510,8 @@ class CotrainLoader:
         if name == "goal":
             scene = store.object_positions(pool.obj_xy[fb], pool.names[ep])
             return prompts.goal_prompt(instr), prompts.goal_answer(pool.tasks[ep], scene)
+        if name == "counterfactual":
+            return self._counterfactual(pool, fb, aux)
         if name in ("locate", "relative"):
             xy = pool.obj_xy[fb, aux].astype(np.float64)
             phrase = pool.phrases[ep][aux]
@@ -492,6 +519,14 @@ class CotrainLoader:
                 return prompts.locate_prompt(phrase), prompts.position_answer(xy)
             return prompts.relative_prompt(phrase), prompts.relative_answer(xy, pool.effector[fb])
         return prompts.success_prompt(instr), prompts.YES if aux else prompts.NO
+
+    def _counterfactual(self, pool: Pool, fb: int, seed: int) -> tuple[str, str]:
+        """(action prompt, oracle action) for a task of the episode's family posed on frame fb."""
+        sc = counterfactual_scene(pool, fb, seed)
+        answer = action_text(codec.to_bins(self._oracle.delta_for(sc.task, sc.positions, sc.effector, sc.target))[None])
+        if self.plan:
+            answer = f"{prompts.true_plan(sc.task, sc.positions, pool.effector[fb], self.plan)} {answer}"
+        return prompts.action_prompt(sc.task.instruction, sc.effector if self.effector_in_prompt else None), answer
 
     def next_batch(self) -> dict:
         B = self.batch_size
@@ -517,7 +552,9 @@ class CotrainLoader:
                 target.append(y)
                 task.append(prompts.TASKS[t])
                 if self.scenes:
-                    scene.append(scene_at(pool, fb) if prompts.TASKS[t] == "action" else None)
+                    name = prompts.TASKS[t]
+                    scene.append(scene_at(pool, fb) if name == "action" else
+                                 counterfactual_scene(pool, fb, aux) if name == "counterfactual" else None)
             self._pos += n
             filled += n
         out = {"frames": frames, "prompt": prompt, "target": target, "task": task}

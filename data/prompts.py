@@ -14,6 +14,7 @@ disagree. Each example is (two frames, prompt, target):
 | locate      | previous, current              | `Q: where is the <object>? A:`                                | `R C` (grid cell) |
 | relative    | previous, current              | `Q: where is the <object> from the arm? A:`                   | `dR dC`           |
 | goal        | previous, current              | `Q: where should the robot take the block to <instr>? A:`     | `R C` (grid cell) |
+| counterfactual | previous, current           | the action prompt, for another task posed on the frame        | `X Y` (the oracle's) |
 
 The first five are RT-2's Language-Table co-training tasks. `locate` is ours and off by default
 (weight 0): a referring-expression question, the kind of grounding data RT-2 gets from web VQA,
@@ -27,6 +28,11 @@ for block2block, plus the offset for block2blockrelativelocation, the fixed goal
 `locate` names one object; `goal` makes the model pick the reference object out of a
 two-object instruction, the binding a policy that pushes the block at the wrong block lacks
 (eval/failures.py's "pushed it at another object").
+`counterfactual` (ours, off by default) is an action example whose instruction is not its
+episode's: a fresh task of the same family is posed on the frame's layout (tasks.sample_task)
+and the oracle labels it from the stored state (Oracle.delta_for), as DAgger labels a state the
+data never planned. The pixels are those of the episode, so only the words tell the model which
+block to push and where: the same frame answers differently under different instructions.
 
 With the plan option (model.vla.VLAConfig.plan), the action target starts with a chain of thought
 in RT-2's plan-then-act form (its section 4.4), four integers, then the action:
@@ -49,7 +55,9 @@ import numpy as np
 from langtable import board, codec
 from langtable.tasks import Task, goal_point
 
-TASKS = ("action", "instruction", "position", "timesteps", "success", "locate", "relative", "goal")
+TASKS = ("action", "instruction", "position", "timesteps", "success", "locate", "relative", "goal",
+         "counterfactual")
+ACTION_TASKS = ("action", "counterfactual")  # tasks whose prompt is action_prompt and answer an action
 # RT-2 weights robot data at about half of each batch; the four other RT-2 tasks share the rest.
 DEFAULT_WEIGHTS = {"action": 0.5, "instruction": 0.125, "position": 0.125, "timesteps": 0.125,
                    "success": 0.125}

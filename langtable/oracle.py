@@ -201,11 +201,16 @@ class Oracle:
 
     def desired_delta(self, state: dict) -> np.ndarray:
         """The unquantised action (2,) metres for a scene state."""
+        return self.delta_for(Task.from_dict(state["task"]), positions(state),
+                              np.asarray(state["effector"], dtype=np.float64),
+                              np.asarray(state["effector_target"], dtype=np.float64))
+
+    def delta_for(self, task: Task, pos: dict[str, np.ndarray], effector: np.ndarray,
+                  target: np.ndarray) -> np.ndarray:
+        """desired_delta from the parts of a state it reads: the task, the on-table object
+        centres {name: (2,) metres}, the effector and its target (2,) metres. Lets a stored
+        frame be labelled for a task other than its episode's (data.loader's counterfactual)."""
         cfg = self.config
-        task = Task.from_dict(state["task"])
-        pos = positions(state)
-        effector = np.asarray(state["effector"], dtype=np.float64)
-        target = np.asarray(state["effector_target"], dtype=np.float64)
         if task.block not in pos or is_success(task, pos):
             return np.zeros(2)
         p = pos[task.block]

@@ -318,7 +318,7 @@ def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str
             a["loss"].append(per_ex[i])
             a["correct"].append(correct[i])
             a["count"].append(count[i])
-            if task == "action":
+            if task in prompts.ACTION_TASKS:
                 exact, l1 = _action_scores([answers[i]], [raw["target"][i]], cfg)
                 a["exact"] += exact
                 a["l1_bins"] += l1
@@ -360,8 +360,8 @@ def plot_curves(metrics_path: Path, out_png: Path) -> None:
                      color=c, label=f"{task} ({split})")
         if split == "val":
             axes[1].plot(steps, [r["exact"] for r in rs], "o-", color=c, label=task)
-            if task == "action":
-                axes[2].plot(steps, [r["l1_bins"] for r in rs], "o-", label="action L1 (bins)")
+            if task in prompts.ACTION_TASKS:
+                axes[2].plot(steps, [r["l1_bins"] for r in rs], "o-", color=c, label=f"{task} L1 (bins)")
     axes[0].set(xlabel="step", ylabel="loss", yscale="log", title="loss per task")
     axes[1].set(xlabel="step", ylabel="exact match", ylim=(0, 1), title="held-out exact match")
     axes[2].set(xlabel="step", ylabel="bins", title="held-out action L1")

@@ -37,6 +37,8 @@ def examples(chunk: int = 1, effector: bool = False, h: int = 96, w: int = 128, 
          prompts.relative_answer(np.array([0.3, 0.2]), np.array([0.4, -0.1]))),
         ("goal", prompts.goal_prompt(INSTR[0]), prompts.position_answer(np.array([0.35, 0.25]))),
     ]
+    if chunk == 1:  # the loader poses counterfactual tasks only for single actions
+        rows.append(("counterfactual", prompts.action_prompt(INSTR[1], eff), acts[0]))
     frames = rng.integers(0, 256, size=(len(rows), 2, h, w, 3), dtype=np.uint8)
     return rows, frames
 

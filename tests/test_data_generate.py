@@ -264,7 +264,8 @@ def test_loader_on_generated_data_is_well_formed(reference):
     from data import prompts
     from data.loader import CotrainLoader
 
-    loader = CotrainLoader(reference, {t: 1.0 for t in prompts.TASKS}, batch_size=32, seed=0, chunk=2, prefetch=False)
+    loader = CotrainLoader(reference, {t: 1.0 for t in prompts.TASKS if t != "counterfactual"}, batch_size=32,
+                           seed=0, chunk=2, prefetch=False)
     for _ in range(4):
         b = next(loader)
         assert b["frames"].shape == (32, 2, 24, 32, 3)
@@ -288,6 +289,32 @@ def test_loader_on_generated_data_is_well_formed(reference):
                 assert all(0 <= int(v) < prompts.POS_GRID for v in y.split(" "))
             else:
                 assert task == "instruction" and y and p == prompts.instruction_prompt()
+
+
+def test_stored_frames_hold_what_the_oracle_needs_to_label_them(reference):
+    """The counterfactual task's premise, on real oracle data: the oracle, given a stored frame's
+    arm, target and (float32) object centres, gives the stored label for the episode's own
+    task, so a task posed on that frame gets the label the oracle would give live."""
+    from data import prompts
+    from data.loader import CotrainLoader
+    from langtable.oracle import Oracle
+
+    loader = CotrainLoader(reference, {"action": 0.5, "counterfactual": 0.5}, batch_size=64, seed=0,
+                           prefetch=False, scenes=True)
+    shards = store.load_manifest(reference)["shards"]
+    own = {prompts.action_prompt(e["instruction"]) for k in shards for e in store.read_shard(reference, int(k)).episodes_meta}
+    oracle, counts = Oracle(), {"action": 0, "counterfactual": 0, "new instruction": 0}
+    for _ in range(3):
+        b = next(loader)
+        for p, y, task, sc in zip(b["prompt"], b["target"], b["task"], b["scene"], strict=True):
+            assert prompts.is_action_prompt(p) and p == prompts.action_prompt(sc.task.instruction)
+            assert y == codec.format_bins(codec.to_bins(oracle.delta_for(sc.task, sc.positions, sc.effector, sc.target)))
+            counts[task] += 1
+            if task == "counterfactual":
+                counts["new instruction"] += p not in own
+    assert counts["action"] > 50 and counts["counterfactual"] > 50
+    assert counts["new instruction"] > counts["counterfactual"] / 2
+    loader.close()
 
 
 def test_regenerate_hint_restores_a_corrupt_shard(tmp_path, reference):

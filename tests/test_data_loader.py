@@ -12,6 +12,7 @@ from data import prompts, store
 from data.loader import CotrainLoader, is_val, shift_frames
 from langtable import codec
 from langtable.objects import ALL_OBJECTS
+from langtable.oracle import Oracle
 from langtable.tasks import Task, goal_point
 from model.vla import preset
 
@@ -83,6 +84,11 @@ def test_examples_are_well_formed_and_true(ds):
                 on = {n: q for n, q in zip(ep.names, xy, strict=True) if not np.isnan(q[0])}
                 want = goal_point(Task.from_dict(ep.task), on)
                 assert y == prompts.position_answer(want) and ep.success
+            elif task == "counterfactual":  # an action example's frames, another instruction
+                ep = next(e for e in eps.values() if any(np.array_equal(f[1], x) for x in e.frames))
+                t = _find(f[1], ep)
+                assert _find(f[0], ep) == max(t - 1, 0) and ep.success
+                assert p == prompts.action_prompt(_instr(p)) and codec.parse(y).shape == (2,)
             elif task in ("locate", "relative"):
                 ep = next(e for e in eps.values() if any(np.array_equal(f[1], x) for x in e.frames))
                 t = _find(f[1], ep)
@@ -208,6 +214,37 @@ def test_bad_arguments(ds):
         CotrainLoader(ds, ALL, 8, seed=0, split="test")
     with pytest.raises(ValueError, match="not all zero"):
         CotrainLoader(ds, {"action": 0.0}, 8, seed=0)
+    with pytest.raises(ValueError, match="counterfactual task needs chunk=1"):
+        CotrainLoader(ds, {"action": 0.5, "counterfactual": 0.5}, 8, seed=0, chunk=2)
+
+
+def test_counterfactual_is_the_oracles_action_for_a_task_posed_on_the_frame(ds):
+    """Each counterfactual example carries (scenes=True) the task posed on its frame: a task of
+    the episode's family, whose instruction is the prompt's, on the frame's stored layout, and
+    the answer is what the oracle does for it there, through the oracle's env-state interface."""
+    eps = _episodes()
+    loader = CotrainLoader(ds, {"action": 0.5, "counterfactual": 0.5}, batch_size=64, seed=2,
+                           pool_shards=2, prefetch=False, scenes=True)
+    oracle, n, posed = Oracle(), 0, 0
+    for _ in range(3):
+        b = next(loader)
+        for f, p, y, task, sc in zip(b["frames"], b["prompt"], b["target"], b["task"], b["scene"], strict=True):
+            if task != "counterfactual":
+                continue
+            ep = next(e for e in eps.values() if any(np.array_equal(f[1], x) for x in e.frames))
+            t = _find(f[1], ep)
+            on = {m: q for m, q in zip(ep.names, ep.poses[t, :, :2].astype(np.float64), strict=True)
+                  if not np.isnan(q[0])}
+            assert sc.task.family == ep.family and p == prompts.action_prompt(sc.task.instruction)
+            posed += sc.task.instruction != ep.instruction  # the episode's own when none can be posed
+            assert sorted(sc.positions) == sorted(on) and all(np.array_equal(sc.positions[m], on[m]) for m in on)
+            state = {"task": sc.task.to_dict(), "effector": ep.effector[t].tolist(),
+                     "effector_target": ep.effector_target[t].tolist(),
+                     "objects": [{"name": m, "x": float(q[0]), "y": float(q[1])} for m, q in on.items()]}
+            assert y == codec.format_bins(oracle.label(state))
+            n += 1
+    assert n > 50 and posed > n / 3  # "separate" has no task on most synthetic layouts
+    loader.close()
 
 
 def test_shift_frames_moves_content_and_replicates_the_edge():

@@ -19,11 +19,19 @@ from langtable import codec
 from model import checkpoint as ckpt_lib
 from model.policy import VLAPolicy, load_policy
 from model.tokenizer import Tokenizer
-from model.train import NonFiniteLoss, TrainConfig, loss_fn, to_device, train
+from model.train import (
+    NonFiniteLoss,
+    TrainConfig,
+    evaluate,
+    loss_fn,
+    make_eval_step,
+    to_device,
+    train,
+)
 from model.vla import init_params, param_shapes, preset
 
 sys.path.insert(0, str(Path(__file__).parent))
-from model_fakes import FakeLoader, noisy_params  # noqa: E402
+from model_fakes import FakeLoader, examples, noisy_params  # noqa: E402
 
 TCFG = TrainConfig(steps=8, batch=8, lr=3e-3, warmup=2, log_every=4, eval_every=8,
                    eval_batches=1, ckpt_every=4)
@@ -92,6 +100,19 @@ def test_training_lowers_loss_and_writes_metrics(run, tok):
     assert ckpt_lib.Checkpointer(out).latest_step() == 8
     devices = json.loads((out / "config.json").read_text())["devices"]
     assert devices.startswith(f"{len(jax.devices())} x ")  # for the curve's axis
+
+
+def test_counterfactual_examples_are_scored_as_actions(run, tok):
+    """evaluate() gives the counterfactual task (an action prompt, an action answer) the
+    action's exact match and L1 in bins, and the other tasks only their exact match."""
+    _, res = run
+    rows, frames = examples()
+    raw = {"frames": frames, "prompt": [r[1] for r in rows], "target": [r[2] for r in rows],
+           "task": [r[0] for r in rows]}
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
+    out = evaluate(res["params"], res["cfg"], tok, make_eval_step(res["cfg"]), [raw], mesh)
+    assert {"exact", "l1_bins"} <= set(out["counterfactual"]) and {"exact", "l1_bins"} <= set(out["action"])
+    assert "l1_bins" not in out["goal"] and out["counterfactual"]["n"] == 1
 
 
 def test_bf16_matmuls_train_like_float32(run, tmp_path, tok):
