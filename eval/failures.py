@@ -24,6 +24,11 @@ too. An episode record then carries
     aim_chance    the chance that a move in a uniformly random direction would point within
                   AIM_DEG of some object other than the task's target, on the same reset scene
                   (the baseline of "pushed at another object" below)
+    first_aimed_at, first_aimed_angle, first_aimed_elsewhere
+                  the same three for the named block's first AIM_MIN_M of net move: its centre
+                  at the end of the first step that leaves it AIM_MIN_M or more from its reset
+                  centre (None, None, False: it never got that far)
+    first_aim_step  that step (1 = the episode's first env step; None: never)
 
 and each failed episode falls in one of three modes:
 
@@ -36,7 +41,9 @@ records written before these fields existed, any fallen object counts). Such rec
 "unrecorded". So is how many failures pushed the named block *at another object* (aimed_at is
 not the target, within AIM_DEG), with the count that random directions would give (the sum
 of aim_chance): for the families whose goal is a block, it tells a policy that brings the
-block to the wrong block from one that pushes it nowhere in particular.
+block to the wrong block from one that pushes it nowhere in particular. Of those, the count
+whose first AIM_MIN_M already pointed at the same object ("from the first push") tells a wrong
+block chosen at the start from one drifted into later.
 
 Where the arm starts matters to the oracle: its pre-push point is behind the block, so an arm
 that starts between the block and the goal must go round it. `approach_angle` measures that at
@@ -139,6 +146,9 @@ class PushTracker:
         self.pairs = 0
         self.start: dict[str, np.ndarray] | None = None  # the centres before the first step
         self.end: np.ndarray | None = None  # the named block's last centre on the board
+        self.first: np.ndarray | None = None  # its centre when first AIM_MIN_M from its start
+        self.first_step: int | None = None
+        self.steps = 0
 
     def step(self, before: dict[str, np.ndarray], after: dict[str, np.ndarray],
              action: np.ndarray | None = None) -> None:
@@ -152,8 +162,12 @@ class PushTracker:
             self.last = action
         if self.start is None:
             self.start = {n: np.array(p, np.float64) for n, p in before.items()}
+        self.steps += 1
         if self.task.block in after:
             self.end = np.array(after[self.task.block], np.float64)
+            b0 = self.start.get(self.task.block)
+            if self.first is None and b0 is not None and np.hypot(*(self.end - b0)) >= AIM_MIN_M:
+                self.first, self.first_step = self.end, self.steps
         angle, other = step_push(self.task, before, after)
         if angle is not None:
             self.angles.append(angle)
@@ -163,11 +177,16 @@ class PushTracker:
     def record(self) -> dict:
         median = float(np.median(self.angles)) if self.angles else None
         start = self.start or {}
+        target = self.task.target
         aimed_at, aimed_angle = aim(start, self.task.block, self.end)
+        first_at, first_angle = aim(start, self.task.block, self.first)
         return {"pushes": len(self.angles), "push_angle": median, "other_pushes": self.other, "lost": self.lost,
                 "reversals": self.reversals, "action_pairs": self.pairs, "aimed_at": aimed_at,
-                "aimed_angle": aimed_angle, "aimed_elsewhere": aimed_elsewhere(aimed_at, aimed_angle, self.task.target),
-                "aim_chance": aim_chance(start, self.task.block, self.task.target)}
+                "aimed_angle": aimed_angle, "aimed_elsewhere": aimed_elsewhere(aimed_at, aimed_angle, target),
+                "aim_chance": aim_chance(start, self.task.block, target),
+                "first_aimed_at": first_at, "first_aimed_angle": first_angle,
+                "first_aimed_elsewhere": aimed_elsewhere(first_at, first_angle, target),
+                "first_aim_step": self.first_step}
 
 
 def failure_mode(episode: dict) -> str:
@@ -204,7 +223,11 @@ def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
     failures that pushed the named block at another object ("aimed_elsewhere"), the count random
     directions would give over the failures whose block moved at least AIM_MIN_M
     ("aimed_elsewhere_chance", a float), and how many failures carry the aim fields
-    ("aim_recorded"; older records do not)."""
+    ("aim_recorded"; older records do not). From the first AIM_MIN_M of the named block's move:
+    the failures aimed elsewhere whose first move already pointed at the same object
+    ("aimed_elsewhere_from_first"), the failures and the successes whose first move pointed at
+    another object ("first_aimed_elsewhere_failure", "..._success": a success that recovered),
+    and how many episodes carry those fields ("first_aim_recorded")."""
     fams = list(families)
     groups = [(f, [e for e in episodes if e["family"] == f]) for f in fams]
     groups.append(("all", [e for e in episodes if e["family"] in fams]))
@@ -219,6 +242,12 @@ def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
                      "aimed_elsewhere_chance": sum(e["aim_chance"] for e in fails
                                                    if e.get("aimed_at") is not None and e.get("aim_chance") is not None),
                      "aim_recorded": sum("aimed_at" in e for e in fails),
+                     "aimed_elsewhere_from_first": sum(bool(e.get("aimed_elsewhere") and e.get("first_aimed_elsewhere"))
+                                                       and e["first_aimed_at"] == e["aimed_at"] for e in fails),
+                     "first_aimed_elsewhere_failure": sum(bool(e.get("first_aimed_elsewhere")) for e in fails),
+                     "first_aimed_elsewhere_success": sum(bool(e.get("first_aimed_elsewhere")) for e in eps
+                                                          if e["success"]),
+                     "first_aim_recorded": sum("first_aimed_at" in e for e in eps),
                      "push_angle_success": _median_angle([e for e in eps if e["success"]]),
                      "push_angle_failure": _median_angle(fails),
                      "reversals_success": _reversal_rate([e for e in eps if e["success"]]),
@@ -242,11 +271,13 @@ def markdown_failures(summary: dict) -> str:
     def aimed(v: dict) -> str:
         if not v.get("aim_recorded"):
             return "n/a"
-        return f"{pct(v['aimed_elsewhere'], v['failures'])} / {v['aimed_elsewhere_chance']:.1f}"
+        cell = f"{pct(v['aimed_elsewhere'], v['failures'])} / {v['aimed_elsewhere_chance']:.1f}"
+        return cell + (f" / {v['aimed_elsewhere_from_first']}" if v.get("first_aim_recorded") else "")
 
     rows = ["| family | failures | never pushed the named block | pushed it the wrong way "
             f"(> {WRONG_WAY_DEG:.0f}°) | pushed it the right way | the named or reference object fell off | "
-            f"pushed it at another object (within {AIM_DEG:.0f}°): observed / random directions | "
+            f"pushed it at another object (within {AIM_DEG:.0f}°): observed / random directions / "
+            f"of the observed, at it from the first {100 * AIM_MIN_M:.0f} cm | "
             "median push angle: successes / failures | consecutive actions reversed: successes / failures |",
             "|---|---|---|---|---|---|---|---|---|"]
     for name, v in summary.items():

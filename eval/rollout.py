@@ -107,6 +107,10 @@ class EpisodeResult:
     aimed_angle: float | None = None  # degrees between that move and the object's direction
     aimed_elsewhere: bool = False  # it points within failures.AIM_DEG at an object not the target
     aim_chance: float | None = None  # aimed_elsewhere's chance for a random direction, same scene
+    first_aimed_at: str | None = None  # the same for the named block's first failures.AIM_MIN_M
+    first_aimed_angle: float | None = None
+    first_aimed_elsewhere: bool = False
+    first_aim_step: int | None = None  # the env step that first took it that far (1 = the first)
 
     def to_dict(self) -> dict:
         return asdict(self)

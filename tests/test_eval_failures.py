@@ -61,7 +61,9 @@ def test_tracker_and_modes():
     chance = rec.pop("aim_chance")
     assert rec == {"pushes": 3, "push_angle": 0.0, "other_pushes": 0, "lost": False, "reversals": 0,
                    "action_pairs": 0,  # no actions given: none counted
-                   "aimed_at": None, "aimed_angle": None, "aimed_elsewhere": False}  # net move 2 cm: no aim
+                   "aimed_at": None, "aimed_angle": None, "aimed_elsewhere": False,  # net move 2 cm: no aim
+                   "first_aimed_at": None, "first_aimed_angle": None, "first_aimed_elsewhere": False,
+                   "first_aim_step": None}
     assert chance == failures.aim_chance(_pos((0.3, 0.1)), "red_moon", "blue_cube")
     distractor_fell = _pos((0.3, 0.1))
     del distractor_fell["green_star"]
@@ -88,7 +90,9 @@ def test_tracker_and_modes():
     assert s["block2block"] == {"episodes": 4, "failures": 3, "never_pushed": 1, "wrong_way": 1, "right_way": 1,
                                 "unrecorded": 0, "fell": 1, "push_angle_success": 10.0, "push_angle_failure": 65.0,
                                 "reversals_success": None, "reversals_failure": 0.2, "aimed_elsewhere": 1,
-                                "aimed_elsewhere_chance": 0.25, "aim_recorded": 1}
+                                "aimed_elsewhere_chance": 0.25, "aim_recorded": 1, "aimed_elsewhere_from_first": 0,
+                                "first_aimed_elsewhere_failure": 0, "first_aimed_elsewhere_success": 0,
+                                "first_aim_recorded": 0}
     assert s["all"]["failures"] == 4 and s["all"]["unrecorded"] == 1
     table = failures.markdown_failures(s)
     assert "| block2block | 3 of 4 | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) / 0.2 | 10° / 65° | n/a / 20.0% |" in table
@@ -131,6 +135,34 @@ def test_aim_chance_is_the_share_of_directions_pointing_at_a_non_target():
         assert failures.aim_chance(sc, "red_moon", "blue_cube") == pytest.approx(np.mean(hits), abs=0.01)
 
 
+def test_first_aim_tells_a_wrong_block_chosen_at_the_start_from_one_drifted_into():
+    star_dir = (np.array([0.5, -0.2]) - np.array([0.3, 0.1])) / np.hypot(0.2, 0.3)
+
+    def track(path):
+        t = failures.PushTracker(B2B)
+        prev = np.array([0.3, 0.1])
+        for p in path:
+            t.step(_pos(prev), _pos(p))
+            prev = np.asarray(p)
+        return t.record()
+
+    start = np.array([0.3, 0.1])
+    # 2 cm toward the target, then 2 more: first 3 cm reached at step 2, at the target
+    drift = track([start + (0.02, 0), start + (0.04, 0), start + (0.04, 0) + 0.2 * star_dir])
+    assert (drift["first_aimed_at"], drift["first_aim_step"], drift["first_aimed_elsewhere"]) == ("blue_cube", 2, False)
+    assert drift["first_aimed_angle"] == pytest.approx(0.0, abs=1e-6)
+    assert drift["aimed_at"] == "green_star" and drift["aimed_elsewhere"]  # drifted there later
+    chosen = track([start + 0.04 * star_dir, start + 0.15 * star_dir])
+    assert chosen["first_aim_step"] == 1 and chosen["first_aimed_elsewhere"] and chosen["aimed_elsewhere"]
+    base = {"family": "block2block", "success": False, "fallen": [], "pushes": 2, "push_angle": 90.0}
+    s = failures.failure_summary([{**base, **drift}, {**base, **chosen}, {**base, **chosen, "success": True}],
+                                 ["block2block"])["block2block"]
+    assert (s["aimed_elsewhere"], s["aimed_elsewhere_from_first"]) == (2, 1)
+    assert (s["first_aimed_elsewhere_failure"], s["first_aimed_elsewhere_success"], s["first_aim_recorded"]) == (1, 1, 3)
+    assert "| 2 (100%) / " in failures.markdown_failures({"block2block": s}) and " / 1 |" in failures.markdown_failures(
+        {"block2block": s})
+
+
 def test_tracker_counts_action_reversals():
     t = failures.PushTracker(B2B)
     for a in ((0.01, 0.0), (-0.01, 0.001), (-0.01, 0.0), (0.0, 0.0), (0.0, 0.01), (0.001, -0.01)):
@@ -148,6 +180,7 @@ def test_evaluation_records_pushes_and_the_oracle_pushes_toward_the_goal(tmp_pat
         assert e["success"] and e["pushes"] > 0 and e["push_angle"] < failures.WRONG_WAY_DEG, e
         assert e["action_pairs"] == e["steps"] - 1 and 0 <= e["reversals"] <= e["action_pairs"]
         assert 0 <= e["aim_chance"] < 1 and not e["aimed_elsewhere"], e  # the oracle aims at its goal
+        assert e["first_aim_step"] is None or 1 <= e["first_aim_step"] <= e["steps"], e
         if e["family"] == "block2block" and e["aimed_at"] is not None:
             assert e["aimed_angle"] <= failures.AIM_DEG
     assert res["failures"]["all"]["failures"] == 0
