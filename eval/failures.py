@@ -29,6 +29,23 @@ too. An episode record then carries
                   at the end of the first step that leaves it AIM_MIN_M or more from its reset
                   centre (None, None, False: it never got that far)
     first_aim_step  that step (1 = the episode's first env step; None: never)
+    goal_start_m  the named block's distance from its goal point at reset, metres
+                  (langtable.tasks.goal_point; None: off the board)
+    closest_m, closest_step  its least distance from the goal point after any step (metres;
+                  None: it fell at once) and that step: a failure that came halfway to its
+                  goal (closest_m <= goal_start_m / 2) went the right way first
+
+With `langtable eval --oracle-labels` the rollout also asks the oracle for its label at every
+state the policy meets (the DAgger label: Oracle.label) and compares it with the executed
+action, both in bins, per phase of the episode (steps [PHASES[k], PHASES[k + 1])):
+
+    oracle_steps  steps labelled per phase (list of int)
+    oracle_l1     the sum over those steps of |action - label| (bins, mean of the two axes)
+    oracle_off    the steps whose action points more than 90 degrees from the label
+                  (a negative dot product; a zero action or label points nowhere)
+
+(all three None without --oracle-labels)
+so that a failure can be dated: the phase in which the policy parts from the oracle.
 
 and each failed episode falls in one of three modes:
 
@@ -55,6 +72,7 @@ rebuilt from each episode's env_seed and checked against its recorded scene_sha.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import math
 import sys
@@ -70,6 +88,7 @@ WRONG_WAY_DEG = 60.0
 MODES = ("never_pushed", "wrong_way", "right_way")
 AIM_MIN_M = 0.03  # a net move shorter than this aims at nothing
 AIM_DEG = 10.0  # a move within this of an object's direction points at it
+PHASES = (0, 10, 20, 40, 80)  # env steps at which the --oracle-labels phases begin
 _AIM_RAYS = np.radians(np.arange(3600) / 10.0)  # aim_chance's directions, 0.1 degree apart
 
 
@@ -149,6 +168,13 @@ class PushTracker:
         self.first: np.ndarray | None = None  # its centre when first AIM_MIN_M from its start
         self.first_step: int | None = None
         self.steps = 0
+        self.goal_start: float | None = None
+        self.closest: float | None = None
+        self.closest_step: int | None = None
+        self.oracle_steps = [0] * len(PHASES)
+        self.oracle_l1 = [0.0] * len(PHASES)
+        self.oracle_off = [0] * len(PHASES)
+        self.labelled = False
 
     def step(self, before: dict[str, np.ndarray], after: dict[str, np.ndarray],
              action: np.ndarray | None = None) -> None:
@@ -160,12 +186,18 @@ class PushTracker:
                 self.pairs += 1
                 self.reversals += float(action @ self.last) < 0
             self.last = action
+        block = self.task.block
         if self.start is None:
             self.start = {n: np.array(p, np.float64) for n, p in before.items()}
+            if block in before:
+                self.goal_start = float(np.hypot(*(before[block] - goal_point(self.task, before))))
         self.steps += 1
-        if self.task.block in after:
-            self.end = np.array(after[self.task.block], np.float64)
-            b0 = self.start.get(self.task.block)
+        if block in after:
+            self.end = np.array(after[block], np.float64)
+            d = float(np.hypot(*(self.end - goal_point(self.task, after))))
+            if self.closest is None or d < self.closest:
+                self.closest, self.closest_step = d, self.steps
+            b0 = self.start.get(block)
             if self.first is None and b0 is not None and np.hypot(*(self.end - b0)) >= AIM_MIN_M:
                 self.first, self.first_step = self.end, self.steps
         angle, other = step_push(self.task, before, after)
@@ -173,6 +205,16 @@ class PushTracker:
             self.angles.append(angle)
         self.other += other
         self.lost |= any(n and n in before and n not in after for n in (self.task.block, self.task.target))
+
+    def label(self, action_bins: np.ndarray, label_bins: np.ndarray) -> None:
+        """The oracle's label (2,) bins at the state the next `step` starts from, and the action
+        (2,) bins executed there: call it before that step."""
+        a, b = np.asarray(action_bins, np.float64), np.asarray(label_bins, np.float64)
+        k = bisect.bisect_right(PHASES, self.steps) - 1
+        self.labelled = True
+        self.oracle_steps[k] += 1
+        self.oracle_l1[k] += float(np.abs(a - b).mean())
+        self.oracle_off[k] += float(a @ b) < 0
 
     def record(self) -> dict:
         median = float(np.median(self.angles)) if self.angles else None
@@ -186,7 +228,11 @@ class PushTracker:
                 "aim_chance": aim_chance(start, self.task.block, target),
                 "first_aimed_at": first_at, "first_aimed_angle": first_angle,
                 "first_aimed_elsewhere": aimed_elsewhere(first_at, first_angle, target),
-                "first_aim_step": self.first_step}
+                "first_aim_step": self.first_step, "goal_start_m": self.goal_start, "closest_m": self.closest,
+                "closest_step": self.closest_step,
+                "oracle_steps": self.oracle_steps if self.labelled else None,
+                "oracle_l1": self.oracle_l1 if self.labelled else None,
+                "oracle_off": self.oracle_off if self.labelled else None}
 
 
 def failure_mode(episode: dict) -> str:
@@ -215,6 +261,25 @@ def _reversal_rate(episodes: list[dict]) -> float | None:
     return sum(e.get("reversals", 0) for e in episodes) / pairs if pairs else None
 
 
+def _halfway(episode: dict) -> bool:
+    """The named block came at least halfway from its reset distance to its goal point."""
+    c, g = episode.get("closest_m"), episode.get("goal_start_m")
+    return c is not None and g is not None and c <= g / 2
+
+
+def _pool_oracle(episodes: list[dict]) -> dict | None:
+    """--oracle-labels fields summed over episodes, per phase: {"episodes", "steps", "l1" (mean
+    bins per axis, None for an empty phase), "off" (share of steps)}; None when none carry them."""
+    eps = [e for e in episodes if e.get("oracle_steps") is not None]
+    if not eps:
+        return None
+    steps = [sum(e["oracle_steps"][k] for e in eps) for k in range(len(PHASES))]
+    l1 = [sum(e["oracle_l1"][k] for e in eps) for k in range(len(PHASES))]
+    off = [sum(e["oracle_off"][k] for e in eps) for k in range(len(PHASES))]
+    return {"episodes": len(eps), "steps": steps, "l1": [a / n if n else None for a, n in zip(l1, steps, strict=True)],
+            "off": [a / n if n else None for a, n in zip(off, steps, strict=True)]}
+
+
 def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
     """Per family and "all": episodes, failures, the count of each mode (and "unrecorded"),
     failures that lost the named or the reference object ("fell"), the median push angle of
@@ -227,7 +292,10 @@ def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
     the failures aimed elsewhere whose first move already pointed at the same object
     ("aimed_elsewhere_from_first"), the failures and the successes whose first move pointed at
     another object ("first_aimed_elsewhere_failure", "..._success": a success that recovered),
-    and how many episodes carry those fields ("first_aim_recorded")."""
+    and how many episodes carry those fields ("first_aim_recorded"). The failures whose named
+    block came halfway to its goal point ("halfway"; "closest_recorded": how many carry the field).
+    With --oracle-labels, per outcome ("success", "failure"), the agreement with the oracle's
+    labels per phase (_pool_oracle; None without them)."""
     fams = list(families)
     groups = [(f, [e for e in episodes if e["family"] == f]) for f in fams]
     groups.append(("all", [e for e in episodes if e["family"] in fams]))
@@ -248,6 +316,10 @@ def failure_summary(episodes: list[dict], families: Iterable[str]) -> dict:
                      "first_aimed_elsewhere_success": sum(bool(e.get("first_aimed_elsewhere")) for e in eps
                                                           if e["success"]),
                      "first_aim_recorded": sum("first_aimed_at" in e for e in eps),
+                     "halfway": sum(_halfway(e) for e in fails),
+                     "closest_recorded": sum("closest_m" in e for e in fails),
+                     "oracle": {k: _pool_oracle([e for e in eps if e["success"] == (k == "success")])
+                                for k in ("success", "failure")},
                      "push_angle_success": _median_angle([e for e in eps if e["success"]]),
                      "push_angle_failure": _median_angle(fails),
                      "reversals_success": _reversal_rate([e for e in eps if e["success"]]),
@@ -274,22 +346,48 @@ def markdown_failures(summary: dict) -> str:
         cell = f"{pct(v['aimed_elsewhere'], v['failures'])} / {v['aimed_elsewhere_chance']:.1f}"
         return cell + (f" / {v['aimed_elsewhere_from_first']}" if v.get("first_aim_recorded") else "")
 
+    def half(v: dict) -> str:
+        return pct(v["halfway"], v["failures"]) if v.get("closest_recorded") else "n/a"
+
     rows = ["| family | failures | never pushed the named block | pushed it the wrong way "
             f"(> {WRONG_WAY_DEG:.0f}°) | pushed it the right way | the named or reference object fell off | "
             f"pushed it at another object (within {AIM_DEG:.0f}°): observed / random directions / "
             f"of the observed, at it from the first {100 * AIM_MIN_M:.0f} cm | "
-            "median push angle: successes / failures | consecutive actions reversed: successes / failures |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            "median push angle: successes / failures | consecutive actions reversed: successes / failures | "
+            "came halfway to the goal first |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for name, v in summary.items():
         n = v["failures"]
         rows.append(f"| {'**all**' if name == 'all' else name} | {n} of {v['episodes']} | {pct(v['never_pushed'], n)} "
                     f"| {pct(v['wrong_way'], n)} | {pct(v['right_way'], n)} | {pct(v['fell'], n)} "
                     f"| {aimed(v)} "
                     f"| {deg(v['push_angle_success'])} / {deg(v['push_angle_failure'])} "
-                    f"| {rate(v.get('reversals_success'))} / {rate(v.get('reversals_failure'))} |")
+                    f"| {rate(v.get('reversals_success'))} / {rate(v.get('reversals_failure'))} | {half(v)} |")
     if any(v["unrecorded"] for v in summary.values()):
         rows.append("\n(some episodes were recorded before push tracking: they count as failures "
                     "but in no mode)")
+    return "\n".join(rows)
+
+
+def markdown_oracle(summary: dict) -> str:
+    """How far the executed actions were from the oracle's labels at the policy's own states,
+    per family and outcome and per phase of the episode: "L1 / off" (mean bins per axis / share
+    of steps more than 90 degrees off) with the steps labelled; "" without --oracle-labels."""
+    if not any(v["oracle"][k] for v in summary.values() for k in ("success", "failure")):
+        return ""
+    ends = [*PHASES[1:], None]
+    head = " | ".join(f"steps {a}-{b - 1}" if b else f"steps {a}+" for a, b in zip(PHASES, ends, strict=True))
+    rows = [f"| family | episodes | {head} |", "|---|---|" + "---|" * len(PHASES)]
+    for name, v in summary.items():
+        for k in ("success", "failure"):
+            o = v["oracle"][k]
+            if not o:
+                continue
+            cells = [f"{l1:.2f} / {100 * off:.0f}% ({n})" if n else "-"
+                     for l1, off, n in zip(o["l1"], o["off"], o["steps"], strict=True)]
+            label = "**all**" if name == "all" else name
+            rows.append(f"| {label} | {o['episodes']} {'successes' if k == 'success' else 'failures'} | "
+                        + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 

@@ -26,6 +26,7 @@ from eval.failures import PushTracker
 from eval.policies import act, batch_obs, can_reset_slots, reset_policy, reset_slots
 from langtable import codec
 from langtable.env import EnvConfig
+from langtable.oracle import Oracle
 from langtable.progress import progress_bar
 
 SPLITS: dict[str, dict[str, Any]] = {
@@ -111,6 +112,12 @@ class EpisodeResult:
     first_aimed_angle: float | None = None
     first_aimed_elsewhere: bool = False
     first_aim_step: int | None = None  # the env step that first took it that far (1 = the first)
+    goal_start_m: float | None = None  # the named block's distance from its goal point at reset, metres
+    closest_m: float | None = None  # its least distance from it after a step, metres
+    closest_step: int | None = None  # that step
+    oracle_steps: list[int] | None = None  # --oracle-labels: steps labelled per failures.PHASES phase
+    oracle_l1: list[float] | None = None  # their summed |action - oracle label|, bins per axis
+    oracle_off: list[int] | None = None  # those pointing more than 90 degrees from the label
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -170,12 +177,14 @@ class BatchRollout:
     """Runs episodes through `num_envs` env slots with one policy call per step for the batch.
 
     `recorder(spec, instruction)` returns an EpisodeRecorder for the episodes to film, else None.
+    `oracle_labels`: the oracle labels every state the policy meets, and each episode's record
+    says how far the executed actions were from those labels (eval/failures.py).
     `stats` holds the throughput of the last `run`.
     """
 
     def __init__(self, policy: Any, env_cfg: EnvConfig, num_envs: int = 8,
                  recorder: Callable[[EpisodeSpec, str], EpisodeRecorder | None] | None = None,
-                 progress: bool = True, desc: str = "eval"):
+                 progress: bool = True, desc: str = "eval", oracle_labels: bool = False):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.policy = policy
@@ -186,6 +195,7 @@ class BatchRollout:
         self.desc = desc
         self.stats = RolloutStats()
         self._needs_states = bool(getattr(policy, "needs_states", False))
+        self._oracle = Oracle() if oracle_labels else None  # labels the policy's states (failures.py)
         self._continuous = can_reset_slots(policy)
         self._slots: list[_Slot] = []
 
@@ -259,6 +269,8 @@ class BatchRollout:
                     a = actions[i]
                     if slot.recorder is not None:
                         slot.recorder.step(slot.frame, codec.encode(a), slot.steps)
+                    if self._oracle is not None:
+                        slot.pushes.label(codec.to_bins(a), self._oracle.label(slot.env.unwrapped.get_state()))
                     obs_i, _, terminated, truncated, info = slot.env.step(a)
                     before, slot.positions = slot.positions, slot.env.unwrapped.positions()
                     slot.pushes.step(before, slot.positions, a)

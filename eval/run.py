@@ -127,6 +127,7 @@ class _Job:
     num_envs: int
     out: str
     filmed: tuple  # keys of the episodes to film
+    oracle_labels: bool = False  # compare every executed action with the oracle's label
 
 
 def _runner(job: _Job, policy, progress: bool = False, desc: str = "eval") -> BatchRollout:
@@ -141,7 +142,7 @@ def _runner(job: _Job, policy, progress: bool = False, desc: str = "eval") -> Ba
             return EpisodeVideo(video_path(out, spec), "", header=f"{spec.family}  ")  # render() shows the instruction
 
     return BatchRollout(policy, job.env_cfg, num_envs=job.num_envs, recorder=recorder,
-                        progress=progress, desc=desc)
+                        progress=progress, desc=desc, oracle_labels=job.oracle_labels)
 
 
 def _worker(job: _Job, specs: list[EpisodeSpec], queue) -> None:
@@ -254,6 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble", nargs="+", default=None, metavar="OTHER",
                    help="checkpoint policies: more runs or exports (same config and tokenizer); each "
                         "action is decoded from the mean of all members' distributions")
+    p.add_argument("--oracle-labels", action="store_true",
+                   help="label every state the policy meets with the oracle and record, per episode phase, "
+                        "how far its actions were from those labels (slower: the oracle plans each step)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -338,7 +342,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         log(f"resume: {sum(k in wanted for k in done)} finished episodes kept, {len(todo)} to run")
 
     filmed = {s.key: s for s in video_specs(families, args.episodes, args.video)}
-    job = _Job(args.policy, kw, env_cfg, args.num_envs, str(out), tuple(filmed))
+    job = _Job(args.policy, kw, env_cfg, args.num_envs, str(out), tuple(filmed), args.oracle_labels)
     episode_log = EpisodeLog(jsonl)
     t0 = time.perf_counter()
     stats = RolloutStats()
@@ -386,6 +390,11 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
              f"{args.seeds} seeds per family, max {args.max_steps} steps")
     table = (metrics.markdown_table(summary, title) + "\n\nHow the failures failed (eval/failures.py):\n\n"
              + failures.markdown_failures(failed))
+    oracle = failures.markdown_oracle(failed)
+    if oracle:
+        table += ("\n\nThe executed actions against the oracle's labels at the same states (--oracle-labels; "
+                  "L1 in bins per axis / share of steps more than 90° off, and the steps labelled), by episode "
+                  "step:\n\n" + oracle)
     (out / "table.md").write_text(table + "\n")
     from eval.plot import plot_success
 

@@ -63,7 +63,8 @@ def test_tracker_and_modes():
                    "action_pairs": 0,  # no actions given: none counted
                    "aimed_at": None, "aimed_angle": None, "aimed_elsewhere": False,  # net move 2 cm: no aim
                    "first_aimed_at": None, "first_aimed_angle": None, "first_aimed_elsewhere": False,
-                   "first_aim_step": None}
+                   "first_aim_step": None, "goal_start_m": pytest.approx(0.1), "closest_m": pytest.approx(0.08),
+                   "closest_step": 1, "oracle_steps": None, "oracle_l1": None, "oracle_off": None}
     assert chance == failures.aim_chance(_pos((0.3, 0.1)), "red_moon", "blue_cube")
     distractor_fell = _pos((0.3, 0.1))
     del distractor_fell["green_star"]
@@ -92,7 +93,8 @@ def test_tracker_and_modes():
                                 "reversals_success": None, "reversals_failure": 0.2, "aimed_elsewhere": 1,
                                 "aimed_elsewhere_chance": 0.25, "aim_recorded": 1, "aimed_elsewhere_from_first": 0,
                                 "first_aimed_elsewhere_failure": 0, "first_aimed_elsewhere_success": 0,
-                                "first_aim_recorded": 0}
+                                "first_aim_recorded": 0, "halfway": 0, "closest_recorded": 0,
+                                "oracle": {"success": None, "failure": None}}
     assert s["all"]["failures"] == 4 and s["all"]["unrecorded"] == 1
     table = failures.markdown_failures(s)
     assert "| block2block | 3 of 4 | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) | 1 (33%) / 0.2 | 10° / 65° | n/a / 20.0% |" in table
@@ -163,6 +165,42 @@ def test_first_aim_tells_a_wrong_block_chosen_at_the_start_from_one_drifted_into
         {"block2block": s})
 
 
+def test_closest_approach_says_whether_a_failure_came_halfway_first():
+    t = failures.PushTracker(B2B)  # the target blue_cube sits at (0.4, 0.1), 10 cm away
+    for x in (0.33, 0.36, 0.30, 0.2):  # 4 cm from it at step 2, then back past the start
+        t.step(_pos((0.3, 0.1)), _pos((x, 0.1)))
+    rec = t.record()
+    assert rec["goal_start_m"] == pytest.approx(0.1) and rec["closest_step"] == 2
+    assert rec["closest_m"] == pytest.approx(0.04)
+    base = {"family": "block2block", "success": False, "fallen": [], "pushes": 4, "push_angle": 90.0}
+    far = {**rec, "closest_m": 0.06}  # 6 of 10 cm left: not halfway
+    s = failures.failure_summary([{**base, **rec}, {**base, **far}, base], ["block2block"])["block2block"]
+    assert (s["halfway"], s["closest_recorded"]) == (1, 2)
+    assert failures.markdown_failures({"block2block": s}).splitlines()[-1].endswith("| 1 (33%) |")
+
+
+def test_oracle_labels_are_pooled_per_phase():
+    t = failures.PushTracker(B2B)
+    here = _pos((0.3, 0.1))
+    for k in range(12):  # steps 0-9 fall in the first phase, 10-11 in the second
+        label = np.array([3, 0])
+        action = np.array([3, 1]) if k < 10 else np.array([-2, 0])  # then it turns back
+        t.label(action, label)
+        t.step(here, here)
+    rec = t.record()
+    assert rec["oracle_steps"] == [10, 2, 0, 0, 0]
+    assert rec["oracle_l1"] == pytest.approx([5.0, 5.0, 0, 0, 0]) and rec["oracle_off"] == [0, 2, 0, 0, 0]
+    base = {"family": "block2block", "success": False, "fallen": []}
+    pooled = failures.failure_summary([{**base, **rec}, {**base, **rec, "success": True}, base],
+                                      ["block2block"])["block2block"]["oracle"]
+    assert pooled["failure"] == {"episodes": 1, "steps": [10, 2, 0, 0, 0], "l1": [0.5, 2.5, None, None, None],
+                                 "off": [0.0, 1.0, None, None, None]}
+    table = failures.markdown_oracle(failures.failure_summary([{**base, **rec}], ["block2block"]))
+    assert "| block2block | 1 failures | 0.50 / 0% (10) | 2.50 / 100% (2) | - | - | - |" in table
+    assert "steps 0-9 | steps 10-19" in table and "steps 80+" in table
+    assert failures.markdown_oracle(failures.failure_summary([base], ["block2block"])) == ""
+
+
 def test_tracker_counts_action_reversals():
     t = failures.PushTracker(B2B)
     for a in ((0.01, 0.0), (-0.01, 0.001), (-0.01, 0.0), (0.0, 0.0), (0.0, 0.01), (0.001, -0.01)):
@@ -185,6 +223,8 @@ def test_evaluation_records_pushes_and_the_oracle_pushes_toward_the_goal(tmp_pat
             assert e["aimed_angle"] <= failures.AIM_DEG
     assert res["failures"]["all"]["failures"] == 0
     assert "How the failures failed" in (tmp_path / "table.md").read_text()
+    assert "against the oracle's labels" not in (tmp_path / "table.md").read_text()  # not asked for
+    assert all(e["oracle_steps"] is None for e in res["episodes"])
     # the approach angles come from the rebuilt scenes, which must be the evaluated ones
     angles = failures.episode_approach_angles(res)
     assert len(angles) == len(res["episodes"]) == 4 and all(0 <= a <= 180 for a in angles)
@@ -194,6 +234,20 @@ def test_evaluation_records_pushes_and_the_oracle_pushes_toward_the_goal(tmp_pat
     with pytest.raises(ValueError, match=f"{bad['family']} episode {bad['episode']} .*is not the evaluated 0000"):
         failures.episode_approach_angles(res)
     assert failures.main([str(tmp_path / "missing")]) == 1
+
+
+def test_oracle_labels_of_the_oracles_own_rollout_agree_and_the_random_policys_do_not(tmp_path):
+    common = ["--tasks", "block2block", "--episodes", "2", "--seeds", "1", "--blocks", "block4", "--max-steps", "30",
+              "--num-envs", "2", "--no-progress", "--oracle-labels"]
+    assert run.main(["--policy", "oracle", *common, "--out", str(tmp_path / "o")]) == 0
+    res = json.loads((tmp_path / "o" / "results.json").read_text())
+    for e in res["episodes"]:  # the noiseless oracle executes its own label
+        assert sum(e["oracle_steps"]) == e["steps"] and sum(e["oracle_l1"]) == 0 and sum(e["oracle_off"]) == 0, e
+    assert "against the oracle's labels" in (tmp_path / "o" / "table.md").read_text()
+    assert run.main(["--policy", "random", *common, "--out", str(tmp_path / "r")]) == 0
+    res = json.loads((tmp_path / "r" / "results.json").read_text())
+    o = res["failures"]["all"]["oracle"]["failure"]
+    assert o["episodes"] == 2 and sum(o["steps"]) == 60 and o["l1"][0] > 1.0 and 0.2 < o["off"][0] < 0.8
 
 
 def test_approach_angle_is_zero_behind_the_block_and_180_in_front():
