@@ -44,8 +44,8 @@ action, both in bins, per phase of the episode (steps [PHASES[k], PHASES[k + 1])
     oracle_off    the steps whose action points more than 90 degrees from the label
                   (a negative dot product; a zero action or label points nowhere)
 
-(all three None without --oracle-labels)
-so that a failure can be dated: the phase in which the policy parts from the oracle.
+so that a failure can be dated: the phase in which the policy parts from the oracle (all three
+are None without --oracle-labels).
 
 and each failed episode falls in one of three modes:
 
@@ -59,8 +59,8 @@ records written before these fields existed, any fallen object counts). Such rec
 not the target, within AIM_DEG), with the count that random directions would give (the sum
 of aim_chance): for the families whose goal is a block, it tells a policy that brings the
 block to the wrong block from one that pushes it nowhere in particular. Of those, the count
-whose first AIM_MIN_M already pointed at the same object ("from the first push") tells a wrong
-block chosen at the start from one drifted into later.
+whose first AIM_MIN_M already pointed at the same object (the table's "at it from the first 3
+cm") tells a wrong block chosen at the start from one drifted into later.
 
 Where the arm starts matters to the oracle: its pre-push point is behind the block, so an arm
 that starts between the block and the goal must go round it. `approach_angle` measures that at
