@@ -194,7 +194,7 @@ def average(path: str | Path, steps: list[int]):
     """The mean of a run's parameters at `steps` (a "model soup" of one run's checkpoints)
     -> (params float32, cfg, tok). Why: measured on three draws of the shipped stage, the
     average of its last three checkpoints varies by 0.4 points between runs, where the last
-    checkpoint alone varies by 10 (README, "Is the plateau capacity?")."""
+    checkpoint alone varies by 10 (docs/research_log.md, "Is the plateau capacity?")."""
     if len(steps) < 2 or len(set(steps)) != len(steps):
         raise CheckpointError(f"average: give two or more distinct steps, got {steps}")
     loaded = [load(path, step) for step in steps]
@@ -233,7 +233,7 @@ def soup(paths: list[str | Path]):
     model soup (Wortsman et al. 2022) of runs fine-tuned from one init -> (params float32, cfg,
     tok). They must share the model config (matmul_dtype included) and the tokenizer. Why: two
     data orders of one 3,000-step stage from stage 11 scored 65.3 and 55.5%, and their mean
-    68.5%; four, 55.5-65.3% alone and 69.8% as a soup, which is stage 12 (README, "Which states
+    68.5%; four, 55.5-65.3% alone and 69.8% as a soup, which is stage 12 (docs/research_log.md, "Which states
     hold the shipped figure?")."""
     loaded = load_alike(paths, "soup")
     return _mean([params for params, _, _ in loaded]), loaded[0][1], loaded[0][2]

@@ -6,7 +6,7 @@ Prints the L2 norm of INIT's parameters, of each run's move (its parameters minu
 all leaves as one vector) and the cosine between each pair of moves. Why: if any two moves
 have cosine rho, the mean of n runs (a soup) keeps the shared part, of squared size rho, and
 shrinks the rest to (1 - rho) / n, so once n is near (1 - rho) / rho more runs change little
-(README, "The soup's ceiling").
+(docs/research_log.md, "The soup's ceiling").
 """
 
 from __future__ import annotations

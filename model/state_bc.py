@@ -195,7 +195,7 @@ class Teacher:
 
     Why: a hard label says only which bin the oracle chose; the teacher's distribution also says
     which neighbouring pushes are nearly as good, so each example carries more of the mapping
-    from state to push, the part the VLA learns slowest (README, "How many examples does acting
+    from state to push, the part the VLA learns slowest (docs/research_log.md, "How many examples does acting
     on the state take?").
     """
 

@@ -22,7 +22,7 @@ every step with decay min(D, (1 + t) / (10 + t)) at step t, so it forgets its st
 run. It is what the run *is*: the checkpoints' "params" item holds the average (so evaluation,
 export, `--init-from` and held-out metrics all use it) and the raw training parameters ride in
 the "opt" item. Why: the last checkpoint of one short stage is a noisy draw (three data orders
-of the shipped stage spread over 10 points; README, "Is the plateau capacity?"), and an average
+of the shipped stage spread over 10 points; docs/research_log.md, "Is the plateau capacity?"), and an average
 of its last checkpoints is not.
 
 Distillation (`--distill STATE_BC`, TrainConfig.distill): the action task's two integer tokens

@@ -1,4 +1,4 @@
-"""Function-preserving widening of a trained VLA (Net2WiderNet, Chen et al. 2016).
+"""Function-preserving growth of a trained VLA: wider (Net2WiderNet, Chen et al. 2016) or deeper.
 
 `widen(params, cfg, k)` returns a model whose text stream is k times wider (width k*D, heads
 k*H of the same head size) and whose logits equal the source's: every residual-stream vector
@@ -20,11 +20,20 @@ tiled. Copies receive identical gradients and would stay copies for ever, so `no
 Gaussian noise of that fraction of each widened kernel's standard deviation: the function moves
 by about that much (measured by the test) and training can pull the copies apart.
 
-Why: the question "is the policy's plateau a capacity limit?" is then a continuation of the
-shipped policy at the wider size, not hours of training from scratch.
+`deepen(params, cfg, layers)` inserts new text blocks, each a copy of the block it follows
+with its two output projections (`out`, `fc2`: kernel and bias) set to zero. A pre-LN block
+adds its attention and MLP outputs to the residual stream, so a block whose output
+projections are zero is the identity: the logits are the source's exactly. The zeroed
+projections still receive gradients (their inputs are the copied block's live features), so
+the new block starts learning at the first step, as a zero-initialised residual branch does
+(ReZero, Fixup); no noise is needed.
 
-CLI: python -m model.widen SRC OUT [--factor 2] [--noise 0.01] [--seed 0] writes a float32
-export that `langtable train --init-from OUT --set width=.. --set heads=..` starts from.
+Why: the question "is the policy's plateau a capacity limit?" is then a continuation of the
+shipped policy at the bigger size, not hours of training from scratch.
+
+CLI: python -m model.widen SRC OUT [--factor 2] [--layers L] [--noise 0.01] [--seed 0] writes a
+float32 export that `langtable train --init-from OUT --set width=.. --set heads=.. --set
+layers=..` starts from; `--layers` alone only deepens.
 """
 
 from __future__ import annotations
@@ -105,12 +114,49 @@ def widen(params: dict, cfg: VLAConfig, k: int = 2, noise: float = 0.0, seed: in
     return tree, new_cfg
 
 
+def insert_after(old: int, new: int) -> list[int]:
+    """Which source blocks the deepened model's new blocks follow: new - old of them, spread
+    evenly (4 -> 6: after blocks 1 and 3; 4 -> 8: after every block)."""
+    n = new - old
+    return [round((j + 1) * old / n) - 1 for j in range(n)]
+
+
+def deepen(params: dict, cfg: VLAConfig, layers: int) -> tuple[dict, VLAConfig]:
+    """params of cfg -> (params, cfg) with `layers` text blocks, the same function exactly.
+    New blocks copy the block before them with out and fc2 zeroed; up to twice the depth."""
+    try:
+        layers = operator.index(layers)
+    except TypeError:
+        raise ValueError(f"deepen: layers must be an integer, got {layers!r}") from None
+    if not cfg.layers < layers <= 2 * cfg.layers:
+        raise ValueError(f"deepen: layers must be in ({cfg.layers}, {2 * cfg.layers}] for a "
+                         f"{cfg.layers}-layer source, got {layers}")
+    after = insert_after(cfg.layers, layers)
+    out = {k: v for k, v in params.items() if not k.startswith("blocks_")}
+    j = 0
+    for i in range(cfg.layers):
+        block = params[f"blocks_{i}"]
+        if set(block) != {"qkv", "out", "fc1", "fc2"}:
+            raise ValueError(f"deepen: no rule for block parameters {sorted(block)} (a new layer? add one)")
+        out[f"blocks_{j}"] = {n: {leaf: np.asarray(v, np.float32) for leaf, v in d.items()} for n, d in block.items()}
+        j += 1
+        for _ in range(after.count(i)):
+            out[f"blocks_{j}"] = {n: {leaf: (np.zeros_like(v, np.float32) if n in ("out", "fc2")
+                                             else np.asarray(v, np.float32)) for leaf, v in d.items()}
+                                  for n, d in block.items()}
+            j += 1
+    return out, cfg.replace(layers=layers)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.widen",
                                  description="widen a trained policy's text stream, preserving its function")
     ap.add_argument("src", help="run or export folder")
     ap.add_argument("out", help="export folder to write (float32)")
-    ap.add_argument("--factor", type=int, default=2)
+    ap.add_argument("--factor", type=int, default=None,
+                    help="width multiple (default 2, or 1 when --layers is given: deepen only)")
+    ap.add_argument("--layers", type=int, default=None,
+                    help="text blocks of the result (identity blocks inserted; up to twice the source's)")
     ap.add_argument("--noise", type=float, default=0.01,
                     help="symmetry-breaking noise, as a fraction of each kernel's std")
     ap.add_argument("--seed", type=int, default=0)
@@ -122,18 +168,22 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     try:
         params, cfg, tok = ckpt_lib.load(src, args.step)
-        wide, wcfg = widen(params, cfg, args.factor, args.noise, args.seed)
+        factor = args.factor if args.factor is not None else (1 if args.layers else 2)
+        wide, wcfg = widen(params, cfg, factor, args.noise, args.seed) if factor != 1 else (params, cfg)
+        if args.layers is not None:
+            wide, wcfg = deepen(wide, wcfg, args.layers)
         is_run = (src / "ckpt").is_dir()  # a run folder: its latest step unless --step
         step = args.step if args.step is not None or not is_run else ckpt_lib.Checkpointer(src).latest_step()
         conf = json.loads((src / "config.json").read_text())
         ckpt_lib.export(wide, wcfg, tok, out, "float32",
                         extra={"train": conf.get("train"), "source": str(src),
-                               "widened_from": {"path": str(src), "step": step, "factor": args.factor,
-                                                "noise": args.noise, "seed": args.seed}})
+                               "widened_from": {"path": str(src), "step": step, "factor": factor,
+                                                "layers": wcfg.layers, "noise": args.noise if factor != 1 else 0.0,
+                                                "seed": args.seed}})
     except (ckpt_lib.CheckpointError, ValueError, OSError) as e:
         print(f"widen: {e}", file=sys.stderr)
         return 1
-    print(json.dumps({"out": str(Path(args.out)), "width": wcfg.width, "heads": wcfg.heads}))
+    print(json.dumps({"out": str(Path(args.out)), "width": wcfg.width, "heads": wcfg.heads, "layers": wcfg.layers}))
     return 0
 
 

@@ -96,3 +96,62 @@ def _flat(tree):
     import flax
 
     return {"/".join(p): v for p, v in flax.traverse_util.flatten_dict(tree).items()}
+
+
+@pytest.mark.parametrize(("layers", "new", "variant"), [(1, 2, {}), (2, 3, {"fuse_frames": True}), (2, 4, {"num_embed": True})])
+def test_deepened_model_computes_the_same_logits_and_its_new_blocks_learn(layers, new, variant):
+    cfg = preset("tiny", vocab_size=V, width=16, heads=2, layers=layers, **variant)
+    params = noisy_params(cfg)
+    deep, dcfg = widen_lib.deepen(params, cfg, new)
+    assert dcfg.layers == new and dcfg.replace(layers=layers) == cfg
+    want = param_shapes(dcfg)
+    assert {p: v.shape for p, v in _flat(deep).items()} == {p: v.shape for p, v in _flat(want).items()}
+    ref = _logits(params, cfg)
+    np.testing.assert_allclose(_logits(deep, dcfg), ref, atol=1e-5 * np.abs(ref).max())
+    # each source block is kept in order; each new one follows its source with zero output projections
+    after = widen_lib.insert_after(layers, new)
+    src = [i for i in range(layers) for _ in range(1 + after.count(i))]
+    for j, i in enumerate(src):
+        new_block = j > 0 and src[j - 1] == i
+        for name in ("qkv", "fc1", "out", "fc2"):
+            got, was = deep[f"blocks_{j}"][name]["kernel"], params[f"blocks_{i}"][name]["kernel"]
+            if new_block and name in ("out", "fc2"):
+                assert not got.any()
+            else:
+                np.testing.assert_array_equal(got, was)
+
+    # the zeroed projections get gradients at once: the new blocks are not dead
+    import jax
+
+    def loss(p):
+        return jnp.sum(VLA(dcfg).apply({"params": p}, *_inputs(dcfg)) ** 2)
+
+    g = jax.grad(loss)(jax.tree_util.tree_map(jnp.asarray, deep))
+    j_new = next(j for j in range(1, new) if src[j] == src[j - 1])
+    assert float(jnp.abs(g[f"blocks_{j_new}"]["fc2"]["kernel"]).max()) > 0
+    assert float(jnp.abs(g[f"blocks_{j_new}"]["out"]["kernel"]).max()) > 0
+
+
+def test_insert_after_spreads_the_new_blocks():
+    assert widen_lib.insert_after(4, 6) == [1, 3]
+    assert widen_lib.insert_after(4, 8) == [0, 1, 2, 3]
+    assert widen_lib.insert_after(4, 5) == [3]
+
+
+def test_bad_depths_are_named_and_the_cli_deepens(tmp_path):
+    cfg = preset("tiny", vocab_size=V, width=16, heads=2, layers=2)
+    params = noisy_params(cfg)
+    for bad in (2, 1, 5, 3.0):
+        with pytest.raises(ValueError, match="layers"):
+            widen_lib.deepen(params, cfg, bad)
+    ckpt_lib.export(params, cfg, Tokenizer.build(), tmp_path / "src", "float32")
+    assert widen_lib.main([str(tmp_path / "src"), str(tmp_path / "deep"), "--layers", "3"]) == 0
+    deep, dcfg, _ = ckpt_lib.load(tmp_path / "deep")
+    assert (dcfg.width, dcfg.layers) == (16, 3)
+    ref = _logits(params, cfg)
+    np.testing.assert_allclose(_logits(deep, dcfg), ref, atol=1e-5 * np.abs(ref).max())
+    assert widen_lib.main([str(tmp_path / "src"), str(tmp_path / "both"), "--factor", "2", "--layers", "4",
+                           "--noise", "0"]) == 0
+    both, bcfg, _ = ckpt_lib.load(tmp_path / "both")
+    assert (bcfg.width, bcfg.layers) == (32, 4)
+    np.testing.assert_allclose(_logits(both, bcfg), ref, atol=2e-4 * np.abs(ref).max())
