@@ -46,7 +46,9 @@ from langtable import provenance
 from langtable.progress import progress_bar
 
 SCHEMA = "langtable.eval/1"
-CONFIG_KEYS = ("policy", "split", "env", "policy_kw")  # must match on --resume
+CONFIG_KEYS = ("policy", "split", "env", "policy_kw", "oracle_labels")  # must match on --resume
+# what a run.json written before a key existed meant by its absence
+CONFIG_DEFAULTS = {"oracle_labels": False}
 
 
 class UsageError(ValueError):
@@ -322,9 +324,11 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     image_size = getattr(getattr(policy, "cfg", None), "image_size", None)
     if image_size is not None:  # a model sees observations at the size it was trained on
         env_cfg = replace(env_cfg, obs_size=tuple(int(v) for v in image_size))
-    config = {"policy": args.policy, "split": args.split, "env": asdict(env_cfg), "policy_kw": kw}
+    config = {"policy": args.policy, "split": args.split, "env": asdict(env_cfg), "policy_kw": kw,
+              "oracle_labels": bool(args.oracle_labels)}
     if args.resume and (out / "run.json").exists():
         old = json.loads((out / "run.json").read_text())
+        old = {**CONFIG_DEFAULTS, **old}
         diff = [k for k in CONFIG_KEYS if json.dumps(old.get(k)) != json.dumps(config[k])]
         if diff:
             raise UsageError(f"--resume: {out} was run with a different {', '.join(diff)}: "

@@ -118,6 +118,21 @@ def test_resume_keeps_finished_episodes(tmp_path):
                   "--max-steps", "20", "--out", str(out), "--resume"])
 
 
+def test_resume_refuses_to_mix_labelled_and_unlabelled_episodes(tmp_path, capsys):
+    out, _ = _eval(tmp_path)
+    argv = ["--policy", "oracle", "--tasks", ",".join(FAMS), "--episodes", "2", "--seeds", "2",
+            "--max-steps", "20", "--num-envs", "3", "--out", str(out), "--no-progress", "--resume"]
+    with pytest.raises(SystemExit):
+        run.main([*argv, "--oracle-labels"])
+    assert "oracle_labels" in capsys.readouterr().err
+    # a run.json from before the key existed was an unlabelled run: it resumes as one
+    conf = json.loads((out / "run.json").read_text())
+    del conf["oracle_labels"]
+    (out / "run.json").write_text(json.dumps(conf))
+    assert run.main(argv) == 0
+    assert json.loads((out / "run.json").read_text())["oracle_labels"] is False
+
+
 @pytest.mark.parametrize("bad, message", [
     (["--policy", "no/such/checkpoint"], "checkpoint not found"),
     (["--tasks", "block2moon"], "unknown task"),
