@@ -150,7 +150,7 @@ def deepen(params: dict, cfg: VLAConfig, layers: int) -> tuple[dict, VLAConfig]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.widen",
-                                 description="widen a trained policy's text stream, preserving its function")
+                                 description="widen or deepen a trained policy's text stream, preserving its function")
     ap.add_argument("src", help="run or export folder")
     ap.add_argument("out", help="export folder to write (float32)")
     ap.add_argument("--factor", type=int, default=None,
@@ -169,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         params, cfg, tok = ckpt_lib.load(src, args.step)
         factor = args.factor if args.factor is not None else (1 if args.layers else 2)
+        if factor == 1 and args.layers is None:
+            raise ValueError("--factor 1 without --layers changes nothing; give --layers L to deepen")
         wide, wcfg = widen(params, cfg, factor, args.noise, args.seed) if factor != 1 else (params, cfg)
         if args.layers is not None:
             wide, wcfg = deepen(wide, wcfg, args.layers)

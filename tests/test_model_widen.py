@@ -154,4 +154,6 @@ def test_bad_depths_are_named_and_the_cli_deepens(tmp_path):
                            "--noise", "0"]) == 0
     both, bcfg, _ = ckpt_lib.load(tmp_path / "both")
     assert (bcfg.width, bcfg.layers) == (32, 4)
+    assert widen_lib.main([str(tmp_path / "src"), str(tmp_path / "same"), "--factor", "1"]) == 1  # no growth asked
+    assert not (tmp_path / "same").exists()
     np.testing.assert_allclose(_logits(both, bcfg), ref, atol=2e-4 * np.abs(ref).max())
