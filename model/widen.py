@@ -138,12 +138,9 @@ def deepen(params: dict, cfg: VLAConfig, layers: int) -> tuple[dict, VLAConfig]:
         block = params[f"blocks_{i}"]
         if set(block) != {"qkv", "out", "fc1", "fc2"}:
             raise ValueError(f"deepen: no rule for block parameters {sorted(block)} (a new layer? add one)")
-        out[f"blocks_{j}"] = {n: {leaf: np.asarray(v, np.float32) for leaf, v in d.items()} for n, d in block.items()}
-        j += 1
-        for _ in range(after.count(i)):
-            out[f"blocks_{j}"] = {n: {leaf: (np.zeros_like(v, np.float32) if n in ("out", "fc2")
-                                             else np.asarray(v, np.float32)) for leaf, v in d.items()}
-                                  for n, d in block.items()}
+        for zeroed in [()] + [("out", "fc2")] * after.count(i):  # the block, then its identity copies
+            out[f"blocks_{j}"] = {n: {leaf: np.zeros_like(v, np.float32) if n in zeroed else np.asarray(v, np.float32)
+                                      for leaf, v in d.items()} for n, d in block.items()}
             j += 1
     return out, cfg.replace(layers=layers)
 
