@@ -1,17 +1,28 @@
-"""The docs' relative links resolve: every `[text](path#anchor)` in the README, docs/ and the model
-cards names a file in the repo and, with an anchor, a heading of that file (GitHub's slugs)."""
+"""The docs stay true to the repo: every relative link `[text](path#anchor)` in the README, docs/
+and the model cards names a file and, with an anchor, a heading of it (GitHub's slugs); every
+`langtable SUB --flag` and `python -m MODULE --flag` they quote is a flag that command has."""
 
 from __future__ import annotations
 
+import contextlib
+import importlib
+import io
 import re
 from pathlib import Path
 
 import pytest
 
+from langtable.cli import SUBCOMMANDS
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = sorted([ROOT / "README.md", *ROOT.glob("docs/*.md"), *ROOT.glob("model/checkpoints/*/*.md")])
 LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
 FENCE = re.compile(r"^(```|~~~)")
+FLAG = re.compile(r"(?<![\w-])(--[a-z][a-z0-9-]*)")
+COMMAND = re.compile(r"(langtable [a-z-]+|python -m [a-z_.]+)")
+# modules run as `python -m` that are no `langtable` subcommand
+MODULE_TOOLS = ("eval.curve", "eval.failures", "eval.locate", "model.checkpoint", "model.moves",
+                "model.widen", "data.recover")
 
 
 def slug(heading: str) -> str:
@@ -84,3 +95,55 @@ def test_checker_finds_a_broken_link(tmp_path):
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
 def test_links_resolve(path):
     assert broken_links(path) == []
+
+
+def command_flags() -> dict[str, set[str]]:
+    """{"langtable eval": {"--policy", ...}, "python -m eval.run": {...}, ...}: each command's
+    flags, read from its own --help."""
+    modules = {f"langtable {name}": mod for name, (mod, _) in SUBCOMMANDS.items()}
+    modules |= {f"python -m {mod}": mod for mod, _ in SUBCOMMANDS.values()}
+    modules |= {f"python -m {mod}": mod for mod in MODULE_TOOLS}
+    out = {}
+    for command, mod in modules.items():
+        text = io.StringIO()
+        with contextlib.redirect_stdout(text), contextlib.suppress(SystemExit):
+            importlib.import_module(mod).main(["--help"])
+        out[command] = set(FLAG.findall(text.getvalue()))
+    return out
+
+
+def unknown_flags(text: str, flags: dict[str, set[str]]) -> list[str]:
+    """'langtable SUB --flag' for every flag quoted after a command that the command lacks; a
+    quoted command ends at a backtick, a pipe, '&&', ';' or the next command; backslash line
+    continuations are joined first."""
+    bad = []
+    for line in re.sub(r"\\\n\s*", " ", text).splitlines():
+        for m in COMMAND.finditer(line):
+            command = m.group(1)
+            quoted = line[: m.start()].rstrip().endswith("`") or not line[: m.start()].strip()
+            if command.startswith("langtable ") and command not in flags:
+                if quoted and command != "langtable --help":  # prose may say "langtable is ..."
+                    bad.append(f"{command}: no such subcommand")
+                continue
+            rest = re.split(r"`|&&|\||;|langtable |python -m ", line[m.end():])[0]
+            bad += [f"{command} {f}" for f in FLAG.findall(rest) if f not in flags.get(command, {f})]
+    return bad
+
+
+@pytest.fixture(scope="module")
+def flags():
+    return command_flags()
+
+
+def test_flag_checker_finds_a_wrong_flag(flags):
+    text = ("`langtable eval --policy P --episodes 5` and `langtable eval --polcy P`\n"
+            "langtable train --data D \\\n    --stepz 3 && langtable demo --out x\n"
+            "`langtable evaluate --x` `python -m model.widen SRC OUT --layers 6` `python -m json.tool --y`\n"
+            "the langtable package --is fine in prose\n")
+    assert unknown_flags(text, flags) == ["langtable eval --polcy", "langtable train --stepz",
+                                          "langtable evaluate: no such subcommand"]
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_quoted_commands_use_real_flags(path, flags):
+    assert unknown_flags(path.read_text(encoding="utf-8"), flags) == []
