@@ -20,9 +20,10 @@ LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
 FENCE = re.compile(r"^(```|~~~)")
 FLAG = re.compile(r"(?<![\w-])(--[a-z][a-z0-9-]*)")
 COMMAND = re.compile(r"(langtable [a-z-]+|python -m [a-z_.]+)")
-# modules run as `python -m` that are no `langtable` subcommand
-MODULE_TOOLS = ("eval.curve", "eval.failures", "eval.locate", "model.checkpoint", "model.moves",
-                "model.widen", "data.recover")
+# every module with a command line (`def main(argv`): each runs as `python -m MODULE`
+MODULES = sorted(".".join(f.relative_to(ROOT).with_suffix("").parts)
+                 for pkg in ("langtable", "data", "model", "eval") for f in (ROOT / pkg).glob("*.py")
+                 if "def main(argv" in f.read_text(encoding="utf-8") and f.name != "cli.py")
 
 
 def slug(heading: str) -> str:
@@ -101,8 +102,7 @@ def command_flags() -> dict[str, set[str]]:
     """{"langtable eval": {"--policy", ...}, "python -m eval.run": {...}, ...}: each command's
     flags, read from its own --help."""
     modules = {f"langtable {name}": mod for name, (mod, _) in SUBCOMMANDS.items()}
-    modules |= {f"python -m {mod}": mod for mod, _ in SUBCOMMANDS.values()}
-    modules |= {f"python -m {mod}": mod for mod in MODULE_TOOLS}
+    modules |= {f"python -m {mod}": mod for mod in MODULES}
     out = {}
     for command, mod in modules.items():
         text = io.StringIO()
@@ -133,6 +133,10 @@ def unknown_flags(text: str, flags: dict[str, set[str]]) -> list[str]:
 @pytest.fixture(scope="module")
 def flags():
     return command_flags()
+
+
+def test_every_subcommand_has_a_module():
+    assert {mod for mod, _ in SUBCOMMANDS.values()} <= set(MODULES)
 
 
 def test_flag_checker_finds_a_wrong_flag(flags):
