@@ -1,6 +1,7 @@
 """The docs stay true to the repo: every relative link `[text](path#anchor)` in the README, docs/
 and the model cards names a file and, with an anchor, a heading of it (GitHub's slugs); every
-`langtable SUB --flag` and `python -m MODULE --flag` they quote is a flag that command has."""
+`langtable SUB --flag` and `python -m MODULE --flag` they quote is a flag that command has;
+every table's separator row has as many columns as its header."""
 
 from __future__ import annotations
 
@@ -151,3 +152,27 @@ def test_flag_checker_finds_a_wrong_flag(flags):
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
 def test_quoted_commands_use_real_flags(path, flags):
     assert unknown_flags(path.read_text(encoding="utf-8"), flags) == []
+
+
+def cells(row: str) -> int:
+    """Columns of a markdown table row: its unescaped pipes, less the outer two."""
+    return len(re.findall(r"(?<!\\)\|", re.sub(r"`[^`]*`", "", row))) - 1
+
+
+def misshapen_tables(path: Path) -> list[str]:
+    """'line N: header has H columns, separator S' for every table whose rows disagree."""
+    lines = prose_lines(path)
+    return [f"line {i + 1} of the prose: header has {cells(lines[i - 1])} columns, separator {cells(row)}"
+            for i, row in enumerate(lines)
+            if i and re.fullmatch(r"\|(\s*:?-+:?\s*\|)+", row.strip()) and cells(row) != cells(lines[i - 1])]
+
+
+def test_table_checker_finds_a_wrong_separator(tmp_path):
+    doc = tmp_path / "t.md"
+    doc.write_text("| a | `b | c` |\n|---|---|\n\n| a | b |\n|---|---|---|\n")
+    assert misshapen_tables(doc) == ["line 5 of the prose: header has 2 columns, separator 3"]
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_tables_are_well_formed(path):
+    assert misshapen_tables(path) == []
