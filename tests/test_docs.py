@@ -6,6 +6,7 @@ every table's separator row has as many columns as its header."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib
 import io
 import re
@@ -46,7 +47,8 @@ def prose_lines(path: Path) -> list[str]:
     return out
 
 
-def anchors(path: Path) -> set[str]:
+@functools.cache  # a file is the target of many links
+def anchors(path: Path) -> frozenset[str]:
     """Every heading's anchor in a markdown file; repeats get -1, -2, ... as on GitHub."""
     seen: dict[str, int] = {}
     for line in prose_lines(path):
@@ -57,7 +59,7 @@ def anchors(path: Path) -> set[str]:
             seen[base] = n + 1
             if n:
                 seen[f"{base}-{n}"] = 1
-    return set(seen)
+    return frozenset(seen)
 
 
 def _shown(path: Path) -> str:
@@ -126,8 +128,11 @@ def unknown_flags(text: str, flags: dict[str, set[str]]) -> list[str]:
                 if quoted and command != "langtable --help":  # prose may say "langtable is ..."
                     bad.append(f"{command}: no such subcommand")
                 continue
+            known = flags.get(command)
+            if known is None:  # `python -m` of a module that is not ours (json.tool, pip)
+                continue
             rest = re.split(r"`|&&|\||;|langtable |python -m ", line[m.end():])[0]
-            bad += [f"{command} {f}" for f in FLAG.findall(rest) if f not in flags.get(command, {f})]
+            bad += [f"{command} {f}" for f in FLAG.findall(rest) if f not in known]
     return bad
 
 
@@ -160,7 +165,8 @@ def cells(row: str) -> int:
 
 
 def misshapen_tables(path: Path) -> list[str]:
-    """'line N: header has H columns, separator S' for every table whose rows disagree."""
+    """'line N of the prose: header has H columns, separator S' for every table whose separator
+    disagrees with its header (N counts prose_lines, code blocks left out)."""
     lines = prose_lines(path)
     return [f"line {i + 1} of the prose: header has {cells(lines[i - 1])} columns, separator {cells(row)}"
             for i, row in enumerate(lines)
