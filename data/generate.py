@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import multiprocessing as mp
 import os
 import queue
@@ -42,7 +43,7 @@ import numpy as np
 import langtable
 from data import store
 from langtable import codec, provenance, tasks
-from langtable.env import positions
+from langtable.env import EnvConfig, positions
 from langtable.oracle import Oracle
 from langtable.progress import progress_bar
 
@@ -69,6 +70,10 @@ class GenConfig:
     label_with: str | None = None  # a state-BC teacher that labels relabel rollouts (None: the oracle)
 
     def __post_init__(self):
+        if not (math.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"noise (--noise) must be a finite std in metres >= 0, got {self.noise}")
+        for family in self.tasks:  # a setting the env refuses fails here, before any file is written
+            EnvConfig(**self.env_kwargs(family))
         if self.label_with and not self.relabel_with:
             raise ValueError("label_with needs relabel_with (it labels a policy's rollouts)")
         if not 0.0 <= self.relabel_beta <= 1.0:

@@ -30,7 +30,7 @@ Every prompt and answer comes from data/prompts.py (its table documents them); p
 Split: an episode belongs to "val" when a hash of its index is 0 mod VAL_EVERY (5%), so the split
 does not depend on shard size or on which shards exist.
 
-Why a rotating pool: frame decoding is the cost (ANCHORS: LeRobot's loaders were bound by video
+Why a rotating pool: frame decoding is the cost (LeRobot's users report loaders bound by video
 decoding). The stream visits the split's shards in a seeded order per epoch, `pool_shards` at a
 time: the group's frames are decoded once into one uint8 array (a background thread decodes the
 next group meanwhile), then `reuse` x (frames in the group) examples are drawn from it at random

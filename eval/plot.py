@@ -89,7 +89,8 @@ def comparison_table(results: list[dict], labels: list[str]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="langtable plot", description=__doc__)
     p.add_argument("dirs", nargs="+", help="eval output directories (or results.json files)")
-    p.add_argument("--out", type=Path, default=Path("success.png"), help="PNG to write")
+    p.add_argument("--out", type=Path, default=Path("success.png"),
+                   help="PNG to write (default: success.png in the current directory)")
     p.add_argument("--labels", default=None, help="comma-separated bar labels, one per DIR")
     p.add_argument("--title", default="Language-Table success per family")
     args = p.parse_args(argv)

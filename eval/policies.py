@@ -126,8 +126,9 @@ def check_checkpoint(path: str | Path) -> Path:
 def load_checkpoint_policy(path: str | Path, **kw) -> Policy:
     """model.policy.load_policy(path), with a missing or unreadable checkpoint as a ValueError."""
     p = check_checkpoint(path)
+    # lazily: jax is only needed for checkpoints
     from model import state_bc
-    from model.policy import load_policy  # lazily: jax is only needed for checkpoints
+    from model.policy import PolicyOptionError, load_policy
 
     if state_bc.is_state_bc(p):  # the privileged-state baseline (model/state_bc.py)
         if kw:
@@ -136,6 +137,8 @@ def load_checkpoint_policy(path: str | Path, **kw) -> Policy:
 
     try:
         policy = load_policy(str(p), **kw)
+    except PolicyOptionError as e:  # the checkpoint is readable; the option does not fit it
+        raise ValueError(f"{str(p)!r} cannot take this option: {e}") from e
     except Exception as e:  # any failure to read it means it is not a checkpoint we can use
         if kw.get("ensemble"):  # the problem may be any member's: the message names which
             raise ValueError(f"--ensemble of {str(p)!r} and {kw['ensemble']}: {type(e).__name__}: {e}") from e

@@ -3,7 +3,7 @@ r"""`langtable eval`: the closed-loop benchmark, with error bars, videos and res
     langtable eval --policy oracle --tasks all --blocks block8 --episodes 50 --seeds 3 \
         --split seen --out runs/eval/oracle_seen --video 4
 
-Protocol (ANCHORS.md): each family x `episodes` episodes, 8 blocks, at most 200 steps, success as
+Protocol (Language-Table's sim benchmark, as RT-2 reports it): each family x `episodes` episodes, 8 blocks, at most 200 steps, success as
 the env reports it, repeated over `seeds` seed repeats. An episode's scene comes from its env
 seed, a hash of (family, seed repeat, episode index) alone, so all policies meet the same scenes.
 
@@ -294,6 +294,10 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
         raise ValueError(f"--pick, --stick and --ensemble apply to checkpoint policies, not {args.policy!r}")
     if not (math.isfinite(args.stick) and args.stick >= 0):
         raise ValueError(f"--stick must be finite and >= 0, got {args.stick}")
+    if not (math.isfinite(args.oracle_noise) and args.oracle_noise >= 0):
+        raise ValueError(f"--oracle-noise must be a finite std in metres >= 0, got {args.oracle_noise}")
+    if args.oracle_noise and args.policy != "oracle":
+        raise ValueError(f"--oracle-noise applies to --policy oracle, not {args.policy!r}")
     return families, split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)
 
 

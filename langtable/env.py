@@ -87,6 +87,13 @@ class EnvConfig:
         for name in ("instruction_split", "block_split"):
             if getattr(self, name) not in ("train", "test"):
                 raise ValueError(f"{name} must be 'train' or 'test', got {getattr(self, name)!r}")
+        if self.blocks == "block1" and not self.odd_objects:
+            two = tasks.TWO_OBJECT_FAMILIES if self.task == "all" else {self.task} & set(tasks.TWO_OBJECT_FAMILIES)
+            if two:
+                one = [f for f in tasks.FAMILIES if f not in tasks.TWO_OBJECT_FAMILIES]
+                raise ValueError(f"blocks='block1' puts one block on the table, but task={self.task!r} "
+                                 f"includes families that need two objects ({', '.join(sorted(two))}): "
+                                 f"use task {' or '.join(map(repr, one))} with block1, or another block mode")
 
 
 def positions(state: dict) -> dict[str, np.ndarray]:
@@ -120,9 +127,16 @@ def sample_layout(names: tuple[str, ...], rng: np.random.Generator) -> tuple[np.
 
 
 def _check_action(action) -> np.ndarray:
+    if isinstance(action, (str, bytes)):
+        raise ValueError(f"action {action!r} is text: env.step takes (dx, dy) in metres; decode a text "
+                         "action first with langtable.codec.decode")
     a = np.asarray(action)
     if a.shape != (2,):
         raise ValueError(f"action must have shape (2,) (dx, dy in metres), got shape {a.shape}")
+    if isinstance(action, np.ndarray) and np.issubdtype(a.dtype, np.integer):
+        # codec.parse / codec.to_bins return integer bins; read as metres they would be 5 cm steps
+        raise ValueError(f"action {a.tolist()} is an integer array ({a.dtype}), which looks like action "
+                         "bins: env.step takes float metres (langtable.codec.from_bins or decode converts)")
     if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
         raise ValueError(f"action must be numeric, got dtype {a.dtype}")
     a = a.astype(np.float64)
@@ -168,6 +182,8 @@ class LanguageTableEnv(gym.Env):
     # ------------------------------------------------------------------ episode
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        if options and (unknown := sorted(set(options) - {"state"})):
+            raise ValueError(f"unknown reset option(s) {unknown}: the only option is 'state' (from get_state())")
         if options and options.get("state") is not None:
             self._restore(options["state"])
         else:
@@ -280,6 +296,16 @@ class LanguageTableEnv(gym.Env):
         names = tuple(o["name"] for o in objs)
         if len(set(names)) != len(names):
             raise ValueError(f"state lists an object twice: {names}")
+        lo, hi = board.BOUNDS
+        # get_state never yields these: objects leaving the board are removed, targets are clipped
+        # to it and the effector trails its target by at most the observation box's margin
+        for what, xy, margin in [*((f"object {n!r}", nums[i, :2], 0.0) for i, n in enumerate(names)),
+                                 ("effector_target", vecs[2], 0.0), ("effector", vecs[0], EFFECTOR_MARGIN)]:
+            if np.any(xy < lo - margin) or np.any(xy > hi + margin):
+                raise ValueError(f"state puts the {what} at {xy.tolist()} m, off the board "
+                                 f"{lo.tolist()}..{hi.tolist()}" + (f" (+-{margin} m)" if margin else ""))
+        if not isinstance(state["step"], int) or state["step"] < 0:
+            raise ValueError(f"state step must be an integer >= 0, got {state['step']!r}")
         self._scene = physics.Scene(physics.SceneState(
             names, nums[:, :3], nums[:, 3:], vecs[0], vecs[1], vecs[2], fallen=list(state["fallen"])))
         self.task = tasks.Task.from_dict(state["task"])

@@ -2,7 +2,7 @@
 
 Every rule is a pure function of a `Task` and the on-table object positions
 `{name: np.ndarray (2,) metres}` (a name missing from the dict has fallen off: failure).
-Thresholds are Language-Table's (shared/ANCHORS.md):
+Thresholds are those of Language-Table's own reward functions:
 
 | family                      | goal (fixed at reset)                      | success                       |
 |-----------------------------|--------------------------------------------|-------------------------------|
@@ -46,6 +46,8 @@ from langtable import board, instructions, objects
 
 FAMILIES = ("block2block", "block2absolutelocation", "block2relativelocation",
             "block2blockrelativelocation", "separate")
+# families whose task names a second object (the reference block, or the neighbours to leave)
+TWO_OBJECT_FAMILIES = ("block2block", "block2blockrelativelocation", "separate")
 
 
 

@@ -35,12 +35,17 @@ PROMPT_LEN = 40  # fixed prompt padding: one compiled decoder for every instruct
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
 
 
+class PolicyOptionError(ValueError):
+    """An option that this checkpoint cannot take (an execute longer than its chunk, a true plan
+    for a model without plans): the checkpoint is fine, the option is not."""
+
+
 class VLAPolicy:
     def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, prompt_len: int = PROMPT_LEN,
                  true_plan: bool = False, pick: str = "argmax", stick: float = 0.0,
                  ensemble: tuple[str, ...] = ()):
         if true_plan and not cfg.plan:
-            raise ValueError("true_plan needs a checkpoint trained with a plan (VLAConfig.plan)")
+            raise PolicyOptionError("true_plan needs a checkpoint trained with a plan (VLAConfig.plan)")
         self.cfg, self.tok = cfg, tok
         # A diagnostic: the decoder is handed the scene's true plan (from the env state) and
         # writes only the action, so success measures the action given perfect perception.
@@ -141,5 +146,8 @@ def load_policy(path: str | Path, step: int | None = None, execute: int | None =
         raise ValueError("an ensemble loads each member at its latest step: give no step")
     params, cfg, tok = (ckpt_lib.ensemble([path, *ensemble]) if ensemble else ckpt_lib.load(path, step))
     if execute is not None:
-        cfg = cfg.replace(execute=int(execute))  # VLAConfig checks 1 <= execute <= chunk
+        try:
+            cfg = cfg.replace(execute=int(execute))  # VLAConfig checks 1 <= execute <= chunk
+        except ValueError as e:
+            raise PolicyOptionError(str(e)) from e
     return VLAPolicy(params, cfg, tok, true_plan=true_plan, pick=pick, stick=stick, ensemble=tuple(ensemble))

@@ -706,6 +706,12 @@ def main(argv: list[str] | None = None) -> int:
     except NonFiniteLoss as e:
         print(f"langtable train: {e}", file=sys.stderr)
         return 1
+    except (ValueError, store.CorruptShardError, ckpt_lib.CheckpointError) as e:
+        # bad input met once the run starts (a corrupt shard, a dataset without validation
+        # episodes, a resume with other settings): the message names it; the run folder, if
+        # this call made it, holds only its config and resumes once the input is fixed
+        print(f"langtable train: error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps({"step": res["step"], "val": res["val"]}, indent=1))
     return 0
 

@@ -167,3 +167,13 @@ def test_incomplete_dataset_warns_with_the_command(tmp_path):
     with pytest.warns(UserWarning, match=r"only 2 of 3 shards.*langtable generate --out"):
         loader = CotrainLoader(tmp_path, {"action": 1.0}, 4, seed=0, prefetch=False)
     assert loader.shards == [(0, 0), (0, 1)]
+
+
+def test_written_files_follow_the_umask_not_mkstemps_0600(tmp_path):
+    """A dataset on a shared machine is readable by whoever the umask lets read it."""
+    import stat
+
+    path = tmp_path / "f.json"
+    store.atomic_write(path, b"{}")
+    mask = store._umask()
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask

@@ -155,10 +155,18 @@ def test_odd_objects_are_usually_the_named_object():
     assert not any(objects.ALL_OBJECTS[n].odd for n in plain.positions())
 
 
-def test_a_family_that_cannot_be_posed_raises_clearly():
-    env = LanguageTableEnv(task="block2block", blocks="block1")
-    with pytest.raises(RuntimeError, match="block2block.*block1"):
-        env.reset(seed=0)
+@pytest.mark.parametrize("task", ["block2block", "separate", "all"])
+def test_a_family_that_needs_two_objects_is_refused_with_one_block(task):
+    with pytest.raises(ValueError, match="block1.*need two objects"):
+        LanguageTableEnv(task=task, blocks="block1")
+
+
+def test_one_block_poses_the_location_families_and_odd_objects_give_a_second():
+    for task in ("block2absolutelocation", "block2relativelocation"):
+        LanguageTableEnv(task=task, blocks="block1").reset(seed=0)
+    env = LanguageTableEnv(task="block2block", blocks="block1", odd_objects=True)
+    env.reset(seed=0)
+    assert env.task.target is not None
 
 
 def test_actions_are_added_to_the_target_clipped_and_float64_exact():
@@ -181,6 +189,7 @@ def test_actions_are_added_to_the_target_clipped_and_float64_exact():
 @pytest.mark.parametrize("bad,match", [
     ([np.nan, 0.0], "NaN or inf"), ([0.0, np.inf], "NaN or inf"), ([0.0, 0.0, 0.0], "shape"),
     ([[0.0, 0.0]], "shape"), (0.01, "shape"), (["a", "b"], "numeric"),
+    ("3 2", "is text.*codec.decode"), (codec.parse("3 2"), "integer array.*bins"),
 ])
 def test_bad_actions_raise_value_error_naming_the_problem(bad, match):
     env = LanguageTableEnv()
@@ -210,6 +219,15 @@ def test_bad_state_raises():
         env.reset(options={"state": {**s, "objects": [{**s["objects"][0], "name": "teapot"}]}})
     with pytest.raises(ValueError, match="non-finite"):
         env.reset(options={"state": {**s, "effector": [float("nan"), 0.0]}})
+    with pytest.raises(ValueError, match="effector_target at \\[5.0, 5.0\\] m, off the board"):
+        env.reset(options={"state": {**s, "effector_target": [5.0, 5.0]}})
+    with pytest.raises(ValueError, match="object .* off the board"):
+        env.reset(options={"state": {**s, "objects": [{**s["objects"][0], "x": -1.0}]}})
+    with pytest.raises(ValueError, match="step must be an integer >= 0"):
+        env.reset(options={"state": {**s, "step": -3}})
+    with pytest.raises(ValueError, match="unknown reset option.*'stat'"):
+        env.reset(options={"stat": s})  # a typo must not silently give a random scene
+    env.reset(options={"state": s})  # the state itself restores
 
 
 def test_rendering_colours_sizes_and_render_frame():

@@ -707,3 +707,17 @@ def test_moves_and_extrapolated_soup(run, tmp_path, tok, capsys):
         with pytest.raises(SystemExit):
             ckpt_lib.main([str(out), str(tmp_path / "bad"), *bad])
     assert not (tmp_path / "bad").exists()
+
+
+def test_train_cli_reports_a_dataset_without_validation_episodes_cleanly(tmp_path, capsys):
+    """Bad input met once the run starts is a one-line error with exit code 2, not a traceback."""
+    from test_data_store import make_dataset
+
+    from model.train import main
+
+    make_dataset(tmp_path / "ds", episodes=10, shard_size=10)  # 1 in 20 episodes is val: none here
+    code = main(["--data", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--config", "tiny",
+                 "--cpu-devices", "1", "--steps", "2", "--batch", "4"])
+    err = capsys.readouterr().err
+    assert code == 2 and "langtable train: error:" in err and "no 'val' episodes" in err
+    assert "Traceback" not in err
