@@ -21,13 +21,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("eval.run", "closed-loop evaluation with error bars and videos"),
     "offline": ("eval.offline", "held-out action agreement of a checkpoint; the copycat test"),
     "plot": ("eval.plot", "bar chart of several eval results"),
+    "compare": ("eval.compare", "paired test of two eval results on the same scenes"),
     "demo": ("eval.demo", "roll out the shipped policy: table, video and GIF"),
 }
 
 
 def _usage() -> str:
     lines = ["usage: langtable SUBCOMMAND [options]   (langtable SUBCOMMAND --help)", "", "subcommands:"]
-    lines += [f"  {name:<13} {desc}" for name, (_, desc) in SUBCOMMANDS.items()]
+    lines += [f"  {name:<13} {desc}  (python -m {module})" for name, (module, desc) in SUBCOMMANDS.items()]
     return "\n".join(lines)
 
 
