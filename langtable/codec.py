@@ -63,6 +63,8 @@ def parse(text: str, k: int = 1) -> np.ndarray:
     """
     if not isinstance(text, str):
         raise ValueError(f"action text must be a str, got {type(text).__name__}: {text!r}")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k (the actions in a chunk) must be an integer >= 1, got {k!r}")
     parts = text.split(" ")
     if len(parts) != 2 * k:
         raise ValueError(f"malformed action {text!r}: expected {2 * k} integers separated by single spaces")

@@ -43,6 +43,9 @@ def test_chunks():
     assert codec.parse(text, k=3).tolist() == bins.tolist()
     with pytest.raises(ValueError):
         codec.parse(text, k=2)
+    for k in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="k .* integer >= 1"):
+            codec.parse("1 2", k=k)
 
 
 def test_nan_and_bad_bins_rejected():
