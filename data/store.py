@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import functools
 import hashlib
 import io
 import json
@@ -145,12 +144,14 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-@functools.cache
-def _umask() -> int:
-    """The process umask (reading it means setting it; done once, before any writer thread)."""
+def _read_umask() -> int:
+    """The process umask (reading it means setting it, so it is read once, at import)."""
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+UMASK = _read_umask()
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -159,7 +160,7 @@ def atomic_write(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), 0o666 & ~_umask())  # mkstemp's 0600 would hide a dataset from the group
+            os.fchmod(f.fileno(), 0o666 & ~UMASK)  # mkstemp's 0600 would hide a dataset from the group
             f.write(data)
             f.flush()
             os.fsync(f.fileno())

@@ -17,7 +17,11 @@ Reported per family and overall:
 
 Episodes pair by (family, seed repeat, episode index) and must show the same starting scene
 (`scene_sha`); runs whose env settings differ (split, blocks, max steps, image size) are
-refused, since their scenes or their rules differ.
+refused, since their scenes, their rules or what the policies see differ. Episodes that only
+one eval holds are left out, and the command says how many. The mean row weighs families
+equally, as `langtable eval` does, while its McNemar p pools the episodes; the two agree when
+every family has as many paired episodes, as two complete evals of the same families do, and
+the command warns when they do not.
 """
 
 from __future__ import annotations
@@ -48,9 +52,18 @@ def mcnemar_exact(a_only: int, b_only: int) -> float:
     return float(min(Fraction(1), 2 * tail))
 
 
-def _episodes(res: dict, seeds: set[int] | None) -> dict[tuple[str, int, int], dict]:
-    return {(e["family"], int(e["seed"]), int(e["episode"])): e for e in res["episodes"]
-            if seeds is None or int(e["seed"]) in seeds}
+def _episodes(res: dict, seeds: set[int] | None, name: str) -> dict[tuple[str, int, int], dict]:
+    out = {}
+    for e in res["episodes"]:
+        key = (e["family"], int(e["seed"]), int(e["episode"]))
+        if seeds is not None and key[1] not in seeds:
+            continue
+        if key in out:
+            raise ValueError(f"eval {name} holds episode {key} twice")
+        if not e.get("scene_sha"):
+            raise ValueError(f"eval {name}: episode {key} has no scene_sha, so its scene cannot be checked")
+        out[key] = e
+    return out
 
 
 def _env(res: dict) -> dict:
@@ -62,12 +75,15 @@ def pair_episodes(res_a: dict, res_b: dict, seeds: set[int] | None = None) -> di
     """{family: (n, 2) bool array of (A succeeded, B succeeded)} over the episodes both results
     hold, families in A's order, rows sorted by (seed, episode). ValueError if the runs' env
     settings differ, if a paired episode starts from another scene, or if none pair."""
+    for name, res in (("A", res_a), ("B", res_b)):
+        if not isinstance(res.get("env"), dict) or not isinstance(res.get("episodes"), list):
+            raise ValueError(f"eval {name} is not a complete `langtable eval` result (no env or episodes)")
     env_a, env_b = _env(res_a), _env(res_b)
     if env_a != env_b:
         diff = sorted(k for k in env_a.keys() | env_b.keys() if env_a.get(k) != env_b.get(k))
         raise ValueError("the two evals ran different env settings, so their scenes or rules differ: "
                          + ", ".join(f"{k} {env_a.get(k)!r} vs {env_b.get(k)!r}" for k in diff))
-    eps_a, eps_b = _episodes(res_a, seeds), _episodes(res_b, seeds)
+    eps_a, eps_b = _episodes(res_a, seeds, "A"), _episodes(res_b, seeds, "B")
     common = sorted(eps_a.keys() & eps_b.keys(), key=lambda k: (k[1], k[2]))
     if not common:
         raise ValueError("the two evals share no episode (family, seed, episode)"
@@ -98,6 +114,9 @@ def compare(res_a: dict, res_b: dict, seeds: set[int] | None = None) -> dict:
     a_/b_rate, diff (B - A as a fraction), ci95 (bootstrap, fractions), a_only, b_only and
     p_mcnemar. The overall rates and diff are means over families, weighing them equally."""
     pairs = pair_episodes(res_a, res_b, seeds)
+    paired = sum(len(p) for p in pairs.values())
+    unpaired = {"a": sum(1 for e in res_a["episodes"] if seeds is None or int(e["seed"]) in seeds) - paired,
+                "b": sum(1 for e in res_b["episodes"] if seeds is None or int(e["seed"]) in seeds) - paired}
     rng = np.random.default_rng(BOOTSTRAP_SEED)
     fams, boot = {}, []
     for f, p in pairs.items():
@@ -113,7 +132,8 @@ def compare(res_a: dict, res_b: dict, seeds: set[int] | None = None) -> dict:
         overall[key] = float(np.mean([fams[f][key] for f in fams]))
     mean_draws = np.mean(boot, axis=0)
     overall["ci95"] = [float(np.quantile(mean_draws, 0.025)), float(np.quantile(mean_draws, 0.975))]
-    return {"families": fams, "overall": overall}
+    equal = len({len(p) for p in pairs.values()}) == 1
+    return {"families": fams, "overall": overall, "unpaired": unpaired, "equal_families": equal}
 
 
 def markdown_table(result: dict, label_a: str, label_b: str) -> str:
@@ -138,8 +158,8 @@ def _parse_seeds(text: str) -> set[int]:
     for part in text.split(","):
         part = part.strip()
         lo, sep, hi = part.partition("-")
-        if not lo.isdigit() or (sep and not hi.isdigit()):
-            raise ValueError(f"--seeds {text!r}: expected numbers or ranges such as '6-8' or '0,2'")
+        if not lo.isdigit() or (sep and not hi.isdigit()) or (sep and int(hi) < int(lo)):
+            raise ValueError(f"--seeds {text!r}: expected numbers or rising ranges such as '6-8' or '0,2'")
         out.update(range(int(lo), int(hi) + 1) if sep else {int(lo)})
     return out
 
@@ -166,7 +186,14 @@ def main(argv: list[str] | None = None) -> int:
     o = result["overall"]
     print(f"\n{o['a_only'] + o['b_only']} of {o['episodes']} paired episodes are discordant; "
           f"B - A = {100 * o['diff']:+.1f} points, McNemar p = {o['p_mcnemar']:.3g}")
+    if any(result["unpaired"].values()):
+        print(f"left out, held by one eval only: {result['unpaired']['a']} episodes of A, "
+              f"{result['unpaired']['b']} of B")
+    if not result["equal_families"]:
+        print("warning: the families have unequal paired episodes, so the mean row's difference "
+              "(families weigh equally) and its McNemar p (episodes pooled) may disagree")
     if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"a": str(args.a), "b": str(args.b), "labels": labels,
                                          "seeds": sorted(seeds) if seeds else None, **result}, indent=1) + "\n")
         print(f"wrote {args.json}")

@@ -298,7 +298,10 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
         raise ValueError(f"--oracle-noise must be a finite std in metres >= 0, got {args.oracle_noise}")
     if args.oracle_noise and args.policy != "oracle":
         raise ValueError(f"--oracle-noise applies to --policy oracle, not {args.policy!r}")
-    return families, split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)
+    env_cfg = split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)
+    for family in families:  # a family the env cannot pose with these blocks fails before any work
+        replace(env_cfg, task=family)
+    return families, env_cfg
 
 
 def policy_kwargs(args: argparse.Namespace) -> dict:

@@ -41,6 +41,7 @@ physics.py for why that holds in pymunk).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass
 
 import gymnasium as gym
@@ -87,13 +88,22 @@ class EnvConfig:
         for name in ("instruction_split", "block_split"):
             if getattr(self, name) not in ("train", "test"):
                 raise ValueError(f"{name} must be 'train' or 'test', got {getattr(self, name)!r}")
-        if self.blocks == "block1" and not self.odd_objects:
-            two = tasks.TWO_OBJECT_FAMILIES if self.task == "all" else {self.task} & set(tasks.TWO_OBJECT_FAMILIES)
-            if two:
-                one = [f for f in tasks.FAMILIES if f not in tasks.TWO_OBJECT_FAMILIES]
-                raise ValueError(f"blocks='block1' puts one block on the table, but task={self.task!r} "
-                                 f"includes families that need two objects ({', '.join(sorted(two))}): "
-                                 f"use task {' or '.join(map(repr, one))} with block1, or another block mode")
+        if self.task in tasks.TWO_OBJECT_FAMILIES:
+            self.require_poseable()
+
+    def require_poseable(self) -> None:
+        """ValueError if some family this config can draw needs two objects and only one block is
+        on the table (block1 without odd objects). EnvConfig checks a named family itself; an env
+        built with task="all" checks here (a config with "all" may be a template of one-block
+        families, as an evaluation's is)."""
+        if self.blocks != "block1" or self.odd_objects:
+            return
+        two = tasks.TWO_OBJECT_FAMILIES if self.task == "all" else {self.task} & set(tasks.TWO_OBJECT_FAMILIES)
+        if two:
+            one = [f for f in tasks.FAMILIES if f not in tasks.TWO_OBJECT_FAMILIES]
+            raise ValueError(f"blocks='block1' puts one block on the table, but task={self.task!r} "
+                             f"includes families that need two objects ({', '.join(sorted(two))}): "
+                             f"use task {' or '.join(map(repr, one))} with block1, or another block mode")
 
 
 def positions(state: dict) -> dict[str, np.ndarray]:
@@ -133,7 +143,7 @@ def _check_action(action) -> np.ndarray:
     a = np.asarray(action)
     if a.shape != (2,):
         raise ValueError(f"action must have shape (2,) (dx, dy in metres), got shape {a.shape}")
-    if isinstance(action, np.ndarray) and np.issubdtype(a.dtype, np.integer):
+    if np.issubdtype(getattr(action, "dtype", np.float64), np.integer):
         # codec.parse / codec.to_bins return integer bins; read as metres they would be 5 cm steps
         raise ValueError(f"action {a.tolist()} is an integer array ({a.dtype}), which looks like action "
                          "bins: env.step takes float metres (langtable.codec.from_bins or decode converts)")
@@ -159,6 +169,7 @@ class LanguageTableEnv(gym.Env):
                              f"{self.metadata['render_modes']} or None")
         self.config = EnvConfig(task, blocks, tuple(obs_size), int(max_steps), bool(odd_objects),
                                 instruction_split, block_split)
+        self.config.require_poseable()
         self.render_mode = render_mode
         # get_state's "config", built once (asdict is slow); get_state swaps its obs_size tuple for a list
         self._config_dict = {**asdict(self.config), "dt": physics.DT, "substeps": physics.SUBSTEPS}
@@ -304,7 +315,7 @@ class LanguageTableEnv(gym.Env):
             if np.any(xy < lo - margin) or np.any(xy > hi + margin):
                 raise ValueError(f"state puts the {what} at {xy.tolist()} m, off the board "
                                  f"{lo.tolist()}..{hi.tolist()}" + (f" (+-{margin} m)" if margin else ""))
-        if not isinstance(state["step"], int) or state["step"] < 0:
+        if isinstance(state["step"], bool) or not isinstance(state["step"], numbers.Integral) or state["step"] < 0:
             raise ValueError(f"state step must be an integer >= 0, got {state['step']!r}")
         self._scene = physics.Scene(physics.SceneState(
             names, nums[:, :3], nums[:, 3:], vecs[0], vecs[1], vecs[2], fallen=list(state["fallen"])))

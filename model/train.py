@@ -53,6 +53,7 @@ import math
 import os
 import sys
 import time
+import traceback
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -708,9 +709,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except (ValueError, store.CorruptShardError, ckpt_lib.CheckpointError) as e:
         # bad input met once the run starts (a corrupt shard, a dataset without validation
-        # episodes, a resume with other settings): the message names it; the run folder, if
-        # this call made it, holds only its config and resumes once the input is fixed
-        print(f"langtable train: error: {e}", file=sys.stderr)
+        # episodes, a resume with other settings): one line naming it, and where it was raised
+        # in case it is a bug instead; the run folder keeps its last checkpoint and resumes
+        # once the input is fixed
+        where = traceback.extract_tb(e.__traceback__)[-1]
+        print(f"langtable train: error: {e} ({type(e).__name__} at {Path(where.filename).name}:{where.lineno})",
+              file=sys.stderr)
         return 2
     print(json.dumps({"step": res["step"], "val": res["val"]}, indent=1))
     return 0

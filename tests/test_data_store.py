@@ -175,5 +175,5 @@ def test_written_files_follow_the_umask_not_mkstemps_0600(tmp_path):
 
     path = tmp_path / "f.json"
     store.atomic_write(path, b"{}")
-    mask = store._umask()
+    mask = store.UMASK
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask

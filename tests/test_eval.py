@@ -293,3 +293,16 @@ def test_true_plan_flag_reaches_the_checkpoint_policy():
     args = run.build_parser().parse_args(["--policy", "ckpt", "--out", "x", "--true-plan", "--execute", "1"])
     assert run.policy_kwargs(args) == {"execute": 1, "true_plan": True}
     assert "true_plan" not in run.policy_kwargs(run.build_parser().parse_args(["--policy", "ckpt", "--out", "x"]))
+
+
+def test_one_block_evals_run_the_one_block_families_and_refuse_the_others(tmp_path, capsys):
+    """The eval's env template has task "all"; only the families asked for must be poseable."""
+    out = tmp_path / "one"
+    assert run.main(["--policy", "oracle", "--tasks", "block2absolutelocation", "--blocks", "block1",
+                     "--episodes", "1", "--seeds", "1", "--max-steps", "20", "--out", str(out),
+                     "--no-progress"]) == 0
+    with pytest.raises(SystemExit):
+        run.main(["--policy", "oracle", "--tasks", "all", "--blocks", "block1", "--episodes", "1",
+                  "--out", str(tmp_path / "all"), "--no-progress"])
+    assert "need two objects (block2block)" in capsys.readouterr().err
+    assert not (tmp_path / "all").exists()

@@ -64,8 +64,9 @@ def test_seed_filter_keeps_only_those_repeats():
     assert compare.compare(a, b, seeds={0})["overall"]["b_only"] == 0
     assert compare.compare(a, b, seeds={1})["overall"]["b_only"] == 2
     assert compare._parse_seeds("6-8,10") == {6, 7, 8, 10}
-    with pytest.raises(ValueError, match="--seeds"):
-        compare._parse_seeds("6..8")
+    for bad in ("6..8", "8-6", "x"):
+        with pytest.raises(ValueError, match="--seeds"):
+            compare._parse_seeds(bad)
 
 
 def test_refusals_name_the_problem():
@@ -80,7 +81,28 @@ def test_refusals_name_the_problem():
         compare.compare(a, a, seeds={5})
     # the families run may differ: only the ones in both are compared
     both = compare.compare(_result({"x": [True], "y": [False]}), _result({"y": [True]}))
-    assert list(both["families"]) == ["y"]
+    assert list(both["families"]) == ["y"] and both["unpaired"] == {"a": 1, "b": 0}
+    no_sha = _result({"x": [True, False]})
+    no_sha["episodes"][1]["scene_sha"] = None
+    with pytest.raises(ValueError, match="no scene_sha"):
+        compare.compare(no_sha, a)
+    twice = _result({"x": [True, False]})
+    twice["episodes"].append(dict(twice["episodes"][0]))
+    with pytest.raises(ValueError, match="twice"):
+        compare.compare(a, twice)
+    with pytest.raises(ValueError, match="not a complete"):
+        compare.compare(a, {"env": ENV})
+
+
+def test_unequal_families_are_flagged():
+    """The mean row weighs families equally while McNemar pools episodes: flagged when they can disagree."""
+    a = _result({"x": [False] * 10, "y": [True] * 100})
+    b = _result({"x": [True] * 10, "y": [True] * 80 + [False] * 20})
+    r = compare.compare(a, b)
+    assert not r["equal_families"]
+    assert r["overall"]["diff"] > 0 and r["overall"]["a_only"] > r["overall"]["b_only"]
+    assert compare.compare(a, a)["equal_families"] is False
+    assert compare.compare(b, b, seeds={0})["unpaired"] == {"a": 0, "b": 0}
 
 
 def test_command_on_two_real_evals(tmp_path, capsys):
