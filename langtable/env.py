@@ -9,8 +9,9 @@ commanded target, metres; "instruction" str.
 Action: Box(-0.05, 0.05, (2,), float32), metres: a delta added to the previous *target*
 (Language-Table semantics), then the target is clipped to the board. Each axis is first clipped
 to [-codec.ACTION_MAX, codec.ACTION_MAX]. float64 actions are used as given (no float32 cast),
-so `codec.decode(text)` replays bit for bit. A NaN/inf entry, a wrong shape or a non-numeric
-action raises ValueError naming the problem.
+so `codec.decode(text)` replays bit for bit. A NaN/inf entry, a wrong shape, a non-numeric
+action, a text action or an array of integer dtype (action bins, `codec.parse`'s output, read
+as metres would be 5 cm steps) raises ValueError naming the problem.
 
 Episode: terminated on success (Language-Table's rule for the family, tasks.is_success) or when
 the named (or the reference) object has fallen off, a failure (info["success"] False); reward
@@ -35,7 +36,9 @@ episodes test unseen object dynamics while some keep a block as the named object
 
 State: `env.unwrapped.get_state()` is a JSON-serialisable dict (docs/INTERFACES.md) and
 `env.reset(options={"state": s})` restores it exactly: further steps are bit-identical (see
-physics.py for why that holds in pymunk).
+physics.py for why that holds in pymunk). "state" is the only reset option; another key, a
+state with objects or a target off the board, or a negative step is a ValueError. blocks="block1"
+(one block, no odd objects) refuses the families that need a second object.
 """
 
 from __future__ import annotations
