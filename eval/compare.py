@@ -71,10 +71,12 @@ def _env(res: dict) -> dict:
     return {k: v for k, v in res["env"].items() if k != "task"}
 
 
-def pair_episodes(res_a: dict, res_b: dict, seeds: set[int] | None = None) -> dict[str, np.ndarray]:
-    """{family: (n, 2) bool array of (A succeeded, B succeeded)} over the episodes both results
-    hold, families in A's order, rows sorted by (seed, episode). ValueError if the runs' env
-    settings differ, if a paired episode starts from another scene, or if none pair."""
+def pair_episodes(res_a: dict, res_b: dict,
+                  seeds: set[int] | None = None) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    """({family: (n, 2) bool array of (A succeeded, B succeeded)}, {"a": k, "b": m}): the pairs
+    over the episodes both results hold (families in A's order, rows sorted by seed and
+    episode), and how many episodes of each result found no partner. ValueError if the runs'
+    env settings differ, if a paired episode starts from another scene, or if none pair."""
     for name, res in (("A", res_a), ("B", res_b)):
         if not isinstance(res.get("env"), dict) or not isinstance(res.get("episodes"), list):
             raise ValueError(f"eval {name} is not a complete `langtable eval` result (no env or episodes)")
@@ -89,13 +91,14 @@ def pair_episodes(res_a: dict, res_b: dict, seeds: set[int] | None = None) -> di
         raise ValueError("the two evals share no episode (family, seed, episode)"
                          + (f" among seeds {sorted(seeds)}" if seeds is not None else ""))
     for key in common:
-        sha_a, sha_b = eps_a[key].get("scene_sha"), eps_b[key].get("scene_sha")
+        sha_a, sha_b = eps_a[key]["scene_sha"], eps_b[key]["scene_sha"]
         if sha_a != sha_b:
             raise ValueError(f"episode {key} starts from different scenes in the two evals "
                              f"(scene_sha {sha_a} vs {sha_b}): they are not the same benchmark")
     families = list(dict.fromkeys(k[0] for k in eps_a if k in eps_b))
-    return {f: np.array([[bool(eps_a[k]["success"]), bool(eps_b[k]["success"])] for k in common if k[0] == f])
-            for f in families}
+    pairs = {f: np.array([[bool(eps_a[k]["success"]), bool(eps_b[k]["success"])] for k in common if k[0] == f])
+             for f in families}
+    return pairs, {"a": len(eps_a) - len(common), "b": len(eps_b) - len(common)}
 
 
 def _row(pairs: np.ndarray) -> dict:
@@ -113,10 +116,7 @@ def compare(res_a: dict, res_b: dict, seeds: set[int] | None = None) -> dict:
     {"families": {family: row}, "overall": row}. A row holds episodes, a_/b_successes,
     a_/b_rate, diff (B - A as a fraction), ci95 (bootstrap, fractions), a_only, b_only and
     p_mcnemar. The overall rates and diff are means over families, weighing them equally."""
-    pairs = pair_episodes(res_a, res_b, seeds)
-    paired = sum(len(p) for p in pairs.values())
-    unpaired = {"a": sum(1 for e in res_a["episodes"] if seeds is None or int(e["seed"]) in seeds) - paired,
-                "b": sum(1 for e in res_b["episodes"] if seeds is None or int(e["seed"]) in seeds) - paired}
+    pairs, unpaired = pair_episodes(res_a, res_b, seeds)
     rng = np.random.default_rng(BOOTSTRAP_SEED)
     fams, boot = {}, []
     for f, p in pairs.items():

@@ -3,9 +3,10 @@ r"""`langtable eval`: the closed-loop benchmark, with error bars, videos and res
     langtable eval --policy oracle --tasks all --blocks block8 --episodes 50 --seeds 3 \
         --split seen --out runs/eval/oracle_seen --video 4
 
-Protocol (Language-Table's sim benchmark, as RT-2 reports it): each family x `episodes` episodes, 8 blocks, at most 200 steps, success as
-the env reports it, repeated over `seeds` seed repeats. An episode's scene comes from its env
-seed, a hash of (family, seed repeat, episode index) alone, so all policies meet the same scenes.
+Protocol (Language-Table's sim benchmark, as RT-2 reports it): each family x `episodes`
+episodes, 8 blocks, at most 200 steps, success as the env reports it, repeated over `seeds`
+seed repeats. An episode's scene comes from its env seed, a hash of (family, seed repeat,
+episode index) alone, so all policies meet the same scenes.
 
 Output directory:
     run.json        the run's config (a --resume must match it)
