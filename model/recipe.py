@@ -1,0 +1,332 @@
+"""The shipped policy's last stage as one resumable command: the model card's steps 0-4.
+
+    python -m model.recipe --out runs/recipe             # about 1.5 h on the 2-core CPU
+    python -m model.recipe --out runs/recipe --dry-run   # print the commands; run nothing
+
+Each step is a documented command (`langtable generate`, `langtable train`, `python -m
+model.checkpoint`, ...) run as a subprocess, so the recipe is exactly what the model card lists
+and every step can also be run by hand:
+
+0. the default dataset (20,000 oracle episodes);
+1. the weak policy: stage 11 plus 3,000 steps on that data alone, exported at step 3,000;
+2. its rollouts relabelled by the oracle (DAgger data, 8,000 episodes);
+3. the runs: from `--init` (stage 11) on both datasets, one per `--runs` entry SEED:STEPS,
+   `--parallel` at a time (the card: two data orders, each at 3,000 and at 12,000 steps);
+4. the soup: the mean of the runs' last (EMA) parameters, exported as float16 to
+   OUT/exp/policy (a single run is exported alone);
+5. with `--eval-seeds K > 0`, the README's seen-split evaluation of that policy.
+
+Killed and rerun with the same flags, it resumes: generation and training resume themselves,
+and an export whose manifest.json exists is kept.
+
+Scale (issue 6's GPU run): `--widen F` and `--layers L` first grow `--init` with
+`python -m model.widen` (the same function, F times wider, L blocks), and a run written
+SEED:auto trains for `--minutes` of wall-clock: a 60-step probe run measures its examples/s
+and the run gets that many steps. Generation workers run JAX on the CPU (JAX_PLATFORMS=cpu), so
+on a GPU machine they leave the accelerator to the training runs. The research log's
+"The GPU run, prepared" gives the device command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+WEIGHTS = "action=0.8,locate=0.1,position=0.1"
+WEAK_INIT = "model/checkpoints/stage11"  # the card's weak policy always starts here, unwidened
+PROBE_STEPS = 60
+
+
+@dataclass(frozen=True)
+class RecipeConfig:
+    """What the recipe runs. The defaults are the model card's (stage 13)."""
+
+    out: str = "runs/recipe"
+    init: str = "model/checkpoints/stage11"
+    episodes: int = 20000  # step 0
+    weak_steps: int = 3000  # step 1
+    dagger_episodes: int = 8000  # step 2
+    # the soup's order is the card's: float sums depend on it
+    runs: tuple[tuple[int, int | None], ...] = ((1, 12000), (2, 12000), (1, 3000), (2, 3000))
+    batch: int = 64
+    lr: float = 3e-4
+    warmup: int = 100
+    widen: int = 1  # width multiple of --init (1: as it is)
+    layers: int = 0  # text blocks after growing (0: as --init)
+    minutes: float = 0.0  # wall-clock per SEED:auto run
+    workers: int = 2  # generation and evaluation processes
+    parallel: int = 2  # step-3 runs at a time
+    cpu_devices: int = 1  # each run's --cpu-devices (the card: one threaded device per run)
+    eval_seeds: int = 0  # step 5 (0: skip)
+
+    def __post_init__(self):
+        if not self.runs:
+            raise ValueError("--runs: give at least one SEED:STEPS entry")
+        if any(steps is None for _, steps in self.runs) and self.minutes <= 0:
+            raise ValueError("a SEED:auto run needs --minutes > 0")
+        if len({r for r in self.runs}) != len(self.runs):
+            raise ValueError(f"--runs {self.runs}: an entry is repeated")
+        for name, v in (("episodes", self.episodes), ("weak_steps", self.weak_steps),
+                        ("dagger_episodes", self.dagger_episodes), ("batch", self.batch),
+                        ("widen", self.widen), ("workers", self.workers), ("parallel", self.parallel)):
+            if v < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+
+
+@dataclass(frozen=True)
+class Step:
+    """One command of the recipe; `done` is a file whose existence means it need not run."""
+
+    name: str
+    argv: tuple[str, ...]
+    done: str | None = None
+    env: tuple[tuple[str, str], ...] = ()
+
+
+def parse_runs(s: str) -> tuple[tuple[int, int | None], ...]:
+    """'1:3000,2:auto' -> ((1, 3000), (2, None))."""
+    out = []
+    for part in s.split(","):
+        seed, _, steps = part.partition(":")
+        try:
+            out.append((int(seed), None if steps == "auto" else int(steps)))
+        except ValueError:
+            raise ValueError(f"bad --runs entry {part!r}: expected SEED:STEPS or SEED:auto") from None
+        if out[-1][1] is not None and out[-1][1] < 1:
+            raise ValueError(f"bad --runs entry {part!r}: STEPS must be >= 1")
+    return tuple(out)
+
+
+def run_name(seed: int, steps: int | None) -> str:
+    return f"run_s{seed}_{'auto' if steps is None else steps}"
+
+
+def grown(cfg: RecipeConfig) -> bool:
+    return cfg.widen != 1 or cfg.layers > 0
+
+
+def model_sets(cfg: RecipeConfig) -> list[str]:
+    """--set flags that make `langtable train` build --init's model after growing it."""
+    if not grown(cfg):
+        return []
+    src = json.loads((Path(cfg.init) / "config.json").read_text())["model"]
+    width, heads = src["width"] * cfg.widen, src["heads"] * cfg.widen
+    return ["--set", f"width={width}", "--set", f"heads={heads}",
+            "--set", f"layers={cfg.layers or src['layers']}"]
+
+
+def num(x: float) -> str:
+    """A flag's number as the card writes it: 3e-4, not 0.0003."""
+    mant, exp = f"{x:e}".split("e")
+    if abs(int(exp)) < 3:
+        return f"{x:g}"
+    return f"{mant.rstrip('0').rstrip('.')}e{int(exp)}"
+
+
+def train_argv(cfg: RecipeConfig, out: str, seed: int, steps: int | str, init: str, data: str,
+               sets: list[str], keep: bool = True) -> list[str]:
+    return ["langtable", "train", "--config", "small", *sets, "--seed", str(seed), "--init-from", init,
+            "--data", data, "--out", out, "--weights", WEIGHTS, "--steps", str(steps),
+            "--batch", str(cfg.batch), "--warmup", str(cfg.warmup), "--lr", num(cfg.lr),
+            "--ckpt-every", "500", *(["--keep-every", "3000"] if keep else []),
+            "--eval-every", "3000", "--cpu-devices", str(cfg.cpu_devices), "--ema", "0.999"]
+
+
+def steps_before_runs(cfg: RecipeConfig) -> list[Step]:
+    """Steps 0-2 and the growing of --init: what every run needs."""
+    o = cfg.out
+    cpu = (("JAX_PLATFORMS", "cpu"),)
+    weak = ["langtable", "train", "--config", "small", "--seed", "1", "--init-from", WEAK_INIT,
+            "--data", f"{o}/data/default", "--out", f"{o}/train/weak", "--weights", WEIGHTS,
+            "--steps", str(cfg.weak_steps), "--batch", "64", "--warmup", "100", "--lr", "3e-4",
+            "--ckpt-every", "500", "--eval-every", "3000", "--cpu-devices", str(cfg.cpu_devices),
+            "--ema", "0.999"]
+    steps = [
+        Step("data", ("langtable", "generate", "--out", f"{o}/data/default", "--episodes", str(cfg.episodes),
+                      "--tasks", "all", "--blocks", "block8", "--workers", str(cfg.workers), "--seed", "0",
+                      "--keep-failed"), env=cpu),
+        Step("weak", tuple(weak)),
+        Step("weak-export", ("python", "-m", "model.checkpoint", f"{o}/train/weak", f"{o}/exp/weak",
+                             "--step", str(cfg.weak_steps)), done=f"{o}/exp/weak/manifest.json"),
+        Step("dagger", ("langtable", "generate", "--out", f"{o}/data/dagger", "--episodes",
+                        str(cfg.dagger_episodes), "--tasks", "all", "--blocks", "block8", "--workers",
+                        str(cfg.workers), "--seed", "111", "--relabel-with", f"{o}/exp/weak",
+                        "--max-steps", "200", "--shard-size", "50"), env=cpu),
+    ]
+    if grown(cfg):
+        steps.append(Step("grow", ("python", "-m", "model.widen", cfg.init, f"{o}/exp/init",
+                                   "--factor", str(cfg.widen),
+                                   *(["--layers", str(cfg.layers)] if cfg.layers else [])),
+                          done=f"{o}/exp/init/manifest.json"))
+    return steps
+
+
+def run_init(cfg: RecipeConfig) -> str:
+    return f"{cfg.out}/exp/init" if grown(cfg) else cfg.init
+
+
+def run_step(cfg: RecipeConfig, seed: int, steps: int | None, auto_steps: int | None = None) -> Step:
+    o, name = cfg.out, run_name(seed, steps)
+    n = steps if steps is not None else (auto_steps if auto_steps is not None else "AUTO")
+    argv = train_argv(cfg, f"{o}/train/{name}", seed, n, run_init(cfg),
+                      f"{o}/data/default,{o}/data/dagger", model_sets(cfg))
+    return Step(name, tuple(argv))
+
+
+def probe_step(cfg: RecipeConfig) -> Step:
+    argv = train_argv(cfg, f"{cfg.out}/train/probe", 0, PROBE_STEPS, run_init(cfg),
+                      f"{cfg.out}/data/default,{cfg.out}/data/dagger", model_sets(cfg), keep=False)
+    argv[argv.index("--ckpt-every") + 1] = str(PROBE_STEPS)
+    return Step("probe", (*argv, "--log-every", "10", "--eval-batches", "0"))
+
+
+def steps_after_runs(cfg: RecipeConfig) -> list[Step]:
+    o = cfg.out
+    runs = [f"{o}/train/{run_name(s, n)}" for s, n in cfg.runs]
+    soup = ["--soup", *runs[1:]] if len(runs) > 1 else []
+    steps = [Step("export", ("python", "-m", "model.checkpoint", runs[0], f"{o}/exp/policy", *soup),
+                  done=f"{o}/exp/policy/manifest.json")]
+    if cfg.eval_seeds:
+        steps.append(Step("eval", ("langtable", "eval", "--policy", f"{o}/exp/policy", "--tasks", "all",
+                                   "--blocks", "block8", "--episodes", "50", "--seeds", str(cfg.eval_seeds),
+                                   "--split", "seen", "--workers", str(cfg.workers), "--num-envs", "25",
+                                   "--resume", "--out", f"{o}/eval/policy")))
+    return steps
+
+
+def plan(cfg: RecipeConfig) -> list[Step]:
+    """Every command in order, SEED:auto runs with --steps AUTO (set by the probe when run)."""
+    needs_probe = any(n is None for _, n in cfg.runs)
+    return [*steps_before_runs(cfg), *([probe_step(cfg)] if needs_probe else []),
+            *(run_step(cfg, s, n) for s, n in cfg.runs), *steps_after_runs(cfg)]
+
+
+def shell_line(step: Step) -> str:
+    env = " ".join(f"{k}={v}" for k, v in step.env)
+    return (env + " " if env else "") + shlex.join(step.argv)
+
+
+def _popen(step: Step, log: Path) -> subprocess.Popen:
+    """Run a step's command with this interpreter (no PATH lookup), its output to `log`."""
+    head = {"langtable": [sys.executable, "-m", "langtable.cli"], "python": [sys.executable]}
+    argv = [*head[step.argv[0]], *step.argv[1:]]
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as f:
+        f.write(f"$ {shell_line(step)}\n")
+        f.flush()
+        return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, **dict(step.env)})
+
+
+def execute(steps: list[Step], logs: Path, parallel: int = 1) -> None:
+    """Run steps in order, up to `parallel` at a time (the next starts when one ends); a
+    failure stops the recipe with the step's name and its log's tail."""
+    queue, running = [], []
+    for s in steps:
+        if s.done and Path(s.done).exists():
+            print(f"recipe: {s.name}: done ({s.done} exists)", flush=True)
+        else:
+            queue.append(s)
+    while queue or running:
+        while queue and len(running) < parallel:
+            s = queue.pop(0)
+            print(f"recipe: {s.name}: {shell_line(s)}", flush=True)
+            running.append((s, _popen(s, logs / f"{s.name}.log"), time.perf_counter()))
+        for item in list(running):
+            s, p, t0 = item
+            if p.poll() is None:
+                continue
+            running.remove(item)
+            if p.returncode != 0:
+                for _, other, _ in running:  # a failed recipe leaves nothing running
+                    other.terminate()
+                    other.wait()
+                tail = (logs / f"{s.name}.log").read_text().splitlines()[-5:]
+                raise RuntimeError(f"step {s.name!r} failed (exit {p.returncode}); the end of "
+                                   f"{logs / (s.name + '.log')}:\n" + "\n".join(tail))
+            print(f"recipe: {s.name}: finished after {time.perf_counter() - t0:.1f} s", flush=True)
+        if running:
+            time.sleep(0.2)
+
+
+def probe_rate(run_dir: Path) -> float:
+    """Training examples/s of a probe run: the last logged rate (the first row holds compilation)."""
+    rows = [json.loads(r) for r in (run_dir / "metrics.jsonl").read_text().splitlines() if r.strip()]
+    rates = [r["examples_per_s"] for r in rows if r.get("split") == "train" and "examples_per_s" in r]
+    if len(rates) < 2:
+        raise RuntimeError(f"{run_dir}/metrics.jsonl: too few training rows to measure a rate")
+    return rates[-1]
+
+
+def auto_steps(cfg: RecipeConfig, rate: float) -> int:
+    """Steps of cfg.batch that fill cfg.minutes at `rate` examples/s (90%: evaluations, saves)."""
+    return max(1, int(0.9 * cfg.minutes * 60 * rate / cfg.batch))
+
+
+def run(cfg: RecipeConfig) -> dict:
+    logs = Path(cfg.out) / "logs"
+    execute(steps_before_runs(cfg), logs)
+    auto = None
+    if any(n is None for _, n in cfg.runs):
+        fixed = Path(cfg.out) / "train" / "auto_steps.json"
+        if fixed.exists():  # a resumed recipe keeps the step count its runs started with
+            auto = json.loads(fixed.read_text())["steps"]
+        else:
+            execute([probe_step(cfg)], logs)
+            rate = probe_rate(Path(cfg.out) / "train" / "probe")
+            auto = auto_steps(cfg, rate)
+            fixed.write_text(json.dumps({"steps": auto, "probe_examples_per_s": rate,
+                                         "minutes": cfg.minutes, "batch": cfg.batch}))
+        print(f"recipe: SEED:auto runs train {auto} steps of {cfg.batch}", flush=True)
+    execute([run_step(cfg, s, n, auto) for s, n in cfg.runs], logs, cfg.parallel)
+    execute(steps_after_runs(cfg), logs)
+    return {"policy": f"{cfg.out}/exp/policy", "auto_steps": auto}
+
+
+def main(argv: list[str] | None = None) -> int:
+    d = RecipeConfig()
+    ap = argparse.ArgumentParser(prog="python -m model.recipe", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=d.out, help="folder for the data, runs, exports and logs")
+    ap.add_argument("--init", default=d.init, help="what the runs start from (run or export folder)")
+    ap.add_argument("--episodes", type=int, default=d.episodes, help="oracle episodes (step 0)")
+    ap.add_argument("--weak-steps", type=int, default=d.weak_steps, help="the weak policy's steps (step 1)")
+    ap.add_argument("--dagger-episodes", type=int, default=d.dagger_episodes, help="relabelled rollouts (step 2)")
+    ap.add_argument("--runs", default="1:12000,2:12000,1:3000,2:3000",
+                    help="step 3's runs, SEED:STEPS (or SEED:auto with --minutes), comma separated")
+    ap.add_argument("--batch", type=int, default=d.batch)
+    ap.add_argument("--lr", type=float, default=d.lr)
+    ap.add_argument("--warmup", type=int, default=d.warmup)
+    ap.add_argument("--widen", type=int, default=d.widen, help="grow --init F times wider first (model.widen)")
+    ap.add_argument("--layers", type=int, default=d.layers, help="grow --init to L text blocks first")
+    ap.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock of each SEED:auto run")
+    ap.add_argument("--workers", type=int, default=d.workers, help="generation and eval processes")
+    ap.add_argument("--parallel", type=int, default=d.parallel, help="step-3 runs at a time")
+    ap.add_argument("--cpu-devices", type=int, default=d.cpu_devices, help="each run's --cpu-devices")
+    ap.add_argument("--eval-seeds", type=int, default=d.eval_seeds,
+                    help="evaluate the policy on the seen split, 50 episodes x this many seeds (0: skip)")
+    ap.add_argument("--dry-run", action="store_true", help="print the commands and run nothing")
+    args = ap.parse_args(argv)
+    try:
+        cfg = RecipeConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(RecipeConfig)
+                              if f.name != "runs"}, runs=parse_runs(args.runs))
+        if not (Path(cfg.init) / "config.json").exists():
+            raise ValueError(f"--init {cfg.init}: no config.json there (a run or export folder)")
+        if args.dry_run:
+            print("\n".join(shell_line(s) for s in plan(cfg)))
+            return 0
+        print(json.dumps(run(cfg)))
+    except (ValueError, RuntimeError) as e:
+        print(f"recipe: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

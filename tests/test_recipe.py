@@ -1,0 +1,138 @@
+"""model.recipe: the model card's commands, resumption, failures, the probe's step count."""
+
+import json
+import os
+import re
+from pathlib import Path
+
+import pytest
+
+from model import recipe
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def card_block() -> list[str]:
+    """The commands of the model card's recipe block (the first bash block), comments dropped
+    and continuation lines joined."""
+    text = (ROOT / "model/checkpoints/default/MODEL_CARD.md").read_text()
+    block = re.search(r"```bash\n(.*?)```", text, re.S).group(1)
+    joined = re.sub(r"\\\n\s*", "", block)
+    return [ln.strip() for ln in joined.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+
+
+def test_the_card_lists_the_recipes_commands():
+    """The card shows the recipe's one command and, under it, exactly what it runs."""
+    lines = card_block()
+    assert lines[0] == "python -m model.recipe --out runs/recipe"
+    want = [recipe.shell_line(s) for s in recipe.plan(recipe.RecipeConfig())]
+    assert lines[1:] == want
+
+
+def test_defaults_are_the_cards_recipe():
+    steps = recipe.plan(recipe.RecipeConfig())
+    names = [s.name for s in steps]
+    assert names == ["data", "weak", "weak-export", "dagger", "run_s1_12000", "run_s2_12000",
+                     "run_s1_3000", "run_s2_3000", "export"]
+    export = steps[-1].argv  # the shipped soup's order: long_s1, long_s2, ctl_s1, ctl_s2
+    assert export[:5] == ("python", "-m", "model.checkpoint", "runs/recipe/train/run_s1_12000",
+                          "runs/recipe/exp/policy")
+    assert export[5:] == ("--soup", "runs/recipe/train/run_s2_12000", "runs/recipe/train/run_s1_3000",
+                          "runs/recipe/train/run_s2_3000")
+    assert dict(steps[0].env) == {"JAX_PLATFORMS": "cpu"}  # generation leaves a GPU to training
+
+
+def test_growing_sets_the_model_and_starts_the_runs_from_the_grown_init():
+    cfg = recipe.RecipeConfig(widen=4, layers=6, runs=((1, None),), minutes=3, eval_seeds=2)
+    steps = {s.name: s for s in recipe.plan(cfg)}
+    assert steps["grow"].argv[-4:] == ("--factor", "4", "--layers", "6")
+    run = steps["run_s1_auto"].argv
+    assert run[run.index("--init-from") + 1] == "runs/recipe/exp/init"
+    sets = [run[i + 1] for i, a in enumerate(run) if a == "--set"]
+    assert sets == ["width=256", "heads=8", "layers=6"]  # stage 11: width 64, 2 heads
+    assert run[run.index("--steps") + 1] == "AUTO"
+    probe = steps["probe"].argv
+    assert probe[probe.index("--steps") + 1] == str(recipe.PROBE_STEPS)
+    assert "--keep-every" not in probe
+    assert list(steps)[-2:] == ["export", "eval"] and "--soup" not in steps["export"].argv
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(runs=((1, None),)), "needs --minutes"),
+    (dict(runs=((1, 3000), (1, 3000))), "repeated"),
+    (dict(runs=()), "at least one"),
+    (dict(batch=0), "--batch must be >= 1"),
+    (dict(widen=0), "--widen must be >= 1"),
+])
+def test_config_refuses_bad_settings(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        recipe.RecipeConfig(**kw)
+
+
+def test_parse_runs():
+    assert recipe.parse_runs("1:3000,2:auto") == ((1, 3000), (2, None))
+    for bad in ("1", "a:3000", "1:0", "1:lots"):
+        with pytest.raises(ValueError, match="bad --runs entry"):
+            recipe.parse_runs(bad)
+
+
+def test_num_writes_flags_as_the_card_does():
+    assert [recipe.num(x) for x in (3e-4, 1e-3, 0.01, 0.5, 2.5e-5)] == ["3e-4", "1e-3", "0.01", "0.5", "2.5e-5"]
+
+
+def test_execute_skips_done_steps_and_names_a_failure(tmp_path, capsys):
+    marker = tmp_path / "done.txt"
+    marker.write_text("x")
+    ran = tmp_path / "ran.txt"
+    steps = [recipe.Step("skipped", ("python", "-c", f"open({str(ran)!r}, 'w').write('no')"), done=str(marker)),
+             recipe.Step("ok", ("python", "-c", f"open({str(ran)!r}, 'a').write('yes')")),
+             recipe.Step("bad", ("python", "-c", "import sys; print('the reason'); sys.exit(3)"))]
+    with pytest.raises(RuntimeError, match=r"step 'bad' failed \(exit 3\)[\s\S]*the reason"):
+        recipe.execute(steps, tmp_path / "logs")
+    assert ran.read_text() == "yes"
+    pid = tmp_path / "pid.txt"
+    slow = recipe.Step("slow", ("python", "-c", f"import os, time; open({str(pid)!r}, 'w').write(str(os.getpid())); "
+                                "time.sleep(60)"))
+    late = recipe.Step("bad", ("python", "-c", f"import os, sys, time\nwhile not os.path.exists({str(pid)!r}): "
+                               "time.sleep(0.05)\nsys.exit(3)"))
+    with pytest.raises(RuntimeError, match="step 'bad' failed"):
+        recipe.execute([slow, late], tmp_path / "logs2", parallel=2)
+    with pytest.raises(ProcessLookupError):  # the failure's partner was stopped, not left running
+        os.kill(int(pid.read_text()), 0)
+    assert "skipped: done" in capsys.readouterr().out
+    assert (tmp_path / "logs/ok.log").read_text().startswith("$ python -c")
+
+
+def test_probe_rate_and_auto_steps(tmp_path):
+    rows = [{"step": 10, "split": "train", "task": "action", "examples_per_s": 50.0},
+            {"step": 20, "split": "train", "task": "action", "examples_per_s": 900.0},
+            {"step": 20, "split": "val", "task": "action", "loss": 1.0}]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert recipe.probe_rate(tmp_path) == 900.0  # the first row holds compilation
+    cfg = recipe.RecipeConfig(runs=((1, None),), minutes=2, batch=100)
+    assert recipe.auto_steps(cfg, 900.0) == int(0.9 * 120 * 900 / 100)
+    (tmp_path / "metrics.jsonl").write_text(json.dumps(rows[0]) + "\n")
+    with pytest.raises(RuntimeError, match="too few training rows"):
+        recipe.probe_rate(tmp_path)
+
+
+def test_cli_refuses_a_missing_init(tmp_path, capsys):
+    assert recipe.main(["--init", str(tmp_path / "nope"), "--dry-run"]) == 2
+    assert "no config.json" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_recipe_runs_end_to_end_at_toy_size(tmp_path):
+    """Every step for real, tiny: grown init, a fixed and an auto run, the soup, an eval; then a
+    rerun finds everything done and keeps the auto runs' step count."""
+    out = tmp_path / "r"
+    argv = ["--out", str(out), "--episodes", "200", "--weak-steps", "20", "--dagger-episodes", "20",
+            "--runs", "1:20,2:auto", "--minutes", "0.2", "--widen", "2", "--batch", "16", "--eval-seeds", "1"]
+    assert recipe.main(argv) == 0
+    fixed = json.loads((out / "train/auto_steps.json").read_text())
+    assert fixed["steps"] >= 1 and fixed["probe_examples_per_s"] > 0
+    policy = json.loads((out / "exp/policy/config.json").read_text())
+    assert policy["model"]["width"] == 128
+    assert json.loads((out / "eval/policy/results.json").read_text())["overall"]["episodes"] == 250
+    assert recipe.main(argv) == 0
+    assert json.loads((out / "train/auto_steps.json").read_text()) == fixed
