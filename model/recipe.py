@@ -214,38 +214,60 @@ def shell_line(step: Step) -> str:
     return (env + " " if env else "") + shlex.join(step.argv)
 
 
-def _popen(step: Step, log: Path) -> subprocess.Popen:
-    """Run a step's command with this interpreter (no PATH lookup), its output to `log`."""
+def _popen(step: Step, log: Path, core: int | None = None) -> subprocess.Popen:
+    """Run a step's command with this interpreter (no PATH lookup), its output to `log`; on
+    Linux, pinned to `core` when given (as `taskset -c core`)."""
     head = {"langtable": [sys.executable, "-m", "langtable.cli"], "python": [sys.executable]}
     argv = [*head[step.argv[0]], *step.argv[1:]]
     log.parent.mkdir(parents=True, exist_ok=True)
+    pin = None if core is None else (lambda: os.sched_setaffinity(0, {core}))
     with log.open("a") as f:
-        f.write(f"$ {shell_line(step)}\n")
+        f.write(f"$ {'' if core is None else f'taskset -c {core} '}{shell_line(step)}\n")
         f.flush()
-        return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, **dict(step.env)})
+        return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, preexec_fn=pin,
+                                env={**os.environ, **dict(step.env)})
+
+
+def pinnable_cores(parallel: int) -> list[int] | None:
+    """The cores to pin `parallel` concurrent steps to, one each, or None (one step at a time,
+    fewer cores than steps, or no sched_setaffinity).
+
+    Why pin: a training run's float32 bits depend on how many threads XLA:CPU splits its ops
+    over. The shipped runs were made one per core (`taskset -c`); two unpinned runs each thread
+    over both cores, which gives other bits from the first step (and overcommits the cores)."""
+    if parallel < 2 or not hasattr(os, "sched_setaffinity"):
+        return None
+    cores = sorted(os.sched_getaffinity(0))
+    return cores[:parallel] if len(cores) >= parallel else None
 
 
 def execute(steps: list[Step], logs: Path, parallel: int = 1) -> None:
-    """Run steps in order, up to `parallel` at a time (the next starts when one ends); a
-    failure stops the recipe with the step's name and its log's tail."""
+    """Run steps in order, up to `parallel` at a time (the next starts when one ends), each on a
+    core of its own where there are enough (pinnable_cores); a failure stops the recipe with the
+    step's name and its log's tail."""
     queue, running = [], []
     for s in steps:
         if s.done and Path(s.done).exists():
             print(f"recipe: {s.name}: done ({s.done} exists)", flush=True)
         else:
             queue.append(s)
+    free = pinnable_cores(min(parallel, len(queue))) or []
+    pinned = bool(free)
     while queue or running:
         while queue and len(running) < parallel:
             s = queue.pop(0)
-            print(f"recipe: {s.name}: {shell_line(s)}", flush=True)
-            running.append((s, _popen(s, logs / f"{s.name}.log"), time.perf_counter()))
+            core = free.pop(0) if pinned else None
+            print(f"recipe: {s.name}: {'' if core is None else f'taskset -c {core} '}{shell_line(s)}", flush=True)
+            running.append((s, _popen(s, logs / f"{s.name}.log", core), time.perf_counter(), core))
         for item in list(running):
-            s, p, t0 = item
+            s, p, t0, core = item
             if p.poll() is None:
                 continue
             running.remove(item)
+            if core is not None:
+                free.append(core)
             if p.returncode != 0:
-                for _, other, _ in running:  # a failed recipe leaves nothing running
+                for _, other, _, _ in running:  # a failed recipe leaves nothing running
                     other.terminate()
                     other.wait()
                 tail = (logs / f"{s.name}.log").read_text().splitlines()[-5:]

@@ -1,5 +1,6 @@
 """model.recipe: the model card's commands, resumption, failures, the probe's step count."""
 
+import ast
 import json
 import os
 import re
@@ -136,3 +137,24 @@ def test_the_recipe_runs_end_to_end_at_toy_size(tmp_path):
     assert json.loads((out / "eval/policy/results.json").read_text())["overall"]["episodes"] == 250
     assert recipe.main(argv) == 0
     assert json.loads((out / "train/auto_steps.json").read_text()) == fixed
+
+
+def test_pinnable_cores(monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {3, 1, 2}, raising=False)
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cores: None, raising=False)
+    assert recipe.pinnable_cores(1) is None  # one step at a time keeps every core
+    assert recipe.pinnable_cores(2) == [1, 2]
+    assert recipe.pinnable_cores(4) is None  # fewer cores than steps: not pinned
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs two cores to pin to")
+def test_parallel_steps_run_on_a_core_each(tmp_path):
+    show = ("python", "-c", "import os; print('cores', sorted(os.sched_getaffinity(0)))")
+    steps = [recipe.Step(f"s{i}", show) for i in range(3)]
+    recipe.execute(steps, tmp_path, parallel=2)
+    seen = [(tmp_path / f"s{i}.log").read_text() for i in range(3)]
+    cores = [ast.literal_eval(log.split("cores ")[1].strip()) for log in seen]
+    assert all(len(c) == 1 for c in cores)
+    assert cores[0] != cores[1]  # the first two ran side by side, one core each
+    assert all(log.startswith("$ taskset -c ") for log in seen)
