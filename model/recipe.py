@@ -1,6 +1,6 @@
 """The shipped policy's last stage as one resumable command: the model card's steps 0-4.
 
-    python -m model.recipe --out runs/recipe             # about 1.5 h on the 2-core CPU
+    python -m model.recipe --out runs/recipe             # 97 minutes on the 2-core CPU
     python -m model.recipe --out runs/recipe --dry-run   # print the commands; run nothing
 
 Each step is a documented command (`langtable generate`, `langtable train`, `python -m
