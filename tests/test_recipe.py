@@ -81,6 +81,12 @@ def test_num_writes_flags_as_the_card_does():
     assert [recipe.num(x) for x in (3e-4, 1e-3, 0.01, 0.5, 2.5e-5)] == ["3e-4", "1e-3", "0.01", "0.5", "2.5e-5"]
 
 
+# The steps are fork + exec'd at once: JAX's warning about forking a process that imported it
+# (other tests did) does not apply, and the recipe itself never imports JAX.
+FORK_OK = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
+
+
+@FORK_OK
 def test_execute_skips_done_steps_and_names_a_failure(tmp_path, capsys):
     marker = tmp_path / "done.txt"
     marker.write_text("x")
@@ -147,6 +153,7 @@ def test_pinnable_cores(monkeypatch):
     assert recipe.pinnable_cores(4) is None  # fewer cores than steps: not pinned
 
 
+@FORK_OK
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
                     reason="needs two cores to pin to")
 def test_parallel_steps_run_on_a_core_each(tmp_path):
