@@ -17,7 +17,8 @@ and every step can also be run by hand:
 5. with `--eval-seeds K > 0`, the README's seen-split evaluation of that policy.
 
 Killed and rerun with the same flags, it resumes: generation and training resume themselves,
-and an export whose manifest.json exists is kept.
+and an export whose manifest.json exists is kept. A rerun with other flags (bar --workers,
+--parallel and --eval-seeds) is refused: OUT/recipe.json holds the flags it started with.
 
 Scale (issue 6's GPU run): `--widen F` and `--layers L` first grow `--init` with
 `python -m model.widen` (the same function, F times wider, L blocks), and a run written
@@ -34,6 +35,8 @@ import dataclasses
 import json
 import os
 import shlex
+import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -253,6 +256,19 @@ def execute(steps: list[Step], logs: Path, parallel: int = 1) -> None:
             queue.append(s)
     free = pinnable_cores(min(parallel, len(queue))) or []
     pinned = bool(free)
+    if parallel > 1 and len(queue) > 1 and not pinned:
+        print(f"recipe: warning: fewer cores than --parallel {parallel}: side-by-side steps run unpinned, "
+              "so their float bits will not match runs made one per core", flush=True)
+    try:
+        _drain(queue, running, free, pinned, logs, parallel)
+    finally:  # a failure, Ctrl-C or SIGTERM leaves no step running (a rerun would race it)
+        for _, p, _, _ in running:
+            if p.poll() is None:
+                p.terminate()
+                p.wait()
+
+
+def _drain(queue: list[Step], running: list, free: list[int], pinned: bool, logs: Path, parallel: int) -> None:
     while queue or running:
         while queue and len(running) < parallel:
             s = queue.pop(0)
@@ -267,9 +283,6 @@ def execute(steps: list[Step], logs: Path, parallel: int = 1) -> None:
             if core is not None:
                 free.append(core)
             if p.returncode != 0:
-                for _, other, _, _ in running:  # a failed recipe leaves nothing running
-                    other.terminate()
-                    other.wait()
                 tail = (logs / f"{s.name}.log").read_text().splitlines()[-5:]
                 raise RuntimeError(f"step {s.name!r} failed (exit {p.returncode}); the end of "
                                    f"{logs / (s.name + '.log')}:\n" + "\n".join(tail))
@@ -292,8 +305,35 @@ def auto_steps(cfg: RecipeConfig, rate: float) -> int:
     return max(1, int(0.9 * cfg.minutes * 60 * rate / cfg.batch))
 
 
+# Fields that change how the recipe runs, not what it makes: a rerun may change them.
+RUN_ONLY = ("workers", "parallel", "eval_seeds")
+
+
+def check_same_recipe(cfg: RecipeConfig) -> None:
+    """A rerun into OUT must use the flags OUT was started with (bar RUN_ONLY): run folders are
+    named by seed and steps alone, and a resumed run or a kept export would mix two recipes."""
+    path = Path(cfg.out) / "recipe.json"
+    mine = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}
+    mine["runs"] = [list(r) for r in cfg.runs]
+    if path.exists():
+        theirs = json.loads(path.read_text())
+        diff = {k: (theirs.get(k), v) for k, v in mine.items() if theirs.get(k) != v}
+        if diff:
+            raise ValueError(f"{cfg.out} holds a recipe started with other flags (theirs, now): {diff}; "
+                             "rerun with those flags or use a new --out")
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(mine, indent=1))
+    tmp.replace(path)
+
+
 def run(cfg: RecipeConfig) -> dict:
+    check_same_recipe(cfg)
     logs = Path(cfg.out) / "logs"
+    grown_dir = Path(cfg.out) / "exp" / "init"
+    if grown_dir.exists() and not (grown_dir / "manifest.json").exists():
+        shutil.rmtree(grown_dir)  # a killed grow step; model.widen refuses a non-empty folder
     execute(steps_before_runs(cfg), logs)
     auto = None
     if any(n is None for _, n in cfg.runs):
@@ -304,8 +344,10 @@ def run(cfg: RecipeConfig) -> dict:
             execute([probe_step(cfg)], logs)
             rate = probe_rate(Path(cfg.out) / "train" / "probe")
             auto = auto_steps(cfg, rate)
-            fixed.write_text(json.dumps({"steps": auto, "probe_examples_per_s": rate,
-                                         "minutes": cfg.minutes, "batch": cfg.batch}))
+            tmp = fixed.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps({"steps": auto, "probe_examples_per_s": rate,
+                                       "minutes": cfg.minutes, "batch": cfg.batch}))
+            tmp.replace(fixed)
         print(f"recipe: SEED:auto runs train {auto} steps of {cfg.batch}", flush=True)
     execute([run_step(cfg, s, n, auto) for s, n in cfg.runs], logs, cfg.parallel)
     execute(steps_after_runs(cfg), logs)
@@ -343,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.dry_run:
             print("\n".join(shell_line(s) for s in plan(cfg)))
             return 0
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so execute's cleanup runs on `kill`
         print(json.dumps(run(cfg)))
     except (ValueError, RuntimeError) as e:
         print(f"recipe: {e}", file=sys.stderr)

@@ -1,6 +1,7 @@
 """model.recipe: the model card's commands, resumption, failures, the probe's step count."""
 
 import ast
+import dataclasses
 import json
 import os
 import re
@@ -165,3 +166,19 @@ def test_parallel_steps_run_on_a_core_each(tmp_path):
     assert all(len(c) == 1 for c in cores)
     assert cores[0] != cores[1]  # the first two ran side by side, one core each
     assert all(log.startswith("$ taskset -c ") for log in seen)
+
+
+def test_a_rerun_with_other_flags_is_refused_and_a_killed_grow_is_cleared(tmp_path, monkeypatch):
+    ran = []
+    monkeypatch.setattr(recipe, "execute", lambda steps, logs, parallel=1: ran.extend(s.name for s in steps))
+    out = tmp_path / "r"
+    (out / "exp/init").mkdir(parents=True)
+    (out / "exp/init/params.msgpack.tmp").write_text("half")  # a grow step killed mid-export
+    cfg = recipe.RecipeConfig(out=str(out), widen=2, runs=((1, 10),))
+    recipe.run(cfg)
+    assert not (out / "exp/init").exists() and "grow" in ran
+    recipe.run(dataclasses.replace(cfg, workers=8, eval_seeds=3))  # how it runs may change
+    with pytest.raises(ValueError, match=r"other flags .*'lr': \(0.0003, 0.001\)"):
+        recipe.run(dataclasses.replace(cfg, lr=1e-3))
+    with pytest.raises(ValueError, match="'runs'"):
+        recipe.run(dataclasses.replace(cfg, runs=((1, 10), (2, 10))))
