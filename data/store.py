@@ -172,6 +172,15 @@ def atomic_write(path: Path, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
+def _zombie(pid: int) -> bool:
+    """Whether pid is a zombie (Linux /proc): dead, but not yet reaped. A worker killed with its
+    parent is reparented, and a container's init may never reap it."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return False
+
+
 def remove_stale_temps(root: str | Path) -> list[Path]:
     """Delete temporary files left by killed writers (their pid, in the name, is gone)."""
     removed = []
@@ -179,11 +188,14 @@ def remove_stale_temps(root: str | Path) -> list[Path]:
         try:
             pid = int(p.name.split(".")[-3])
             os.kill(pid, 0)
+            if not _zombie(pid):
+                continue  # a live writer
         except ProcessLookupError:
-            p.unlink(missing_ok=True)
-            removed.append(p)
+            pass
         except (ValueError, IndexError, PermissionError):
             continue  # not ours, or a live process of another user
+        p.unlink(missing_ok=True)
+        removed.append(p)
     return removed
 
 

@@ -6,6 +6,10 @@ Uses synthetic episodes (no env needed); `make_dataset` is shared with test_data
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import time
 import zipfile
 from pathlib import Path
 
@@ -177,3 +181,19 @@ def test_written_files_follow_the_umask_not_mkstemps_0600(tmp_path):
     store.atomic_write(path, b"{}")
     mask = store.UMASK
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+
+
+def test_a_zombie_writers_temp_is_stale(tmp_path):
+    """A killed writer that nobody reaped still has a pid (os.kill(pid, 0) succeeds): its temp
+    file is stale all the same."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    while not store._zombie(child.pid):  # exited, not yet waited for
+        time.sleep(0.01)
+    (tmp_path / store.SHARD_DIR).mkdir()
+    dead = tmp_path / store.SHARD_DIR / f".shard-00001.npz.{child.pid}.abc.tmp"
+    live = tmp_path / store.SHARD_DIR / f".shard-00002.npz.{os.getpid()}.abc.tmp"
+    dead.write_text("x")
+    live.write_text("x")
+    assert store.remove_stale_temps(tmp_path) == [dead]
+    assert live.exists()
+    child.wait()
