@@ -147,11 +147,10 @@ def steps_before_runs(cfg: RecipeConfig) -> list[Step]:
     """Steps 0-2 and the growing of --init: what every run needs."""
     o = cfg.out
     cpu = (("JAX_PLATFORMS", "cpu"),)
-    weak = ["langtable", "train", "--config", "small", "--seed", "1", "--init-from", WEAK_INIT,
-            "--data", f"{o}/data/default", "--out", f"{o}/train/weak", "--weights", WEIGHTS,
-            "--steps", str(cfg.weak_steps), "--batch", "64", "--warmup", "100", "--lr", "3e-4",
-            "--ckpt-every", "500", "--eval-every", "3000", "--cpu-devices", str(cfg.cpu_devices),
-            "--ema", "0.999"]
+    # the card's weak policy: its own batch, warm-up and learning rate, whatever the runs use
+    card = dataclasses.replace(cfg, batch=64, lr=3e-4, warmup=100)
+    weak = train_argv(card, f"{o}/train/weak", 1, cfg.weak_steps, WEAK_INIT, f"{o}/data/default", [],
+                      keep=False)
     steps = [
         Step("data", ("langtable", "generate", "--out", f"{o}/data/default", "--episodes", str(cfg.episodes),
                       "--tasks", "all", "--blocks", "block8", "--workers", str(cfg.workers), "--seed", "0",
