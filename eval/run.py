@@ -50,6 +50,7 @@ SCHEMA = "langtable.eval/1"
 CONFIG_KEYS = ("policy", "split", "env", "policy_kw", "oracle_labels")  # must match on --resume
 # what a run.json written before a key existed meant by its absence
 CONFIG_DEFAULTS = {"oracle_labels": False}
+CHECKPOINT_KW_DEFAULTS = {"escape": 0.0, "seed": 0}  # the same, in a checkpoint policy's policy_kw
 
 
 class UsageError(ValueError):
@@ -241,7 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="keep the finished episodes in --out and run the rest")
     p.add_argument("--num-envs", type=int, default=16, help="envs stepped together per policy call")
     p.add_argument("--workers", type=int, default=1, help="worker processes, each with --num-envs envs")
-    p.add_argument("--policy-seed", type=int, default=0, help="seed of a stochastic policy (random, noisy oracle)")
+    p.add_argument("--policy-seed", type=int, default=0, help="seed of a stochastic policy (random, noisy oracle, a checkpoint's --escape draws)")
     p.add_argument("--oracle-noise", type=float, default=0.0, help="oracle action noise std, metres")
     p.add_argument("--execute", type=int, default=None, metavar="N",
                    help="checkpoint policies: actions of each decoded chunk to run before asking again "
@@ -255,6 +256,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stick", type=float, default=0.0, metavar="NATS",
                    help="checkpoint policies: subtract NATS per bin of distance from the env's last "
                         "executed action from the first action's logits (hysteresis; 0: off)")
+    p.add_argument("--escape", type=float, default=None, metavar="T",
+                   help="checkpoint policies: when an env's arm is back where it was on one of its last few "
+                        "steps (a memoryless policy's loop), sample that step's action at temperature T "
+                        "instead of the argmax (seeded by --policy-seed and the episode; 0: off; "
+                        "default: the checkpoint's own, its config.json's decode.escape)")
     p.add_argument("--ensemble", nargs="+", default=None, metavar="OTHER",
                    help="checkpoint policies: more runs or exports (same config and tokenizer); each "
                         "action is decoded from the mean of all members' distributions")
@@ -291,10 +297,12 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
         if len(set(members)) != len(members):
             raise ValueError(f"--ensemble: every member must be another checkpoint, got {args.policy} "
                              f"and {' '.join(args.ensemble)}")
-    elif args.pick != "argmax" or args.stick or args.ensemble:
-        raise ValueError(f"--pick, --stick and --ensemble apply to checkpoint policies, not {args.policy!r}")
-    if not (math.isfinite(args.stick) and args.stick >= 0):
-        raise ValueError(f"--stick must be finite and >= 0, got {args.stick}")
+    elif args.pick != "argmax" or args.stick or args.ensemble or args.escape is not None:
+        raise ValueError(f"--pick, --stick, --escape and --ensemble apply to checkpoint policies, not {args.policy!r}")
+    for name in ("stick", "escape"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"--{name} must be finite and >= 0, got {value}")
     if not (math.isfinite(args.oracle_noise) and args.oracle_noise >= 0):
         raise ValueError(f"--oracle-noise must be a finite std in metres >= 0, got {args.oracle_noise}")
     if args.oracle_noise and args.policy != "oracle":
@@ -313,6 +321,16 @@ def policy_kwargs(args: argparse.Namespace) -> dict:
     kw = {} if args.execute is None else {"execute": args.execute}
     kw = {**kw, "pick": args.pick} if args.pick != "argmax" else kw
     kw = {**kw, "stick": args.stick} if args.stick else kw
+    # escape resolved here, not left to the checkpoint, so that run.json says what ran and a
+    # --resume cannot mix another decoding into the folder
+    from model.checkpoint import CheckpointError
+    from model.policy import decode_defaults
+
+    try:
+        escape = decode_defaults(args.policy)["escape"] if args.escape is None else args.escape
+    except CheckpointError as e:
+        raise ValueError(str(e)) from e
+    kw = {**kw, "escape": escape, "seed": args.policy_seed}
     kw = {**kw, "ensemble": list(args.ensemble)} if args.ensemble else kw
     return {**kw, "true_plan": True} if args.true_plan else kw
 
@@ -321,11 +339,11 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     """Run (or resume) an evaluation; returns the results dict also written to results.json."""
     families, env_cfg = validate(args)
     out: Path = args.out
-    kw = policy_kwargs(args)
     jsonl = out / "episodes.jsonl"
     if jsonl.exists() and not args.resume:
         raise UsageError(f"{out} already holds episodes: pass --resume to continue that run, or choose another --out")
     try:  # a bad checkpoint fails here, before any rollout
+        kw = policy_kwargs(args)
         policy = make_policy(args.policy, **kw)
     except ValueError as e:
         raise UsageError(str(e)) from e
@@ -337,6 +355,8 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     if args.resume and (out / "run.json").exists():
         old = json.loads((out / "run.json").read_text())
         old = {**CONFIG_DEFAULTS, **old}
+        if args.policy not in SPECS:
+            old["policy_kw"] = {**CHECKPOINT_KW_DEFAULTS, **old.get("policy_kw", {})}
         diff = [k for k in CONFIG_KEYS if json.dumps(old.get(k)) != json.dumps(config[k])]
         if diff:
             raise UsageError(f"--resume: {out} was run with a different {', '.join(diff)}: "

@@ -260,7 +260,7 @@ def extrapolate(base, params, scale: float):
 
 def main(argv: list[str] | None = None) -> int:
     """python -m model.checkpoint RUN OUT [--dtype float16] [--step N | --average N,M,... |
-    --soup OTHER [OTHER ...]] [--base INIT --scale A]: export a run for shipping."""
+    --soup OTHER [OTHER ...]] [--base INIT --scale A] [--escape T]: export a run for shipping."""
     ap = argparse.ArgumentParser(prog="python -m model.checkpoint",
                                  description="export a training run as a compact policy folder")
     ap.add_argument("run", help="run folder (langtable train --out)")
@@ -277,11 +277,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", type=float, default=None, metavar="A",
                     help="with --base: how far along the move from INIT to go (1: the result itself)")
     ap.add_argument("--dtype", default="float16", choices=("float16", "float32"))
+    ap.add_argument("--escape", type=float, default=None, metavar="T",
+                    help="the decoding the export is meant to run with: config.json's decode.escape, "
+                         "the loop-escape temperature model.policy.load_policy then uses by default")
     args = ap.parse_args(argv)
     if (args.base is None) != (args.scale is None):
         ap.error("--base and --scale go together")
     if args.scale is not None and not np.isfinite(args.scale):
         ap.error(f"--scale must be finite, got {args.scale}")
+    if args.escape is not None and not (np.isfinite(args.escape) and args.escape >= 0):
+        ap.error(f"--escape must be finite and >= 0, got {args.escape}")
     try:
         if args.average is not None:
             try:
@@ -308,6 +313,8 @@ def main(argv: list[str] | None = None) -> int:
         extra["soup"] = [str(args.run), *args.soup]
     if args.base is not None:
         extra["extrapolated"] = {"base": str(args.base), "scale": args.scale}
+    if args.escape is not None:
+        extra["decode"] = {"escape": args.escape}
     out = export(params, cfg, tok, args.out, args.dtype, extra=extra)
     size = (out / "params.msgpack").stat().st_size
     print(f"exported {args.run} -> {out} ({args.dtype}, {size / 1e6:.2f} MB of parameters)")

@@ -31,6 +31,11 @@ from model.tokenizer import Tokenizer
 from model.vla import VLAConfig
 
 PROMPT_LEN = 40  # fixed prompt padding: one compiled decoder for every instruction
+# `escape`: the arm is back where it was (within ESCAPE_RADIUS metres of its position on one of
+# the last ESCAPE_WINDOW calls). A memoryless greedy policy that returns to a state repeats
+# what it did there, so it is caught in a loop (a 2-cycle A -> B -> A, or standing still).
+ESCAPE_RADIUS = 0.002  # m; one codec bin is 5 mm, so a moving arm never counts as back
+ESCAPE_WINDOW = 8
 # Where the shipped policy lives (an export folder, model.checkpoint.export); issue 6 fills it.
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
 
@@ -43,7 +48,7 @@ class PolicyOptionError(ValueError):
 class VLAPolicy:
     def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, prompt_len: int = PROMPT_LEN,
                  true_plan: bool = False, pick: str = "argmax", stick: float = 0.0,
-                 ensemble: tuple[str, ...] = ()):
+                 ensemble: tuple[str, ...] = (), escape: float = 0.0, seed: int = 0):
         if true_plan and not cfg.plan:
             raise PolicyOptionError("true_plan needs a checkpoint trained with a plan (VLAConfig.plan)")
         self.cfg, self.tok = cfg, tok
@@ -56,6 +61,15 @@ class VLAPolicy:
         if not (math.isfinite(stick) and stick >= 0):
             raise ValueError(f"stick must be finite and >= 0, got {stick}")
         self.stick = float(stick)
+        # escape > 0: an env whose arm is back where it was (ESCAPE_RADIUS, ESCAPE_WINDOW) samples
+        # that call's action at temperature `escape` instead of taking the argmax (Gumbel noise
+        # on the logits), from a generator seeded by (seed, its episode's seed)
+        if not (math.isfinite(escape) and escape >= 0):
+            raise ValueError(f"escape must be finite and >= 0, got {escape}")
+        if escape and self.cfg.chunk != 1:
+            raise PolicyOptionError("escape needs a checkpoint without action chunks (chunk = 1)")
+        self.escape, self.seed = float(escape), int(seed)
+        self.escapes = 0  # calls that sampled, over the policy's life (a diagnostic)
         # ensemble: the paths of the members after the first, and then params must be all the
         # members' stacked on a leading axis (E, ...; model.checkpoint.ensemble builds both)
         self.ensemble = tuple(str(p) for p in ensemble)
@@ -69,16 +83,28 @@ class VLAPolicy:
         self.answer_ints = self.decoder.ints  # integers in an action answer (plan + 2k)
         self.reset(1)
 
-    def reset(self, n: int) -> None:
+    def reset(self, n: int, seeds: list[int] | None = None) -> None:
+        """Start n envs' episodes; seeds: their episode seeds (for `escape`'s sampling)."""
         self.n = n
         self.prev: list[np.ndarray | None] = [None] * n
         self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
         self.last_answers: list[str | None] = [None] * n  # each env's last decoded text (its plan)
         self.last_bins: list[np.ndarray | None] = [None] * n  # its last executed decoded action, bins (2,)
+        self.arm: list[list[np.ndarray]] = [[] for _ in range(n)]  # the effector (2,) m at recent calls
+        self.rngs = [self._rng(None if seeds is None else seeds[i]) for i in range(n)]
 
-    def reset_env(self, i: int) -> None:
+    def reset_env(self, i: int, seed: int | None = None) -> None:
         """Forget env i's previous frame and pending actions (its episode restarted)."""
         self.prev[i], self.queue[i], self.last_answers[i], self.last_bins[i] = None, [], None, None
+        self.arm[i], self.rngs[i] = [], self._rng(seed)
+
+    def reset_slots(self, slots: list[int], seeds: list[int]) -> None:
+        """reset_env for each slot, with its new episode's seed."""
+        for i, s in zip(slots, seeds, strict=True):
+            self.reset_env(i, s)
+
+    def _rng(self, episode_seed: int | None) -> np.random.Generator:
+        return np.random.default_rng([self.seed, 0 if episode_seed is None else int(episode_seed)])
 
     def __call__(self, obs: dict, states: list[dict] | None = None) -> np.ndarray:
         rgb = np.asarray(obs["rgb"], np.uint8)
@@ -103,7 +129,7 @@ class VLAPolicy:
                 forced = [prompts.true_plan(Task.from_dict(s["task"]), positions(s), s["effector"], self.cfg.plan)
                           if s is not None else None for s in states]
             # Decode every env (one compiled batch shape); keep the answers of those that asked.
-            bias = self._stick_bias(n)
+            bias = self._escape_bias(need, eff, self._stick_bias(n))
             answers = (self.decoder(frames, texts, forced) if bias is None
                        else self.decoder(frames, texts, forced, bias))
             for i in need:
@@ -115,6 +141,27 @@ class VLAPolicy:
             for i in range(n):
                 self.prev[i] = rgb[i].copy()
         return np.stack([self.queue[i].pop(0) for i in range(n)]).astype(np.float64)
+
+    def _escape_bias(self, need: list[int], eff: np.ndarray, bias: np.ndarray | None) -> np.ndarray | None:
+        """`bias` plus, for each env in `need` whose arm is back where it was, `escape` times
+        Gumbel noise on every logit: the argmax of logits + T * Gumbel samples softmax(logits / T),
+        and each integer is then drawn given those before it. Records the arm positions."""
+        if not self.escape:
+            return bias
+        back = []
+        for i in need:
+            seen = self.arm[i]
+            if any(float(np.hypot(*(eff[i] - p))) < ESCAPE_RADIUS for p in seen):
+                back.append(i)
+            self.arm[i] = (seen + [eff[i].copy()])[-ESCAPE_WINDOW:]
+        if not back:
+            return bias
+        if bias is None:
+            bias = np.zeros((self.n, self.answer_ints, len(self.tok)), np.float32)
+        for i in back:
+            bias[i] += self.escape * self.rngs[i].gumbel(size=bias.shape[1:]).astype(np.float32)
+        self.escapes += len(back)
+        return bias
 
     def _stick_bias(self, n: int) -> np.ndarray | None:
         """(n, answer integers, V) logit bias of `stick` on the first action's two integers (after
@@ -133,7 +180,7 @@ class VLAPolicy:
 
 def load_policy(path: str | Path, step: int | None = None, execute: int | None = None,
                 true_plan: bool = False, pick: str = "argmax", stick: float = 0.0,
-                ensemble: list[str | Path] | tuple = ()) -> VLAPolicy:
+                ensemble: list[str | Path] | tuple = (), escape: float | None = None, seed: int = 0) -> VLAPolicy:
     """A run or export folder -> VLAPolicy; raises CheckpointError naming the path and problem
     (ValueError for a bad option).
     execute: actions of each decoded chunk to run before asking again (default: the
@@ -141,7 +188,9 @@ def load_policy(path: str | Path, step: int | None = None, execute: int | None =
     pick: "argmax" or "median", how each action integer is decoded (model.decode). stick: the
     hysteresis bias, nats per bin away from the env's previous action (VLAPolicy). ensemble:
     more runs or exports (same config and tokenizer, each at its latest step; not with step):
-    each action is decoded from the mean of all the members' distributions."""
+    each action is decoded from the mean of all the members' distributions. escape: the
+    loop-escape temperature (VLAPolicy; 0: greedy everywhere); None: the checkpoint's own
+    (`decode_defaults`). seed: escape's sampling seed, with each episode's."""
     if ensemble and step is not None:
         raise ValueError("an ensemble loads each member at its latest step: give no step")
     params, cfg, tok = (ckpt_lib.ensemble([path, *ensemble]) if ensemble else ckpt_lib.load(path, step))
@@ -150,4 +199,26 @@ def load_policy(path: str | Path, step: int | None = None, execute: int | None =
             cfg = cfg.replace(execute=int(execute))  # VLAConfig checks 1 <= execute <= chunk
         except ValueError as e:
             raise PolicyOptionError(str(e)) from e
-    return VLAPolicy(params, cfg, tok, true_plan=true_plan, pick=pick, stick=stick, ensemble=tuple(ensemble))
+    if escape is None:
+        escape = decode_defaults(path)["escape"]
+    return VLAPolicy(params, cfg, tok, true_plan=true_plan, pick=pick, stick=stick, ensemble=tuple(ensemble),
+                     escape=escape, seed=seed)
+
+
+DECODE_DEFAULTS = {"escape": 0.0}
+
+
+def decode_defaults(path: str | Path) -> dict:
+    """The decoding a checkpoint is meant to run with: its config.json's "decode" section (a
+    shipped policy carries the options its figures were measured with) over DECODE_DEFAULTS.
+    Raises CheckpointError naming an unknown key or a bad value."""
+    _, _, conf = ckpt_lib.read_run_files(Path(path))
+    own = conf.get("decode", {})
+    if not isinstance(own, dict) or set(own) - set(DECODE_DEFAULTS):
+        raise ckpt_lib.CheckpointError(f"checkpoint {path}: config.json's \"decode\" must be an object with keys "
+                                       f"from {sorted(DECODE_DEFAULTS)}, got {own!r}")
+    out = {**DECODE_DEFAULTS, **own}
+    esc = out["escape"]
+    if isinstance(esc, bool) or not isinstance(esc, (int, float)) or not (math.isfinite(esc) and esc >= 0):
+        raise ckpt_lib.CheckpointError(f"checkpoint {path}: config.json's decode.escape must be a number >= 0, got {esc!r}")
+    return {**out, "escape": float(esc)}

@@ -13,7 +13,8 @@ and every step can also be run by hand:
 3. the runs: from `--init` (stage 11) on both datasets, one per `--runs` entry SEED:STEPS,
    `--parallel` at a time (the card: two data orders, each at 3,000 and at 12,000 steps);
 4. the soup: the mean of the runs' last (EMA) parameters, exported as float16 to
-   OUT/exp/policy (a single run is exported alone);
+   OUT/exp/policy (a single run is exported alone), with the loop-escape decoding (`--escape`,
+   model.policy) written into its config.json;
 5. with `--eval-seeds K > 0`, the README's seen-split evaluation of that policy.
 
 Killed and rerun with the same flags, it resumes: generation and training resume themselves,
@@ -69,6 +70,7 @@ class RecipeConfig:
     parallel: int = 2  # step-3 runs at a time
     cpu_devices: int = 1  # each run's --cpu-devices (the card: one threaded device per run)
     eval_seeds: int = 0  # step 5 (0: skip)
+    escape: float = 1.0  # the export's decoding (config.json's decode.escape; the card's: 1.0)
 
     def __post_init__(self):
         if not self.runs:
@@ -82,6 +84,8 @@ class RecipeConfig:
                         ("widen", self.widen), ("workers", self.workers), ("parallel", self.parallel)):
             if v < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+        if not (self.escape >= 0 and self.escape != float("inf")):
+            raise ValueError(f"--escape must be finite and >= 0, got {self.escape}")
 
 
 @dataclass(frozen=True)
@@ -194,7 +198,8 @@ def steps_after_runs(cfg: RecipeConfig) -> list[Step]:
     o = cfg.out
     runs = [f"{o}/train/{run_name(s, n)}" for s, n in cfg.runs]
     soup = ["--soup", *runs[1:]] if len(runs) > 1 else []
-    steps = [Step("export", ("python", "-m", "model.checkpoint", runs[0], f"{o}/exp/policy", *soup),
+    escape = ("--escape", str(cfg.escape)) if cfg.escape else ()
+    steps = [Step("export", ("python", "-m", "model.checkpoint", runs[0], f"{o}/exp/policy", *soup, *escape),
                   done=f"{o}/exp/policy/manifest.json")]
     if cfg.eval_seeds:
         steps.append(Step("eval", ("langtable", "eval", "--policy", f"{o}/exp/policy", "--tasks", "all",
@@ -306,6 +311,7 @@ def auto_steps(cfg: RecipeConfig, rate: float) -> int:
 
 # Fields that change how the recipe runs, not what it makes: a rerun may change them.
 RUN_ONLY = ("workers", "parallel", "eval_seeds")
+RECIPE_BEFORE = {"escape": 0.0}  # what a recipe.json written before a flag existed meant by its absence
 
 
 def check_same_recipe(cfg: RecipeConfig) -> None:
@@ -315,7 +321,7 @@ def check_same_recipe(cfg: RecipeConfig) -> None:
     mine = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}
     mine["runs"] = [list(r) for r in cfg.runs]
     if path.exists():
-        theirs = json.loads(path.read_text())
+        theirs = {**RECIPE_BEFORE, **json.loads(path.read_text())}
         diff = {k: (theirs.get(k), v) for k, v in mine.items() if theirs.get(k) != v}
         if diff:
             raise ValueError(f"{cfg.out} holds a recipe started with other flags (theirs, now): {diff}; "
@@ -374,6 +380,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cpu-devices", type=int, default=d.cpu_devices, help="each run's --cpu-devices")
     ap.add_argument("--eval-seeds", type=int, default=d.eval_seeds,
                     help="evaluate the policy on the seen split, 50 episodes x this many seeds (0: skip)")
+    ap.add_argument("--escape", type=float, default=d.escape,
+                    help="the export's loop-escape temperature (model.policy; 0: greedy decoding)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands and run nothing")
     args = ap.parse_args(argv)
     try:

@@ -5,6 +5,7 @@ episodes of a few families with short step limits."""
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -140,9 +141,10 @@ def test_resume_refuses_to_mix_labelled_and_unlabelled_episodes(tmp_path, capsys
     (["--episodes", "0"], "--episodes must be >= 1"),
     (["--seeds", "0"], "--seeds must be >= 1"),
     (["--blocks", "block9"], "unknown block mode"),
-    (["--pick", "median"], "--pick, --stick and --ensemble apply to checkpoint policies"),
-    (["--stick", "0.5"], "--pick, --stick and --ensemble apply to checkpoint policies"),
-    (["--ensemble", "random"], "--pick, --stick and --ensemble apply to checkpoint policies"),
+    (["--pick", "median"], "--pick, --stick, --escape and --ensemble apply to checkpoint policies"),
+    (["--stick", "0.5"], "--pick, --stick, --escape and --ensemble apply to checkpoint policies"),
+    (["--ensemble", "random"], "--pick, --stick, --escape and --ensemble apply to checkpoint policies"),
+    (["--escape", "1"], "--pick, --stick, --escape and --ensemble apply to checkpoint policies"),
     (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"),
       "--ensemble", "no/such/member"], "checkpoint not found: 'no/such/member'"),
     (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"),
@@ -152,6 +154,8 @@ def test_resume_refuses_to_mix_labelled_and_unlabelled_episodes(tmp_path, capsys
      "unknown --pick 'mode'"),
     (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"), "--stick", "-1"],
      "--stick must be finite and >= 0"),
+    (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"), "--escape", "nan"],
+     "--escape must be finite and >= 0"),
 ])
 def test_bad_input_is_a_clear_error_before_any_work(tmp_path, capsys, bad, message):
     out = tmp_path / "never"
@@ -289,10 +293,45 @@ def test_killed_run_resumes_to_the_same_results(tmp_path):
     assert resumed["episodes"] == clean["episodes"]
 
 
-def test_true_plan_flag_reaches_the_checkpoint_policy():
-    args = run.build_parser().parse_args(["--policy", "ckpt", "--out", "x", "--true-plan", "--execute", "1"])
-    assert run.policy_kwargs(args) == {"execute": 1, "true_plan": True}
-    assert "true_plan" not in run.policy_kwargs(run.build_parser().parse_args(["--policy", "ckpt", "--out", "x"]))
+SHIPPED = str(Path(__file__).resolve().parents[1] / "model/checkpoints/default")
+STAGE12 = str(Path(__file__).resolve().parents[1] / "model/checkpoints/stage12")
+
+
+def test_checkpoint_flags_reach_the_policy_and_the_escape_is_resolved():
+    """--true-plan and --execute pass through; escape is always resolved (the checkpoint's own
+    decode.escape unless --escape is given) so that run.json records what ran."""
+    kw = lambda *a: run.policy_kwargs(run.build_parser().parse_args(["--out", "x", *a]))  # noqa: E731
+    assert kw("--policy", STAGE12, "--true-plan", "--execute", "1") == {
+        "execute": 1, "escape": 0.0, "seed": 0, "true_plan": True}
+    assert "true_plan" not in kw("--policy", STAGE12)
+    assert kw("--policy", SHIPPED)["escape"] == 1.0  # the shipped config.json's decode.escape
+    assert kw("--policy", SHIPPED, "--escape", "0", "--policy-seed", "3") == {"escape": 0.0, "seed": 3}
+    with pytest.raises(ValueError, match="missing config.json"):
+        kw("--policy", "no/such/ckpt")
+
+
+def test_a_resume_cannot_mix_decodings(tmp_path, monkeypatch):
+    """A folder evaluated greedily (a run.json from before escape existed: no escape in its
+    policy_kw) resumes with --escape 0, and is refused under the shipped default decoding."""
+    out = tmp_path / "e"
+    out.mkdir()
+    env_cfg = asdict(split_config("seen", blocks="block8", max_steps=200, obs_size=(96, 128)))
+    (out / "run.json").write_text(json.dumps({"policy": SHIPPED, "split": "seen", "env": env_cfg,
+                                              "policy_kw": {}, "oracle_labels": False}))
+    (out / "episodes.jsonl").write_text("")
+    class Fake:  # the checks come before any rollout: no model is needed
+        cfg = type("Cfg", (), {"image_size": (96, 128)})
+
+    class Passed(Exception):
+        pass
+
+    monkeypatch.setattr(run, "make_policy", lambda spec, **kw: Fake())
+    monkeypatch.setattr(run, "_write_json", lambda *a: (_ for _ in ()).throw(Passed()))
+    base = ["--policy", SHIPPED, "--out", str(out), "--resume", "--no-progress"]
+    with pytest.raises(run.UsageError, match="different policy_kw"):
+        run.evaluate(run.build_parser().parse_args(base))
+    with pytest.raises(Passed):  # the checks passed; run.json is written next
+        run.evaluate(run.build_parser().parse_args([*base, "--escape", "0"]))
 
 
 def test_one_block_evals_run_the_one_block_families_and_refuse_the_others(tmp_path, capsys):

@@ -250,6 +250,76 @@ class _CountingDecoder:
         return self.inner(frames, texts, forced, bias)
 
 
+def test_escape_samples_only_where_the_arm_came_back(tok):
+    """escape: no noise while each arm moves on; an arm back within ESCAPE_RADIUS of a position
+    of its last ESCAPE_WINDOW calls gets temperature-scaled Gumbel noise on that call's logits
+    (its row only); the draws follow (seed, episode seed), whatever the batch, and a reset slot
+    starts over; off by default; bad values are refused."""
+    from model.policy import ESCAPE_RADIUS, ESCAPE_WINDOW, PolicyOptionError
+
+    cfg = preset("tiny", vocab_size=len(tok))
+    params = noisy_params(cfg)
+    frame = np.random.default_rng(0).integers(0, 256, (1, 96, 128, 3), dtype=np.uint8)
+
+    def obs(eff):  # the same frame every call: a greedy policy answers the same every call
+        eff = np.asarray(eff, np.float64)
+        return {"rgb": np.repeat(frame, len(eff), 0), "effector": eff, "instruction": ["push the red moon left"] * len(eff)}
+
+    greedy = VLAPolicy(params, cfg, tok)
+    greedy.reset(2, seeds=[5, 6])
+    first = greedy(obs([[0.3, 0.0], [0.3, 0.0]]))
+    for _ in range(3):
+        np.testing.assert_array_equal(greedy(obs([[0.3, 0.0], [0.3, 0.0]])), first)
+    assert greedy.escapes == 0
+
+    pol = VLAPolicy(params, cfg, tok, escape=1e3, seed=1)  # T huge: a near-uniform draw
+    pol.decoder = _CountingDecoder(pol.decoder)
+    pol.reset(2, seeds=[5, 6])
+    moving = lambda t: [0.3, 0.1 * t]  # noqa: E731  (never within ESCAPE_RADIUS of where it was)
+    np.testing.assert_array_equal(pol(obs([[0.3, 0.0], moving(0)])), first)  # nothing seen yet
+    assert pol.decoder.bias is None
+    drawn = []
+    for t in range(1, 12):
+        a = pol(obs([[0.3, 0.0], moving(t)]))  # env 0 stands still: back where it was
+        b = pol.decoder.bias
+        assert b.shape == (2, 2, len(tok)) and b[0].any() and not b[1].any()
+        np.testing.assert_array_equal(a[1], first[1])  # the moving arm stays greedy
+        drawn.append(codec.to_bins(a[0]))
+    assert pol.escapes == 11 and len({tuple(d) for d in drawn}) > 3  # sampled, not one answer
+    # back after a detour: within the window it counts, beyond it not
+    pol.reset(1, seeds=[5])
+    path = [[0.3, 0.0]] + [[0.3, 0.01 * (t + 1)] for t in range(ESCAPE_WINDOW)]
+    for p in path[:-1]:
+        pol(obs([p]))
+    assert pol.escapes == 11
+    pol(obs([[0.3, 0.0 + ESCAPE_RADIUS / 2]]))  # the first position is still in the window
+    assert pol.escapes == 12
+    pol.reset(1, seeds=[5])
+    for p in path:
+        pol(obs([p]))
+    pol(obs([[0.3, 0.0]]))  # ESCAPE_WINDOW calls later: forgotten
+    assert pol.escapes == 12
+
+    def draws(p, seeds, envs):
+        p.reset(len(seeds), seeds=seeds)
+        return np.stack([p(obs([[0.3, 0.0]] * len(seeds)))[envs] for _ in range(6)])
+
+    again = VLAPolicy(params, cfg, tok, escape=1e3, seed=1)
+    np.testing.assert_array_equal(draws(pol, [5, 6], 0), draws(again, [7, 5], 1))  # same episode, any slot
+    assert not np.array_equal(draws(pol, [5], 0), draws(pol, [9], 0))
+    assert not np.array_equal(draws(pol, [5], 0), draws(VLAPolicy(params, cfg, tok, escape=1e3, seed=2), [5], 0))
+    d5 = draws(pol, [5, 6], 0)
+    pol.reset(2, seeds=[8, 8])
+    pol(obs([[0.3, 0.0]] * 2))
+    pol.reset_slots([0], [5])  # slot 0 starts episode 5 afresh
+    np.testing.assert_array_equal(np.stack([pol(obs([[0.3, 0.0]] * 2))[0] for _ in range(6)]), d5)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="escape must be finite and >= 0"):
+            VLAPolicy(params, cfg, tok, escape=bad)
+    with pytest.raises(PolicyOptionError, match="escape needs a checkpoint without action chunks"):
+        VLAPolicy(noisy_params(c2 := preset("tiny", vocab_size=len(tok), chunk=2, execute=2)), c2, tok, escape=1.0)
+
+
 def test_policy_chunks_and_previous_frame(tok):
     cfg = preset("tiny", vocab_size=len(tok), chunk=3, execute=2)
     rng = np.random.default_rng(0)

@@ -40,7 +40,9 @@ def test_defaults_are_the_cards_recipe():
     assert export[:5] == ("python", "-m", "model.checkpoint", "runs/recipe/train/run_s1_12000",
                           "runs/recipe/exp/policy")
     assert export[5:] == ("--soup", "runs/recipe/train/run_s2_12000", "runs/recipe/train/run_s1_3000",
-                          "runs/recipe/train/run_s2_3000")
+                          "runs/recipe/train/run_s2_3000", "--escape", "1.0")  # the shipped decoding
+    greedy = recipe.plan(recipe.RecipeConfig(escape=0.0))[-1].argv
+    assert greedy == export[:-2]
     assert dict(steps[0].env) == {"JAX_PLATFORMS": "cpu"}  # generation leaves a GPU to training
 
 

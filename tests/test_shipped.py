@@ -29,3 +29,30 @@ def test_shipped_policy_actions_parse_on_a_live_env():
         assert codec.format_bins(codec.to_bins(action)) == codec.encode(action)
         assert np.allclose(codec.quantize(action), action) and np.all(np.abs(action) <= codec.ACTION_MAX)
         obs, *_ = env.step(action)
+
+
+def test_the_shipped_policy_carries_its_decoding_and_a_bad_one_is_refused(tmp_path):
+    """load_policy takes the export's decode.escape unless told otherwise; older checkpoints
+    (no "decode" section) decode greedily; a malformed section names the problem."""
+    import json
+    import shutil
+
+    import pytest
+
+    from model.checkpoint import CheckpointError
+    from model.policy import decode_defaults
+
+    assert load_policy(DEFAULT_CHECKPOINT).escape == 1.0
+    assert load_policy(DEFAULT_CHECKPOINT, escape=0.0).escape == 0.0
+    stage12 = DEFAULT_CHECKPOINT.parent / "stage12"
+    assert decode_defaults(stage12) == {"escape": 0.0}
+    bad = tmp_path / "bad"
+    shutil.copytree(DEFAULT_CHECKPOINT, bad)
+    conf = json.loads((bad / "config.json").read_text())
+    for section, message in (({"escape": -1}, "decode.escape must be a number >= 0"),
+                             ({"escape": "1"}, "decode.escape must be a number >= 0"),
+                             ({"temperature": 1.0}, "keys from \\['escape'\\]"),
+                             ([1.0], "must be an object")):
+        (bad / "config.json").write_text(json.dumps({**conf, "decode": section}))
+        with pytest.raises(CheckpointError, match=message):
+            load_policy(bad)
