@@ -21,6 +21,11 @@ nearer the oracle's states; the label stored is the oracle's either way.
 the visited states instead of the oracle (its greedy bins): a teacher whose labels are a smooth
 function of the state, where the oracle's labels switch between pushing and going round.
 --relabel-beta then executes the teacher's label.
+
+--relabel-escape T: the relabel checkpoint decodes with model.policy's loop escape at temperature
+T (default: its export's own decode.escape, so `model/checkpoints/default` samples where it
+loops; 0: greedy). The resolved value is part of the manifest's args when nonzero, so a resume
+cannot mix two decodings.
 """
 
 from __future__ import annotations
@@ -68,6 +73,7 @@ class GenConfig:
     shard_size: int = DEFAULT_SHARD_SIZE
     relabel_beta: float = 0.0  # probability that a relabel step executes the oracle's label
     label_with: str | None = None  # a state-BC teacher that labels relabel rollouts (None: the oracle)
+    relabel_escape: float = 0.0  # the relabel policy's loop-escape temperature, resolved (model.policy)
 
     def __post_init__(self):
         if not (math.isfinite(self.noise) and self.noise >= 0):
@@ -80,6 +86,10 @@ class GenConfig:
             raise ValueError(f"relabel_beta must be in [0, 1], got {self.relabel_beta}")
         if self.relabel_beta > 0 and not self.relabel_with:
             raise ValueError("relabel_beta needs relabel_with (a policy to mix with the oracle)")
+        if not (math.isfinite(self.relabel_escape) and self.relabel_escape >= 0):
+            raise ValueError(f"relabel_escape must be finite and >= 0, got {self.relabel_escape}")
+        if self.relabel_escape > 0 and not self.relabel_with:
+            raise ValueError("relabel_escape needs relabel_with (the policy that decodes with it)")
 
     def to_args(self) -> dict:
         return {"episodes": self.episodes, "tasks": list(self.tasks), "blocks": self.blocks,
@@ -88,14 +98,16 @@ class GenConfig:
                 "relabel_with": self.relabel_with, "shard_size": self.shard_size,
                 # only when set: datasets made before the option keep their manifests' args
                 **({"relabel_beta": float(self.relabel_beta)} if self.relabel_beta else {}),
-                **({"label_with": self.label_with} if self.label_with else {})}
+                **({"label_with": self.label_with} if self.label_with else {}),
+                **({"relabel_escape": float(self.relabel_escape)} if self.relabel_escape else {})}
 
     @staticmethod
     def from_args(a: dict) -> GenConfig:
         return GenConfig(episodes=a["episodes"], tasks=tuple(a["tasks"]), blocks=a["blocks"], seed=a["seed"],
                          keep_failed=a["keep_failed"], noise=a["noise"], obs_size=tuple(a["obs_size"]),
                          max_steps=a["max_steps"], relabel_with=a["relabel_with"], shard_size=a["shard_size"],
-                         relabel_beta=a.get("relabel_beta", 0.0), label_with=a.get("label_with"))
+                         relabel_beta=a.get("relabel_beta", 0.0), label_with=a.get("label_with"),
+                         relabel_escape=a.get("relabel_escape", 0.0))
 
     def env_kwargs(self, family: str) -> dict:
         return {"task": family, "blocks": self.blocks, "obs_size": tuple(self.obs_size),
@@ -191,7 +203,9 @@ class Roller:
         if cfg.relabel_with:
             # the one upward import of data/ (see module docstring)
             self.policies = importlib.import_module("eval.policies")
-            self.policy = self.policies.make_policy(cfg.relabel_with)
+            decoding = ({} if cfg.relabel_with in self.policies.SPECS
+                        else self.policies.decoding_kwargs(cfg.relabel_with, cfg.relabel_escape))
+            self.policy = self.policies.make_policy(cfg.relabel_with, **decoding)
         self.teacher = None  # labels in place of the oracle (--label-with)
         if cfg.label_with:
             self.teacher = self.policies.make_policy(cfg.label_with)
@@ -495,8 +509,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label-with", default=None,
                    help="with --relabel-with: label the rollouts with this privileged-state policy "
                         "(langtable state-bc) instead of the oracle")
+    p.add_argument("--relabel-escape", type=float, default=None, metavar="T",
+                   help="with a checkpoint --relabel-with: its loop-escape temperature (model.policy; 0: "
+                        "greedy; default: the export's own decode.escape), recorded in the manifest")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
+
+
+def relabel_escape(policy: str | None, escape: float | None) -> float:
+    """--relabel-escape resolved: the value given, else a checkpoint export's own decode.escape
+    (0 for 'random', a state-BC folder or no --relabel-with), so the manifest records what ran."""
+    if policy is None or policy in ("oracle", "random"):
+        if escape is not None:
+            raise ValueError(f"--relabel-escape applies to a checkpoint --relabel-with, not {policy!r}")
+        return 0.0
+    policies = importlib.import_module("eval.policies")  # the CLI's upward import (module docstring)
+    return float(policies.decoding_kwargs(policy, escape).get("escape", 0.0))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -507,7 +535,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = GenConfig(episodes=a.episodes, tasks=tasks.parse_families(a.tasks), blocks=a.blocks, seed=a.seed,
                         keep_failed=a.keep_failed, noise=a.noise, obs_size=parse_size(a.obs_size),
                         max_steps=a.max_steps, relabel_with=a.relabel_with, shard_size=a.shard_size,
-                        relabel_beta=a.relabel_beta, label_with=a.label_with)
+                        relabel_beta=a.relabel_beta, label_with=a.label_with,
+                        relabel_escape=relabel_escape(a.relabel_with, a.relabel_escape))
         generate(a.out, cfg, workers=a.workers, shards=a.shards, progress=not a.quiet)
     except (ValueError, store.ManifestError, store.CorruptShardError) as e:
         print(f"langtable generate: error: {e}", file=sys.stderr)

@@ -8,7 +8,7 @@ list[str]) and `states` the scene states (env.unwrapped.get_state()) or None.
 Two optional extensions the rollout uses when a policy has them:
 - `needs_states = True`: the rollout collects the scene states (the oracle); otherwise None.
   The state of a slot with no running episode is None (its action is dropped anyway).
-- `reset_slots(slots, seeds)` (or model.policy's `reset_env(i)`): reset only some batch slots,
+- `reset_slots(slots, seeds)` (or a bare `reset_env(i)`): reset only some batch slots,
   so a finished episode's slot takes the next episode at once (continuous batching). Without
   either the rollout runs in waves.
 `seeds` are the episodes' env seeds: a stochastic policy seeds each slot from its episode, so an
@@ -123,6 +123,27 @@ def check_checkpoint(path: str | Path) -> Path:
     return p
 
 
+def decoding_kwargs(path: str | Path, escape: float | None, seed: int = 0) -> dict:
+    """The decoding keywords of a checkpoint policy, resolved so that a record of them says what
+    ran: {"escape": T} (plus "seed" when T > 0) for a VLA checkpoint, T being `escape` or, when
+    None, its export's own (model.policy.decode_defaults); {} for a state-BC folder, which has
+    no decoding. ValueError naming a missing or unreadable checkpoint."""
+    p = check_checkpoint(path)
+    from model import state_bc
+    from model.checkpoint import CheckpointError
+    from model.policy import decode_defaults
+
+    if state_bc.is_state_bc(p):
+        if escape is not None:
+            raise ValueError(f"{str(p)!r} is a state-BC policy: it has no decoding to set (escape {escape})")
+        return {}
+    try:
+        t = decode_defaults(p)["escape"] if escape is None else float(escape)
+    except CheckpointError as e:
+        raise ValueError(str(e)) from e
+    return {"escape": t, "seed": int(seed)} if t else {"escape": t}
+
+
 def load_checkpoint_policy(path: str | Path, **kw) -> Policy:
     """model.policy.load_policy(path), with a missing or unreadable checkpoint as a ValueError."""
     p = check_checkpoint(path)
@@ -172,7 +193,7 @@ def policy_config(policy: Any, spec: str) -> dict:
     out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in out.items()}
     out = {k: (v if isinstance(v, (int, float, str, bool, type(None), list, dict)) else repr(v)) for k, v in out.items()}
     res = {"spec": spec, "class": type(policy).__name__, **out}
-    for k in ("pick", "stick", "escape", "ensemble"):  # model.policy.VLAPolicy: how its actions are decoded
+    for k in ("pick", "stick", "escape", "seed", "ensemble"):  # model.policy.VLAPolicy: how its actions are decoded
         if hasattr(policy, k):
             res[k] = getattr(policy, k)
     if spec not in SPECS:  # an exported checkpoint names its params' hash; so does each member

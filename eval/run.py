@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from eval import failures, metrics
-from eval.policies import SPECS, check_checkpoint, make_policy, policy_config
+from eval.policies import SPECS, check_checkpoint, decoding_kwargs, make_policy, policy_config
 from eval.rollout import (
     SPLITS,
     BatchRollout,
@@ -50,7 +50,7 @@ SCHEMA = "langtable.eval/1"
 CONFIG_KEYS = ("policy", "split", "env", "policy_kw", "oracle_labels")  # must match on --resume
 # what a run.json written before a key existed meant by its absence
 CONFIG_DEFAULTS = {"oracle_labels": False}
-CHECKPOINT_KW_DEFAULTS = {"escape": 0.0, "seed": 0}  # the same, in a checkpoint policy's policy_kw
+VLA_KW_DEFAULTS = {"escape": 0.0}  # the same, in a VLA checkpoint's policy_kw
 
 
 class UsageError(ValueError):
@@ -280,6 +280,8 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.video < 0:
         raise ValueError(f"--video must be >= 0, got {args.video}")
+    if args.policy_seed < 0:
+        raise ValueError(f"--policy-seed must be >= 0, got {args.policy_seed}")
     if args.split not in SPLITS:
         raise ValueError(f"unknown split {args.split!r}: expected one of {tuple(SPLITS)}")
     if args.blocks not in MODES:
@@ -323,14 +325,7 @@ def policy_kwargs(args: argparse.Namespace) -> dict:
     kw = {**kw, "stick": args.stick} if args.stick else kw
     # escape resolved here, not left to the checkpoint, so that run.json says what ran and a
     # --resume cannot mix another decoding into the folder
-    from model.checkpoint import CheckpointError
-    from model.policy import decode_defaults
-
-    try:
-        escape = decode_defaults(args.policy)["escape"] if args.escape is None else args.escape
-    except CheckpointError as e:
-        raise ValueError(str(e)) from e
-    kw = {**kw, "escape": escape, "seed": args.policy_seed}
+    kw = {**kw, **decoding_kwargs(args.policy, args.escape, args.policy_seed)}
     kw = {**kw, "ensemble": list(args.ensemble)} if args.ensemble else kw
     return {**kw, "true_plan": True} if args.true_plan else kw
 
@@ -355,9 +350,10 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     if args.resume and (out / "run.json").exists():
         old = json.loads((out / "run.json").read_text())
         old = {**CONFIG_DEFAULTS, **old}
-        if args.policy not in SPECS:
-            old["policy_kw"] = {**CHECKPOINT_KW_DEFAULTS, **old.get("policy_kw", {})}
-        diff = [k for k in CONFIG_KEYS if json.dumps(old.get(k)) != json.dumps(config[k])]
+        if "escape" in kw:  # a VLA checkpoint (not a state-BC folder)
+            old["policy_kw"] = {**VLA_KW_DEFAULTS, **old.get("policy_kw", {})}
+        diff = [k for k in CONFIG_KEYS
+                if json.dumps(old.get(k), sort_keys=True) != json.dumps(config[k], sort_keys=True)]
         if diff:
             raise UsageError(f"--resume: {out} was run with a different {', '.join(diff)}: "
                              f"{ {k: old.get(k) for k in diff} } vs { {k: config[k] for k in diff} }")

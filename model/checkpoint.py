@@ -313,8 +313,14 @@ def main(argv: list[str] | None = None) -> int:
         extra["soup"] = [str(args.run), *args.soup]
     if args.base is not None:
         extra["extrapolated"] = {"base": str(args.base), "scale": args.scale}
-    if args.escape is not None:
-        extra["decode"] = {"escape": args.escape}
+    # the decoding travels with the weights: --escape, else what RUN's own config.json says
+    decode = {"escape": args.escape} if args.escape is not None else conf.get("decode")
+    if decode is not None:
+        if decode.get("escape") and cfg.chunk != 1:
+            print(f"export: --escape needs a model without action chunks; {args.run} has chunk={cfg.chunk}",
+                  file=sys.stderr)
+            return 1
+        extra["decode"] = decode
     out = export(params, cfg, tok, args.out, args.dtype, extra=extra)
     size = (out / "params.msgpack").stat().st_size
     print(f"exported {args.run} -> {out} ({args.dtype}, {size / 1e6:.2f} MB of parameters)")

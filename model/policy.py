@@ -10,7 +10,8 @@ call (the first call of an episode uses the current frame twice, so the two-fram
 defined from step 0), prompts with data.prompts.action_prompt, decodes under the action
 grammar (each integer by argmax, or by the median of its distribution: `pick`), drops a plan (cfg.plan: the model's own "bR bC gR gC") and converts "X Y" to metres with langtable.codec.decode. With chunks (cfg.chunk = k)
 the policy executes the first cfg.execute actions of each decoded chunk before asking again.
-Vector envs that autoreset one member: call `policy.reset_env(i)` for it.
+Vector envs that autoreset one member: call `policy.reset_env(i, seed)` for it (the seed of its
+new episode, which `escape`'s draws follow).
 """
 
 from __future__ import annotations
@@ -68,8 +69,15 @@ class VLAPolicy:
             raise ValueError(f"escape must be finite and >= 0, got {escape}")
         if escape and self.cfg.chunk != 1:
             raise PolicyOptionError("escape needs a checkpoint without action chunks (chunk = 1)")
+        if escape and pick != "argmax":  # the median of noisy logits is not a draw at temperature T
+            raise PolicyOptionError(f"escape (here {escape}) samples where greedy decoding loops: it needs "
+                                    f"pick='argmax', not {pick!r} (decode with escape 0, `--escape 0`, for that)")
+        if int(seed) < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
         self.escape, self.seed = float(escape), int(seed)
-        self.escapes = 0  # calls that sampled, over the policy's life (a diagnostic)
+        # envs x calls that sampled, over the policy's life (a diagnostic: an idle slot, whose
+        # observation no longer changes, counts on every call)
+        self.escapes = 0
         # ensemble: the paths of the members after the first, and then params must be all the
         # members' stacked on a leading axis (E, ...; model.checkpoint.ensemble builds both)
         self.ensemble = tuple(str(p) for p in ensemble)
@@ -91,20 +99,23 @@ class VLAPolicy:
         self.last_answers: list[str | None] = [None] * n  # each env's last decoded text (its plan)
         self.last_bins: list[np.ndarray | None] = [None] * n  # its last executed decoded action, bins (2,)
         self.arm: list[list[np.ndarray]] = [[] for _ in range(n)]  # the effector (2,) m at recent calls
-        self.rngs = [self._rng(None if seeds is None else seeds[i]) for i in range(n)]
+        self.rngs = [self._rng(i if seeds is None else seeds[i], seeded=seeds is not None) for i in range(n)]
 
     def reset_env(self, i: int, seed: int | None = None) -> None:
-        """Forget env i's previous frame and pending actions (its episode restarted)."""
+        """Forget env i's previous frame and pending actions (its episode restarted); seed: the
+        new episode's (escape's draws follow it; without one they follow the slot)."""
         self.prev[i], self.queue[i], self.last_answers[i], self.last_bins[i] = None, [], None, None
-        self.arm[i], self.rngs[i] = [], self._rng(seed)
+        self.arm[i], self.rngs[i] = [], self._rng(i if seed is None else seed, seeded=seed is not None)
 
     def reset_slots(self, slots: list[int], seeds: list[int]) -> None:
         """reset_env for each slot, with its new episode's seed."""
         for i, s in zip(slots, seeds, strict=True):
             self.reset_env(i, s)
 
-    def _rng(self, episode_seed: int | None) -> np.random.Generator:
-        return np.random.default_rng([self.seed, 0 if episode_seed is None else int(episode_seed)])
+    def _rng(self, key: int, seeded: bool) -> np.random.Generator:
+        """escape's generator for an episode seed (32-bit, as eval's), or for a slot index when
+        the caller gave no seeds (offset past 2**32, so the two never collide)."""
+        return np.random.default_rng([self.seed, int(key) if seeded else 2**32 + int(key)])
 
     def __call__(self, obs: dict, states: list[dict] | None = None) -> np.ndarray:
         rgb = np.asarray(obs["rgb"], np.uint8)
@@ -145,7 +156,8 @@ class VLAPolicy:
     def _escape_bias(self, need: list[int], eff: np.ndarray, bias: np.ndarray | None) -> np.ndarray | None:
         """`bias` plus, for each env in `need` whose arm is back where it was, `escape` times
         Gumbel noise on every logit: the argmax of logits + T * Gumbel samples softmax(logits / T),
-        and each integer is then drawn given those before it. Records the arm positions."""
+        and each integer is then drawn given those before it (a plan's integers too, when the
+        model writes one). Records the arm positions."""
         if not self.escape:
             return bias
         back = []

@@ -227,6 +227,7 @@ def test_relabel_runs_waves_for_a_policy_that_cannot_reset_one_slot(tmp_path, mo
             return np.full((self.n, 2), 0.01)
 
     monkeypatch.setattr(policies, "make_policy", lambda spec, **kw: WholeBatchOnly())
+    monkeypatch.setattr(policies, "decoding_kwargs", lambda *a, **k: {})  # no checkpoint to read
     monkeypatch.setattr(gen, "RELABEL_SLOTS", 2)
     cfg = gen.GenConfig(episodes=5, tasks=("block2block",), blocks="block4", obs_size=(24, 32), max_steps=4,
                         shard_size=5, keep_failed=True, relabel_with="stand-in")
@@ -369,3 +370,30 @@ def test_inspect_compare_checks_the_states_and_measures_the_labels(tmp_path, cap
     assert inspect.compare_labels(tmp_path / "a", tmp_path / "d")["only_a"] == 1
     assert inspect.main([str(tmp_path / "a"), "--compare", str(tmp_path / "d")]) == 0
     assert "not compared: 1 shards only in" in capsys.readouterr().err
+
+
+def test_relabel_escape_is_resolved_recorded_and_refused_where_it_cannot_apply(tmp_path):
+    """--relabel-escape: a checkpoint's own decode.escape unless given; 0 for random; recorded in
+    the manifest's args (and its regenerate command) only when nonzero; refused without a
+    checkpoint to decode."""
+    root = Path(__file__).resolve().parents[1] / "model" / "checkpoints"
+    assert gen.relabel_escape(str(root / "default"), None) == 1.0  # the shipped export's decoding
+    assert gen.relabel_escape(str(root / "default"), 0.0) == 0.0
+    assert gen.relabel_escape(str(root / "stage12"), None) == 0.0  # an export without one
+    assert gen.relabel_escape("random", None) == 0.0 and gen.relabel_escape(None, None) == 0.0
+    with pytest.raises(ValueError, match="applies to a checkpoint --relabel-with, not 'random'"):
+        gen.relabel_escape("random", 1.0)
+    bc = tmp_path / "bc"
+    bc.mkdir()
+    from model import state_bc
+    (bc / state_bc.CONFIG_FILE).write_text("{}")
+    with pytest.raises(ValueError, match="state-BC policy: it has no decoding"):
+        gen.relabel_escape(str(bc), 1.0)
+    base = dict(episodes=2, tasks=("block2block",), blocks="block4", relabel_with=str(root / "default"))
+    args = gen.GenConfig(**base, relabel_escape=1.0).to_args()
+    assert args["relabel_escape"] == 1.0 and gen.GenConfig.from_args(args).relabel_escape == 1.0
+    assert "--relabel-escape 1.0" in store.generate_command(args, "d")
+    assert "relabel_escape" not in gen.GenConfig(**base).to_args()  # older manifests' args stay
+    assert "--relabel-escape 0.0" in store.generate_command(gen.GenConfig(**base).to_args(), "d")
+    with pytest.raises(ValueError, match="relabel_escape needs relabel_with"):
+        gen.GenConfig(episodes=2, tasks=("block2block",), relabel_escape=1.0)

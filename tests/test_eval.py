@@ -156,6 +156,9 @@ def test_resume_refuses_to_mix_labelled_and_unlabelled_episodes(tmp_path, capsys
      "--stick must be finite and >= 0"),
     (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"), "--escape", "nan"],
      "--escape must be finite and >= 0"),
+    (["--policy-seed", "-1"], "--policy-seed must be >= 0"),
+    (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"), "--pick", "median"],
+     "needs pick='argmax', not 'median'"),
 ])
 def test_bad_input_is_a_clear_error_before_any_work(tmp_path, capsys, bad, message):
     out = tmp_path / "never"
@@ -302,12 +305,25 @@ def test_checkpoint_flags_reach_the_policy_and_the_escape_is_resolved():
     decode.escape unless --escape is given) so that run.json records what ran."""
     kw = lambda *a: run.policy_kwargs(run.build_parser().parse_args(["--out", "x", *a]))  # noqa: E731
     assert kw("--policy", STAGE12, "--true-plan", "--execute", "1") == {
-        "execute": 1, "escape": 0.0, "seed": 0, "true_plan": True}
+        "execute": 1, "escape": 0.0, "true_plan": True}
     assert "true_plan" not in kw("--policy", STAGE12)
     assert kw("--policy", SHIPPED)["escape"] == 1.0  # the shipped config.json's decode.escape
-    assert kw("--policy", SHIPPED, "--escape", "0", "--policy-seed", "3") == {"escape": 0.0, "seed": 3}
-    with pytest.raises(ValueError, match="missing config.json"):
+    assert kw("--policy", SHIPPED, "--escape", "0", "--policy-seed", "3") == {"escape": 0.0}  # greedy: no draws
+    assert kw("--policy", SHIPPED, "--policy-seed", "3") == {"escape": 1.0, "seed": 3}
+    with pytest.raises(ValueError, match="checkpoint not found"):
         kw("--policy", "no/such/ckpt")
+
+
+def test_a_state_bc_policy_takes_no_decoding(tmp_path):
+    """A state-BC folder has no decoding: no escape keywords, and --escape is refused by name."""
+    from model import state_bc
+
+    bc = tmp_path / "bc"
+    bc.mkdir()
+    (bc / state_bc.CONFIG_FILE).write_text("{}")
+    assert run.policy_kwargs(run.build_parser().parse_args(["--out", "x", "--policy", str(bc)])) == {}
+    with pytest.raises(ValueError, match="state-BC policy: it has no decoding to set"):
+        run.policy_kwargs(run.build_parser().parse_args(["--out", "x", "--policy", str(bc), "--escape", "1"]))
 
 
 def test_a_resume_cannot_mix_decodings(tmp_path, monkeypatch):
@@ -332,6 +348,13 @@ def test_a_resume_cannot_mix_decodings(tmp_path, monkeypatch):
         run.evaluate(run.build_parser().parse_args(base))
     with pytest.raises(Passed):  # the checks passed; run.json is written next
         run.evaluate(run.build_parser().parse_args([*base, "--escape", "0"]))
+    # keyword order does not matter: an old --stick folder, and one this code wrote
+    for old_kw in ({"stick": 0.5}, {"escape": 1.0, "seed": 0, "stick": 0.5}):
+        conf = json.loads((out / "run.json").read_text())
+        (out / "run.json").write_text(json.dumps({**conf, "policy_kw": old_kw}))
+        flags = ["--stick", "0.5"] + (["--escape", "0"] if "escape" not in old_kw else [])
+        with pytest.raises(Passed):
+            run.evaluate(run.build_parser().parse_args([*base, *flags]))
 
 
 def test_one_block_evals_run_the_one_block_families_and_refuse_the_others(tmp_path, capsys):

@@ -313,9 +313,16 @@ def test_escape_samples_only_where_the_arm_came_back(tok):
     pol(obs([[0.3, 0.0]] * 2))
     pol.reset_slots([0], [5])  # slot 0 starts episode 5 afresh
     np.testing.assert_array_equal(np.stack([pol(obs([[0.3, 0.0]] * 2))[0] for _ in range(6)]), d5)
+    pol.reset(2)  # no seeds: the draws follow the slot, so two envs still draw apart
+    rows = np.stack([pol(obs([[0.3, 0.0]] * 2)) for _ in range(6)])
+    assert not np.array_equal(rows[1:, 0], rows[1:, 1])
     for bad in (-1.0, float("nan")):
         with pytest.raises(ValueError, match="escape must be finite and >= 0"):
             VLAPolicy(params, cfg, tok, escape=bad)
+    with pytest.raises(ValueError, match="seed must be >= 0"):
+        VLAPolicy(params, cfg, tok, escape=1.0, seed=-1)
+    with pytest.raises(PolicyOptionError, match="needs pick='argmax'"):
+        VLAPolicy(params, cfg, tok, escape=1.0, pick="median")
     with pytest.raises(PolicyOptionError, match="escape needs a checkpoint without action chunks"):
         VLAPolicy(noisy_params(c2 := preset("tiny", vocab_size=len(tok), chunk=2, execute=2)), c2, tok, escape=1.0)
 
@@ -616,6 +623,15 @@ def test_soup_of_runs_and_exports(run, tmp_path, tok):
         assert not (tmp_path / f"s_{bad}").exists()
     with pytest.raises(ckpt_lib.CheckpointError, match="two or more distinct"):
         ckpt_lib.soup([out, out])
+    # the decoding travels with the weights: --escape writes it, a re-export keeps it, and a
+    # chunked model cannot take it
+    assert ckpt_lib.main([str(out), str(tmp_path / "esc"), "--escape", "0.5"]) == 0
+    assert json.loads((tmp_path / "esc" / "config.json").read_text())["decode"] == {"escape": 0.5}
+    assert ckpt_lib.main([str(tmp_path / "esc"), str(tmp_path / "esc32"), "--dtype", "float32"]) == 0
+    assert json.loads((tmp_path / "esc32" / "config.json").read_text())["decode"] == {"escape": 0.5}
+    assert "decode" not in json.loads((tmp_path / "soup" / "config.json").read_text())
+    assert ckpt_lib.main([str(tmp_path / "other_cfg"), str(tmp_path / "chunked"), "--escape", "1"]) == 1
+    assert not (tmp_path / "chunked").exists()
     # an ensemble stacks the same members on a leading axis, with the same refusals
     stacked, _, _ = ckpt_lib.ensemble([out, tmp_path / "at4"])
     for a, b, e in zip(*(jax.tree_util.tree_leaves(t) for t in (res["params"], p4, stacked)), strict=True):
