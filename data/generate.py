@@ -310,6 +310,13 @@ _WORKER: dict = {}  # per worker process: its Roller, progress queue and parent 
 
 def _init_worker(args: dict, progress) -> None:
     _WORKER.update(progress=progress, parent=os.getppid())
+    if args.get("relabel_with"):
+        # one XLA:CPU thread per worker: K workers each threading over all the cores oversubscribe
+        # them K times (16 workers on a 16-core machine: 256 threads). Set before JAX starts its
+        # backend; the relabel policy is this CLI path's upward import (module docstring).
+        from model.train import ONE_THREAD_FLAGS
+
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_FLAGS}".strip()
     try:
         _WORKER["roller"] = Roller(GenConfig.from_args(args))
     except Exception as e:  # an initializer that raises makes Pool respawn workers forever
