@@ -73,7 +73,9 @@ class GenConfig:
     shard_size: int = DEFAULT_SHARD_SIZE
     relabel_beta: float = 0.0  # probability that a relabel step executes the oracle's label
     label_with: str | None = None  # a state-BC teacher that labels relabel rollouts (None: the oracle)
-    relabel_escape: float = 0.0  # the relabel policy's loop-escape temperature, resolved (model.policy)
+    # the relabel policy's loop-escape temperature, resolved (the CLI resolves an export's own
+    # decode.escape; built here directly, GenConfig decodes greedily unless told)
+    relabel_escape: float = 0.0
 
     def __post_init__(self):
         if not (math.isfinite(self.noise) and self.noise >= 0):
@@ -87,9 +89,9 @@ class GenConfig:
         if self.relabel_beta > 0 and not self.relabel_with:
             raise ValueError("relabel_beta needs relabel_with (a policy to mix with the oracle)")
         if not (math.isfinite(self.relabel_escape) and self.relabel_escape >= 0):
-            raise ValueError(f"relabel_escape must be finite and >= 0, got {self.relabel_escape}")
+            raise ValueError(f"relabel_escape (--relabel-escape) must be finite and >= 0, got {self.relabel_escape}")
         if self.relabel_escape > 0 and not self.relabel_with:
-            raise ValueError("relabel_escape needs relabel_with (the policy that decodes with it)")
+            raise ValueError("relabel_escape (--relabel-escape) needs relabel_with (the policy that decodes with it)")
 
     def to_args(self) -> dict:
         return {"episodes": self.episodes, "tasks": list(self.tasks), "blocks": self.blocks,
@@ -310,14 +312,17 @@ _WORKER: dict = {}  # per worker process: its Roller, progress queue and parent 
 
 def _init_worker(args: dict, progress) -> None:
     _WORKER.update(progress=progress, parent=os.getppid())
-    if args.get("relabel_with"):
-        # one XLA:CPU thread per worker: K workers each threading over all the cores oversubscribe
-        # them K times (16 workers on a 16-core machine: 256 threads). Set before JAX starts its
-        # backend; the relabel policy is this CLI path's upward import (module docstring).
-        from model.train import ONE_THREAD_FLAGS
-
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_FLAGS}".strip()
     try:
+        if args.get("relabel_with") not in (None, "oracle", "random"):
+            # one XLA:CPU thread per worker: K workers each threading over all the cores
+            # oversubscribe them K times (16 workers on 16 cores: 256 threads). Set before JAX
+            # starts its backend, unless the user set the threading; the relabel checkpoint is
+            # this CLI path's upward import (module docstring).
+            from model.train import ONE_THREAD_FLAGS
+
+            flags = os.environ.get("XLA_FLAGS", "")
+            if "xla_cpu_multi_thread_eigen" not in flags:
+                os.environ["XLA_FLAGS"] = f"{flags} {ONE_THREAD_FLAGS}".strip()
         _WORKER["roller"] = Roller(GenConfig.from_args(args))
     except Exception as e:  # an initializer that raises makes Pool respawn workers forever
         _WORKER["error"] = e
@@ -528,7 +533,8 @@ def relabel_escape(policy: str | None, escape: float | None) -> float:
     (0 for 'random', a state-BC folder or no --relabel-with), so the manifest records what ran."""
     if policy is None or policy in ("oracle", "random"):
         if escape is not None:
-            raise ValueError(f"--relabel-escape applies to a checkpoint --relabel-with, not {policy!r}")
+            raise ValueError("--relabel-escape needs --relabel-with CHECKPOINT" if policy is None else
+                             f"--relabel-escape applies to a checkpoint --relabel-with, not {policy!r}")
         return 0.0
     policies = importlib.import_module("eval.policies")  # the CLI's upward import (module docstring)
     return float(policies.decoding_kwargs(policy, escape).get("escape", 0.0))

@@ -364,7 +364,7 @@ def generate_command(args: dict, root: str | Path, shards: tuple[int, int] | Non
         parts.append("--keep-failed")
     if args.get("relabel_with"):
         parts += ["--relabel-with", args["relabel_with"]]
-        if args["relabel_with"] != "random":  # explicit: an export's default decoding may change
+        if args["relabel_with"] not in ("oracle", "random"):  # explicit: an export's default may change
             parts += ["--relabel-escape", repr(float(args.get("relabel_escape", 0.0)))]
     if args.get("relabel_beta"):
         parts += ["--relabel-beta", repr(args["relabel_beta"])]

@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         fams = parse_families(a.tasks)
-        policy = load_policy(a.policy)
+        policy = load_policy(a.policy, escape=0.0)  # its decoder is used directly
         scores = locate_scores(policy.decoder, fams, a.episodes, a.split, a.blocks, policy.cfg.image_size)
     except (ValueError, OSError, RuntimeError) as e:  # bad tasks, blocks or checkpoint
         p.error(str(e))

@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         fams = parse_families(a.tasks)
-        res = agreement(load_policy(a.policy, pick=a.pick), a.data, a.episodes, fams)
+        res = agreement(load_policy(a.policy, pick=a.pick, escape=0.0), a.data, a.episodes, fams)
     except (ValueError, OSError, RuntimeError) as e:  # bad tasks, checkpoint or shard
         p.error(str(e))
     res.update(policy=a.policy, data=a.data, tasks=list(fams), pick=a.pick)

@@ -134,7 +134,7 @@ def decoding_kwargs(path: str | Path, escape: float | None, seed: int = 0) -> di
     from model.policy import decode_defaults
 
     if state_bc.is_state_bc(p):
-        if escape is not None:
+        if escape:  # 0 or None: nothing asked of it
             raise ValueError(f"{str(p)!r} is a state-BC policy: it has no decoding to set (escape {escape})")
         return {}
     try:

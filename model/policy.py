@@ -70,8 +70,9 @@ class VLAPolicy:
         if escape and self.cfg.chunk != 1:
             raise PolicyOptionError("escape needs a checkpoint without action chunks (chunk = 1)")
         if escape and pick != "argmax":  # the median of noisy logits is not a draw at temperature T
-            raise PolicyOptionError(f"escape (here {escape}) samples where greedy decoding loops: it needs "
-                                    f"pick='argmax', not {pick!r} (decode with escape 0, `--escape 0`, for that)")
+            raise PolicyOptionError(f"escape {escape} (a checkpoint's default comes from its config.json "
+                                    f"decode.escape) samples where greedy decoding loops: it needs pick='argmax', "
+                                    f"not {pick!r}; decode with escape 0 (`--escape 0`) for that")
         if int(seed) < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
         self.escape, self.seed = float(escape), int(seed)
@@ -113,8 +114,8 @@ class VLAPolicy:
             self.reset_env(i, s)
 
     def _rng(self, key: int, seeded: bool) -> np.random.Generator:
-        """escape's generator for an episode seed (32-bit, as eval's), or for a slot index when
-        the caller gave no seeds (offset past 2**32, so the two never collide)."""
+        """escape's generator for an episode seed, or for a slot index when the caller gave no
+        seeds (offset by 2**32, past eval's 32-bit episode seeds)."""
         return np.random.default_rng([self.seed, int(key) if seeded else 2**32 + int(key)])
 
     def __call__(self, obs: dict, states: list[dict] | None = None) -> np.ndarray:

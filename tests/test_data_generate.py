@@ -389,11 +389,17 @@ def test_relabel_escape_is_resolved_recorded_and_refused_where_it_cannot_apply(t
     (bc / state_bc.CONFIG_FILE).write_text("{}")
     with pytest.raises(ValueError, match="state-BC policy: it has no decoding"):
         gen.relabel_escape(str(bc), 1.0)
+    assert gen.relabel_escape(str(bc), None) == 0.0  # a state-BC relabel policy still works as before
+    from eval import policies
+    assert policies.decoding_kwargs(bc, 0.0) == {} and policies.decoding_kwargs(bc, None) == {}
+    for plain in ("random", "oracle"):  # no checkpoint decoding: no flag in the regenerate command
+        cmd = store.generate_command(gen.GenConfig(episodes=2, tasks=("block2block",), relabel_with=plain).to_args(), "d")
+        assert "--relabel-escape" not in cmd
     base = dict(episodes=2, tasks=("block2block",), blocks="block4", relabel_with=str(root / "default"))
     args = gen.GenConfig(**base, relabel_escape=1.0).to_args()
     assert args["relabel_escape"] == 1.0 and gen.GenConfig.from_args(args).relabel_escape == 1.0
     assert "--relabel-escape 1.0" in store.generate_command(args, "d")
     assert "relabel_escape" not in gen.GenConfig(**base).to_args()  # older manifests' args stay
     assert "--relabel-escape 0.0" in store.generate_command(gen.GenConfig(**base).to_args(), "d")
-    with pytest.raises(ValueError, match="relabel_escape needs relabel_with"):
+    with pytest.raises(ValueError, match="relabel_escape \\(--relabel-escape\\) needs relabel_with"):
         gen.GenConfig(episodes=2, tasks=("block2block",), relabel_escape=1.0)
