@@ -164,7 +164,7 @@ class VLAPolicy:
         back = []
         for i in need:
             seen = self.arm[i]
-            if any(float(np.hypot(*(eff[i] - p))) < ESCAPE_RADIUS for p in seen):
+            if seen and np.hypot(*(np.asarray(seen) - eff[i]).T).min() < ESCAPE_RADIUS:
                 back.append(i)
             self.arm[i] = (seen + [eff[i].copy()])[-ESCAPE_WINDOW:]
         if not back:

@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import shlex
 import shutil
@@ -84,7 +85,7 @@ class RecipeConfig:
                         ("widen", self.widen), ("workers", self.workers), ("parallel", self.parallel)):
             if v < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
-        if not (self.escape >= 0 and self.escape != float("inf")):
+        if not (math.isfinite(self.escape) and self.escape >= 0):
             raise ValueError(f"--escape must be finite and >= 0, got {self.escape}")
 
 
