@@ -122,13 +122,26 @@ def grown(cfg: RecipeConfig) -> bool:
 
 
 def model_sets(cfg: RecipeConfig) -> list[str]:
-    """--set flags that make `langtable train` build --init's model after growing it."""
-    if not grown(cfg):
-        return []
+    """--set flags that make `langtable train --config small` build the runs' model: --init's
+    own (grown by --widen/--layers), whatever preset it was made with. Empty for stage 11,
+    which is `small`."""
+    from model.vla import PRESETS, VLAConfig  # here, not at the top: --dry-run stays light
+
     src = json.loads((Path(cfg.init) / "config.json").read_text())["model"]
-    width, heads = src["width"] * cfg.widen, src["heads"] * cfg.widen
-    return ["--set", f"width={width}", "--set", f"heads={heads}",
-            "--set", f"layers={cfg.layers or src['layers']}"]
+    grown_fields = {"width": src["width"] * cfg.widen, "heads": src["heads"] * cfg.widen,
+                    "layers": cfg.layers or src["layers"]}
+    want = VLAConfig.from_dict({**src, **grown_fields}).to_dict()
+    small = PRESETS["small"].to_dict()
+    order = [*grown_fields, *(k for k in want if k not in grown_fields)]
+    return [a for k in order if k not in ("vocab_size", "matmul_dtype") and want[k] != small[k]
+            for a in ("--set", f"{k}={set_value(want[k])}")]
+
+
+def set_value(v) -> str:
+    """A config value as `--set` reads it (model.train.parse_overrides): tuples as 1,2,3."""
+    if isinstance(v, (tuple, list)):
+        return ",".join(str(x) for x in v)
+    return str(v).lower() if isinstance(v, bool) else str(v)
 
 
 def num(x: float) -> str:
@@ -217,41 +230,73 @@ def plan(cfg: RecipeConfig) -> list[Step]:
             *(run_step(cfg, s, n) for s, n in cfg.runs), *steps_after_runs(cfg)]
 
 
+def dry_run(cfg: RecipeConfig) -> list[str]:
+    """plan()'s commands as `--dry-run` prints them: step 3's runs with the `taskset -c` they
+    would get here when they run side by side (the first `--parallel` on their own cores; each
+    later one takes the cores of the run that ended before it, shown here in turn)."""
+    runs = {run_name(s, n) for s, n in cfg.runs}
+    groups = pinnable_cores(cfg.parallel) if cfg.parallel > 1 else None
+    lines, i = [], 0
+    for step in plan(cfg):
+        cores = None
+        if groups and step.name in runs:
+            cores, i = groups[i % len(groups)], i + 1
+        lines.append(pinned_line(step, cores))
+    return lines
+
+
 def shell_line(step: Step) -> str:
     env = " ".join(f"{k}={v}" for k, v in step.env)
     return (env + " " if env else "") + shlex.join(step.argv)
 
 
-def _popen(step: Step, log: Path, core: int | None = None) -> subprocess.Popen:
+def pinned_line(step: Step, cores: tuple[int, ...] | None) -> str:
+    return ("" if cores is None else f"taskset -c {cpu_list(cores)} ") + shell_line(step)
+
+
+def _popen(step: Step, log: Path, cores: tuple[int, ...] | None = None) -> subprocess.Popen:
     """Run a step's command with this interpreter (no PATH lookup), its output to `log`; on
-    Linux, pinned to `core` when given (as `taskset -c core`)."""
+    Linux, pinned to `cores` when given (as `taskset -c cores`)."""
     head = {"langtable": [sys.executable, "-m", "langtable.cli"], "python": [sys.executable]}
     argv = [*head[step.argv[0]], *step.argv[1:]]
     log.parent.mkdir(parents=True, exist_ok=True)
-    pin = None if core is None else (lambda: os.sched_setaffinity(0, {core}))
+    pin = None if cores is None else (lambda: os.sched_setaffinity(0, set(cores)))
     with log.open("a") as f:
-        f.write(f"$ {'' if core is None else f'taskset -c {core} '}{shell_line(step)}\n")
+        f.write(f"$ {pinned_line(step, cores)}\n")
         f.flush()
         return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, preexec_fn=pin,
                                 env={**os.environ, **dict(step.env)})
 
 
-def pinnable_cores(parallel: int) -> list[int] | None:
-    """The cores to pin `parallel` concurrent steps to, one each, or None (one step at a time,
-    fewer cores than steps, or no sched_setaffinity).
+def pinnable_cores(parallel: int) -> list[tuple[int, ...]] | None:
+    """`parallel` disjoint sets of this process's cores, one per concurrent step, each an equal
+    share (2 cores, 2 steps: one each; 16 cores: eight each), or None (one step at a time, fewer
+    cores than steps, or no sched_setaffinity).
 
     Why pin: a training run's float32 bits depend on how many threads XLA:CPU splits its ops
     over. The shipped runs were made one per core (`taskset -c`); two unpinned runs each thread
-    over both cores, which gives other bits from the first step (and overcommits the cores)."""
+    over all the cores, which gives other bits from the first step and overcommits the cores.
+    A share rather than one core each, so that on a many-core machine a run keeps cores for its
+    data loader and its ops."""
     if parallel < 2 or not hasattr(os, "sched_setaffinity"):
         return None
     cores = sorted(os.sched_getaffinity(0))
-    return cores[:parallel] if len(cores) >= parallel else None
+    share = len(cores) // parallel
+    if share < 1:
+        return None
+    return [tuple(cores[i * share:(i + 1) * share]) for i in range(parallel)]
+
+
+def cpu_list(cores: tuple[int, ...]) -> str:
+    """(0,) -> '0'; (0, 1, 2, 3) -> '0-3'; (1, 3) -> '1,3': taskset -c's form."""
+    if len(cores) > 1 and cores == tuple(range(cores[0], cores[-1] + 1)):
+        return f"{cores[0]}-{cores[-1]}"
+    return ",".join(map(str, cores))
 
 
 def execute(steps: list[Step], logs: Path, parallel: int = 1) -> None:
-    """Run steps in order, up to `parallel` at a time (the next starts when one ends), each on a
-    core of its own where there are enough (pinnable_cores); a failure stops the recipe with the
+    """Run steps in order, up to `parallel` at a time (the next starts when one ends), each on its
+    own share of the cores where there are enough (pinnable_cores); a failure stops the recipe with the
     step's name and its log's tail."""
     queue, running = [], []
     for s in steps:
@@ -259,7 +304,8 @@ def execute(steps: list[Step], logs: Path, parallel: int = 1) -> None:
             print(f"recipe: {s.name}: done ({s.done} exists)", flush=True)
         else:
             queue.append(s)
-    free = pinnable_cores(min(parallel, len(queue))) or []
+    # by --parallel, not by what is left: a resumed recipe's last run keeps its share of cores
+    free = (pinnable_cores(parallel) if queue else None) or []
     pinned = bool(free)
     if parallel > 1 and len(queue) > 1 and not pinned:
         print(f"recipe: warning: fewer cores than --parallel {parallel}: side-by-side steps run unpinned, "
@@ -273,20 +319,20 @@ def execute(steps: list[Step], logs: Path, parallel: int = 1) -> None:
                 p.wait()
 
 
-def _drain(queue: list[Step], running: list, free: list[int], pinned: bool, logs: Path, parallel: int) -> None:
+def _drain(queue: list[Step], running: list, free: list[tuple[int, ...]], pinned: bool, logs: Path, parallel: int) -> None:
     while queue or running:
         while queue and len(running) < parallel:
             s = queue.pop(0)
-            core = free.pop(0) if pinned else None
-            print(f"recipe: {s.name}: {'' if core is None else f'taskset -c {core} '}{shell_line(s)}", flush=True)
-            running.append((s, _popen(s, logs / f"{s.name}.log", core), time.perf_counter(), core))
+            cores = free.pop(0) if pinned else None
+            print(f"recipe: {s.name}: {pinned_line(s, cores)}", flush=True)
+            running.append((s, _popen(s, logs / f"{s.name}.log", cores), time.perf_counter(), cores))
         for item in list(running):
-            s, p, t0, core = item
+            s, p, t0, cores = item
             if p.poll() is None:
                 continue
             running.remove(item)
-            if core is not None:
-                free.append(core)
+            if cores is not None:
+                free.append(cores)
             if p.returncode != 0:
                 tail = (logs / f"{s.name}.log").read_text().splitlines()[-5:]
                 raise RuntimeError(f"step {s.name!r} failed (exit {p.returncode}); the end of "
@@ -297,12 +343,15 @@ def _drain(queue: list[Step], running: list, free: list[int], pinned: bool, logs
 
 
 def probe_rate(run_dir: Path) -> float:
-    """Training examples/s of a probe run: the last logged rate (the first row holds compilation)."""
+    """Training examples/s of a probe run: the rate logged at its last step (the first logged
+    step holds compilation). Each step logs one row per task, all with the same rate."""
     rows = [json.loads(r) for r in (run_dir / "metrics.jsonl").read_text().splitlines() if r.strip()]
-    rates = [r["examples_per_s"] for r in rows if r.get("split") == "train" and "examples_per_s" in r]
+    rates = {r["step"]: r["examples_per_s"] for r in rows
+             if r.get("split") == "train" and "examples_per_s" in r}
     if len(rates) < 2:
-        raise RuntimeError(f"{run_dir}/metrics.jsonl: too few training rows to measure a rate")
-    return rates[-1]
+        raise RuntimeError(f"{run_dir}/metrics.jsonl: training rates logged at {len(rates)} step(s); "
+                           "the probe needs two (the first holds compilation)")
+    return rates[max(rates)]
 
 
 def auto_steps(cfg: RecipeConfig, rate: float) -> int:
@@ -391,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (Path(cfg.init) / "config.json").exists():
             raise ValueError(f"--init {cfg.init}: no config.json there (a run or export folder)")
         if args.dry_run:
-            print("\n".join(shell_line(s) for s in plan(cfg)))
+            print("\n".join(dry_run(cfg)))
             return 0
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so execute's cleanup runs on `kill`
         print(json.dumps(run(cfg)))

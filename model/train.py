@@ -575,7 +575,9 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             if step % tcfg.ckpt_every == 0 or step == tcfg.steps:
                 save(step)
             if step % tcfg.log_every == 0 or step == tcfg.steps:
+                t_plot = time.perf_counter()
                 plot_curves(metrics_path, out / "curves.png")
+                t0 += time.perf_counter() - t_plot  # drawing is not training: keep it out of the rate
     finally:
         bar.close()
         ck.close()

@@ -57,6 +57,7 @@ def test_growing_sets_the_model_and_starts_the_runs_from_the_grown_init():
     assert run[run.index("--steps") + 1] == "AUTO"
     probe = steps["probe"].argv
     assert probe[probe.index("--steps") + 1] == str(recipe.PROBE_STEPS)
+    assert recipe.model_sets(recipe.RecipeConfig()) == []  # stage 11 is `small`
     assert "--keep-every" not in probe
     assert list(steps)[-2:] == ["export", "eval"] and "--soup" not in steps["export"].argv
 
@@ -121,8 +122,9 @@ def test_probe_rate_and_auto_steps(tmp_path):
     assert recipe.probe_rate(tmp_path) == 900.0  # the first row holds compilation
     cfg = recipe.RecipeConfig(runs=((1, None),), minutes=2, batch=100)
     assert recipe.auto_steps(cfg, 900.0) == int(0.9 * 120 * 900 / 100)
-    (tmp_path / "metrics.jsonl").write_text(json.dumps(rows[0]) + "\n")
-    with pytest.raises(RuntimeError, match="too few training rows"):
+    one_step = [rows[0], {**rows[0], "task": "position"}]  # two rows, one logged step
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in one_step))
+    with pytest.raises(RuntimeError, match=r"at 1 step\(s\)"):
         recipe.probe_rate(tmp_path)
 
 
@@ -152,8 +154,26 @@ def test_pinnable_cores(monkeypatch):
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {3, 1, 2}, raising=False)
     monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cores: None, raising=False)
     assert recipe.pinnable_cores(1) is None  # one step at a time keeps every core
-    assert recipe.pinnable_cores(2) == [1, 2]
+    assert recipe.pinnable_cores(2) == [(1,), (2,)]
+    assert recipe.pinnable_cores(3) == [(1,), (2,), (3,)]
     assert recipe.pinnable_cores(4) is None  # fewer cores than steps: not pinned
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)), raising=False)
+    assert recipe.pinnable_cores(2) == [tuple(range(8)), tuple(range(8, 16))]  # room for the loader
+    assert [recipe.cpu_list(c) for c in ((0,), (8, 9, 10), (1, 3))] == ["0", "8-10", "1,3"]
+
+
+def test_dry_run_shows_the_cores_side_by_side_runs_get(monkeypatch, capsys):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(4)), raising=False)
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cores: None, raising=False)
+    assert recipe.main(["--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    runs = [ln for ln in lines if "--out runs/recipe/train/run_" in ln]
+    assert [ln.split(" langtable")[0] for ln in runs] == ["taskset -c 0-1", "taskset -c 2-3"] * 2
+    assert all(not ln.startswith("taskset") for ln in lines if ln not in runs)
+    assert [ln.split("taskset -c 0-1 ")[-1].split("taskset -c 2-3 ")[-1] for ln in lines] == \
+        [recipe.shell_line(s) for s in recipe.plan(recipe.RecipeConfig())]
+    assert recipe.main(["--dry-run", "--parallel", "1"]) == 0
+    assert "taskset" not in capsys.readouterr().out
 
 
 @FORK_OK
@@ -184,3 +204,20 @@ def test_a_rerun_with_other_flags_is_refused_and_a_killed_grow_is_cleared(tmp_pa
         recipe.run(dataclasses.replace(cfg, lr=1e-3))
     with pytest.raises(ValueError, match="'runs'"):
         recipe.run(dataclasses.replace(cfg, runs=((1, 10), (2, 10))))
+
+
+def test_an_init_made_with_another_preset_gets_its_model_without_growing(tmp_path):
+    """--init need not be `small`: the runs are told its model (here a 6-layer, patch-8 one)."""
+    from model.vla import PRESETS
+
+    init = tmp_path / "init"
+    init.mkdir()
+    model = PRESETS["small"].replace(layers=6, patch=8, conv_channels=(16,), history=True).to_dict()
+    (init / "config.json").write_text(json.dumps({"model": model}))
+    cfg = recipe.RecipeConfig(init=str(init), runs=((1, 10),))
+    run = recipe.run_step(cfg, 1, 10).argv
+    sets = [run[i + 1] for i, a in enumerate(run) if a == "--set"]
+    assert sets == ["layers=6", "patch=8", "conv_channels=16", "history=true"]
+    from model.train import parse_overrides
+
+    assert PRESETS["small"].replace(**parse_overrides(sets)).to_dict() == model
