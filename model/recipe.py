@@ -125,7 +125,7 @@ def model_sets(cfg: RecipeConfig) -> list[str]:
     """--set flags that make `langtable train --config small` build the runs' model: --init's
     own (grown by --widen/--layers), whatever preset it was made with. Empty for stage 11,
     which is `small`."""
-    from model.vla import PRESETS, VLAConfig  # here, not at the top: --dry-run stays light
+    from model.vla import PRESETS, VLAConfig  # here: the recipe's other steps need no JAX
 
     src = json.loads((Path(cfg.init) / "config.json").read_text())["model"]
     grown_fields = {"width": src["width"] * cfg.widen, "heads": src["heads"] * cfg.widen,
@@ -133,8 +133,12 @@ def model_sets(cfg: RecipeConfig) -> list[str]:
     want = VLAConfig.from_dict({**src, **grown_fields}).to_dict()
     small = PRESETS["small"].to_dict()
     order = [*grown_fields, *(k for k in want if k not in grown_fields)]
-    return [a for k in order if k not in ("vocab_size", "matmul_dtype") and want[k] != small[k]
-            for a in ("--set", f"{k}={set_value(want[k])}")]
+    differ = [k for k in order if k != "vocab_size" and want[k] != small[k]]  # the tokenizer sets vocab_size
+    empty = [k for k in differ if want[k] in ((), [])]
+    if empty:
+        raise ValueError(f"--init {cfg.init}: its {empty} is empty, which `langtable train --set` cannot "
+                         "express; train from it by hand")
+    return [a for k in differ for a in ("--set", f"{k}={set_value(want[k])}")]
 
 
 def set_value(v) -> str:
@@ -232,10 +236,11 @@ def plan(cfg: RecipeConfig) -> list[Step]:
 
 def dry_run(cfg: RecipeConfig) -> list[str]:
     """plan()'s commands as `--dry-run` prints them: step 3's runs with the `taskset -c` they
-    would get here when they run side by side (the first `--parallel` on their own cores; each
-    later one takes the cores of the run that ended before it, shown here in turn)."""
+    would get here when they run side by side. The first `--parallel` get a share each; each
+    later one takes the share of whichever run ends first, shown here in turn (which share
+    does not change the bits, its size does)."""
     runs = {run_name(s, n) for s, n in cfg.runs}
-    groups = pinnable_cores(cfg.parallel) if cfg.parallel > 1 else None
+    groups = pinnable_cores(min(cfg.parallel, len(runs)))
     lines, i = [], 0
     for step in plan(cfg):
         cores = None
@@ -304,8 +309,7 @@ def execute(steps: list[Step], logs: Path, parallel: int = 1) -> None:
             print(f"recipe: {s.name}: done ({s.done} exists)", flush=True)
         else:
             queue.append(s)
-    # by --parallel, not by what is left: a resumed recipe's last run keeps its share of cores
-    free = (pinnable_cores(parallel) if queue else None) or []
+    free = pinnable_cores(min(parallel, len(queue))) or []  # a lone step keeps every core
     pinned = bool(free)
     if parallel > 1 and len(queue) > 1 and not pinned:
         print(f"recipe: warning: fewer cores than --parallel {parallel}: side-by-side steps run unpinned, "
@@ -355,7 +359,8 @@ def probe_rate(run_dir: Path) -> float:
 
 
 def auto_steps(cfg: RecipeConfig, rate: float) -> int:
-    """Steps of cfg.batch that fill cfg.minutes at `rate` examples/s (90%: evaluations, saves)."""
+    """Steps of cfg.batch that fill cfg.minutes at `rate` examples/s (90%: evaluations, saves and
+    curves.png, which the run redraws at most every model.train.PLOT_EVERY_S)."""
     return max(1, int(0.9 * cfg.minutes * 60 * rate / cfg.batch))
 
 

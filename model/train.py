@@ -9,7 +9,9 @@ example's targets and then over the batch (big_vision's per-example normalisatio
 instruction answer does not outweigh a 3-token action. AdamW, linear warm-up then cosine decay,
 global-norm clipping. Metrics (metrics.jsonl, curves.png in the run folder): per task, training
 loss and token accuracy; on held-out batches loss, token accuracy and exact match of the greedy
-(constrained) answer, and for the action task the L1 error in bins.
+(constrained) answer, and for the action task the L1 error in bins. Each training row's
+examples_per_s is wall-clock over its log interval, evaluations and saves included and the
+drawing of curves.png left out (since session 26; redrawn at most every PLOT_EVERY_S).
 
 Resuming: rerunning the same command continues from the newest checkpoint at the same step and
 data position (the loader's state is saved in each checkpoint). The learning-rate schedule is
@@ -341,6 +343,11 @@ def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str
     return out
 
 
+# curves.png is redrawn at a log step at most this often (and at the last step): a fast GPU
+# logging every 50 steps would otherwise spend much of its time drawing
+PLOT_EVERY_S = 30.0
+
+
 def plot_curves(metrics_path: Path, out_png: Path) -> None:
     """Loss per task (train and held-out) and held-out action exact match / L1 against step."""
     import matplotlib
@@ -533,6 +540,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     bar = progress_bar(tcfg.steps, "train", progress, initial=start, unit="step")
     sums: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(4))  # loss, correct, count, n
     t0, seen, last_val = time.perf_counter(), 0, {}
+    last_plot = -math.inf
     it = iter(loader)
     step = start
     try:
@@ -574,10 +582,12 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                 last_val = run_eval(step)
             if step % tcfg.ckpt_every == 0 or step == tcfg.steps:
                 save(step)
-            if step % tcfg.log_every == 0 or step == tcfg.steps:
+            if step == tcfg.steps or (step % tcfg.log_every == 0
+                                      and time.perf_counter() - last_plot >= PLOT_EVERY_S):
                 t_plot = time.perf_counter()
                 plot_curves(metrics_path, out / "curves.png")
-                t0 += time.perf_counter() - t_plot  # drawing is not training: keep it out of the rate
+                last_plot = time.perf_counter()
+                t0 += last_plot - t_plot  # drawing is not training: keep it out of the rate
     finally:
         bar.close()
         ck.close()

@@ -102,6 +102,30 @@ def test_training_lowers_loss_and_writes_metrics(run, tok):
     assert devices.startswith(f"{len(jax.devices())} x ")  # for the curve's axis
 
 
+def test_drawing_the_curves_is_left_out_of_the_rate_and_throttled(tmp_path, tok, monkeypatch):
+    """A slow curves.png (0.3 s a draw) neither lowers the logged examples/s nor is redrawn at
+    every log step; the last step always redraws it."""
+    from model import train as train_mod
+
+    drawn = []
+
+    def slow_plot(metrics_path, out_png):
+        drawn.append(1)
+        import time
+
+        time.sleep(0.3)
+        Path(out_png).write_bytes(b"png")
+
+    monkeypatch.setattr(train_mod, "plot_curves", slow_plot)
+    tcfg = dataclasses.replace(TCFG, steps=6, log_every=1, eval_batches=0, ckpt_every=6)
+    train(preset("tiny"), tcfg, tmp_path, _factory(), tok=tok, progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    rates = {r["step"]: r["examples_per_s"] for r in rows if r["split"] == "train"}
+    assert drawn == [1, 1]  # step 1 (the first log) and the last; PLOT_EVERY_S is 30 s
+    # a draw would hold a one-step interval of 8 examples to below 8 / 0.3 = 27 examples/s
+    assert rates[2] > 8 / 0.3
+
+
 def test_counterfactual_examples_are_scored_as_actions(run, tok):
     """evaluate() gives the counterfactual task (an action prompt, an action answer) the
     action's exact match and L1 in bins, and the other tasks only their exact match."""

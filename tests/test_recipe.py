@@ -159,6 +159,8 @@ def test_pinnable_cores(monkeypatch):
     assert recipe.pinnable_cores(4) is None  # fewer cores than steps: not pinned
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)), raising=False)
     assert recipe.pinnable_cores(2) == [tuple(range(8)), tuple(range(8, 16))]  # room for the loader
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(5)), raising=False)
+    assert recipe.pinnable_cores(2) == [(0, 1), (2, 3)]  # equal shares: the odd core is left over
     assert [recipe.cpu_list(c) for c in ((0,), (8, 9, 10), (1, 3))] == ["0", "8-10", "1,3"]
 
 
@@ -179,15 +181,20 @@ def test_dry_run_shows_the_cores_side_by_side_runs_get(monkeypatch, capsys):
 @FORK_OK
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
                     reason="needs two cores to pin to")
-def test_parallel_steps_run_on_a_core_each(tmp_path):
+def test_parallel_steps_run_on_a_share_of_the_cores_each(tmp_path):
     show = ("python", "-c", "import os; print('cores', sorted(os.sched_getaffinity(0)))")
     steps = [recipe.Step(f"s{i}", show) for i in range(3)]
     recipe.execute(steps, tmp_path, parallel=2)
     seen = [(tmp_path / f"s{i}.log").read_text() for i in range(3)]
     cores = [ast.literal_eval(log.split("cores ")[1].strip()) for log in seen]
-    assert all(len(c) == 1 for c in cores)
-    assert cores[0] != cores[1]  # the first two ran side by side, one core each
+    share = len(os.sched_getaffinity(0)) // 2
+    assert all(len(c) == share for c in cores)
+    assert not set(cores[0]) & set(cores[1])  # the first two ran side by side on their own cores
     assert all(log.startswith("$ taskset -c ") for log in seen)
+    recipe.execute([recipe.Step("lone", show)], tmp_path, parallel=2)  # fewer steps than --parallel
+    lone = (tmp_path / "lone.log").read_text()
+    assert not lone.startswith("$ taskset")
+    assert ast.literal_eval(lone.split("cores ")[1].strip()) == sorted(os.sched_getaffinity(0))
 
 
 def test_a_rerun_with_other_flags_is_refused_and_a_killed_grow_is_cleared(tmp_path, monkeypatch):
@@ -221,3 +228,11 @@ def test_an_init_made_with_another_preset_gets_its_model_without_growing(tmp_pat
     from model.train import parse_overrides
 
     assert PRESETS["small"].replace(**parse_overrides(sets)).to_dict() == model
+    model = PRESETS["small"].replace(stem="patch", conv_channels=(), matmul_dtype="bfloat16").to_dict()
+    (init / "config.json").write_text(json.dumps({"model": model}))
+    with pytest.raises(ValueError, match=r"\['conv_channels'\] is empty"):
+        recipe.run_step(cfg, 1, 10)
+    model["conv_channels"] = [16, 32]
+    (init / "config.json").write_text(json.dumps({"model": model}))
+    run = recipe.run_step(cfg, 1, 10).argv
+    assert [run[i + 1] for i, a in enumerate(run) if a == "--set"] == ["stem=patch", "matmul_dtype=bfloat16"]
