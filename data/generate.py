@@ -48,6 +48,7 @@ import numpy as np
 import langtable
 from data import store
 from langtable import codec, provenance, tasks
+from langtable.cli import out_dir
 from langtable.env import EnvConfig, positions
 from langtable.oracle import Oracle
 from langtable.progress import progress_bar
@@ -451,8 +452,8 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
     root = Path(root)
     if cfg.relabel_with:  # fail fast on a bad policy or teacher, before any manifest or worker
         Roller(cfg).close()
+    ks = parse_range(shards, store.num_shards(cfg.to_args()))  # before anything is written
     manifest = open_dataset(root, cfg)
-    ks = parse_range(shards, manifest["num_shards"])
     adopted = adopt_unlisted(root, manifest, ks)
     if adopted:
         manifest = store.add_shards(root, adopted)
@@ -501,17 +502,17 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="langtable generate", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="dataset directory")
+    p.add_argument("--out", required=True, type=out_dir, help="dataset directory")
     p.add_argument("--episodes", type=int, required=True, help="episode indices to attempt")
     p.add_argument("--tasks", default="all", help="'all' or a comma list of task families")
     p.add_argument("--blocks", default="block8", help="block mode (objects.MODES)")
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="processes")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="episode i is a function of (seed, i) (default %(default)s)")
     p.add_argument("--shards", default=None, help="A:B: only generate shards A..B-1 (default all)")
     p.add_argument("--keep-failed", action="store_true", help="also store episodes the oracle failed")
     p.add_argument("--noise", type=float, default=0.0, help="oracle action noise std, metres")
     p.add_argument("--obs-size", default="96x128", help="stored frame size HxW pixels")
-    p.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="steps before an episode is cut off (default %(default)s)")
     p.add_argument("--shard-size", type=int, default=DEFAULT_SHARD_SIZE, help="episodes per shard")
     p.add_argument("--relabel-with", default=None,
                    help="DAgger: roll out this policy ('random' or a checkpoint) and store oracle labels")

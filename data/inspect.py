@@ -26,6 +26,7 @@ import numpy as np
 
 from data import store
 from langtable import codec
+from langtable.cli import out_dir
 
 
 def scan(root: Path, manifest: dict) -> dict:
@@ -224,7 +225,7 @@ def inspect(root: str | Path, out: str | Path, n_sheet: int = 12, n_video: int =
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="langtable inspect", description=__doc__.split("\n\n")[0])
     p.add_argument("dir", help="dataset directory (made by langtable generate)")
-    p.add_argument("--out", default=None, help="where the plots go (default DIR/inspect)")
+    p.add_argument("--out", default=None, type=out_dir, help="where the plots go (default DIR/inspect)")
     p.add_argument("--sheet", type=int, default=12, help="episodes on the contact sheet")
     p.add_argument("--video", type=int, default=4, help="episodes in the video")
     p.add_argument("--compare", default=None, metavar="DIR_B",

@@ -19,7 +19,7 @@ import numpy as np
 
 from eval.metrics import wilson
 from eval.run import families_from
-from langtable import codec
+from langtable import codec, provenance
 
 
 def run_episodes(family: str, blocks: str, seeds: list[int], max_steps: int) -> list[tuple[bool, int]]:
@@ -61,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         ap.error("--episodes must be at least 1")
 
+    if args.workers < 1:
+        ap.error("--workers must be at least 1")
+    print(provenance.machine_line(provenance.machine()))
     chunk = max(1, math.ceil(args.episodes / (4 * args.workers)))
     jobs = [(f, list(range(s, min(s + chunk, args.episodes)))) for f in families for s in range(0, args.episodes, chunk)]
     t0 = time.perf_counter()
@@ -72,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - t0
 
     print(f"oracle, {args.blocks}, {args.episodes} episodes per family, at most {args.max_steps} steps\n")
-    print("| family | success | 95% CI | median steps |")
+    print("| family | success | 95% CI (Wilson) | median steps |")
     print("|---|---|---|---|")
     total_steps = 0
     for f in families:
@@ -83,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {f} | {100 * np.mean(ok):.1f}% ({sum(ok)}/{len(ok)}) | {100 * lo:.1f}-{100 * hi:.1f}% | {np.median(steps):.0f} |")
     all_ok = [s for f in families for s, _ in results[f]]
     print(f"| **mean** | {100 * np.mean(all_ok):.1f}% | | |")
-    print(f"\n{total_steps} env steps in {elapsed:.1f} s with {args.workers} workers: {total_steps / elapsed:.0f} steps/s")
+    print(f"\n{total_steps} env steps in {elapsed:.1f} s with {args.workers} worker(s): {total_steps / elapsed:.0f} steps/s")
     return 0
 
 

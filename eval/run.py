@@ -44,6 +44,7 @@ from eval.rollout import (
     split_config,
 )
 from langtable import provenance
+from langtable.cli import out_path
 from langtable.progress import progress_bar
 
 SCHEMA = "langtable.eval/1"
@@ -237,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=3, help="seed repeats (error bars over them)")
     p.add_argument("--split", default="seen", help=f"one of {tuple(SPLITS)}")
     p.add_argument("--max-steps", type=int, default=200, help="step limit per episode")
-    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument("--out", required=True, type=out_path, help="output directory")
     p.add_argument("--video", type=int, default=0, metavar="K", help="film K episodes (+ grid video and GIF)")
     p.add_argument("--resume", action="store_true", help="keep the finished episodes in --out and run the rest")
     p.add_argument("--num-envs", type=int, default=16, help="envs stepped together per policy call")

@@ -45,6 +45,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from langtable.cli import out_dir
+
 WEIGHTS = "action=0.8,locate=0.1,position=0.1"
 WEAK_INIT = "model/checkpoints/stage11"  # the card's weak policy always starts here, unwidened
 PROBE_STEPS = 60
@@ -417,7 +419,7 @@ def run(cfg: RecipeConfig) -> dict:
 def main(argv: list[str] | None = None) -> int:
     d = RecipeConfig()
     ap = argparse.ArgumentParser(prog="python -m model.recipe", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default=d.out, help="folder for the data, runs, exports and logs")
+    ap.add_argument("--out", default=d.out, type=out_dir, help="folder for the data, runs, exports and logs")
     ap.add_argument("--init", default=d.init, help="what the runs start from (run or export folder)")
     ap.add_argument("--episodes", type=int, default=d.episodes, help="oracle episodes (step 0)")
     ap.add_argument("--weak-steps", type=int, default=d.weak_steps, help="the weak policy's steps (step 1)")
@@ -442,6 +444,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = RecipeConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(RecipeConfig)
                               if f.name != "runs"}, runs=parse_runs(args.runs))
+        if not (Path(WEAK_INIT) / "config.json").exists():  # the card's paths are the repository's
+            raise ValueError(f"{WEAK_INIT} is not under {Path.cwd()}: run the recipe from the repository's "
+                             "root (the folder that holds model/)")
         if not (Path(cfg.init) / "config.json").exists():
             raise ValueError(f"--init {cfg.init}: no config.json there (a run or export folder)")
         if args.dry_run:

@@ -41,6 +41,7 @@ import optax
 from data import prompts, store
 from data.loader import Scene, is_val
 from langtable import board, codec
+from langtable.cli import out_dir
 from langtable.env import positions
 from langtable.tasks import Task, goal_point
 
@@ -241,7 +242,7 @@ class StateBCPolicy:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="langtable state-bc", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="dataset folder (langtable generate)")
-    p.add_argument("--out", required=True, help="output folder (params.npz + state_bc.json)")
+    p.add_argument("--out", required=True, type=out_dir, help="output folder (params.npz + state_bc.json)")
     p.add_argument("--steps", type=int, default=StateBCConfig.steps)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--features", default="full", choices=FEATURE_KINDS,

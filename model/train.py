@@ -70,6 +70,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from data import prompts
 from langtable import codec
+from langtable.cli import out_dir
 from langtable.progress import progress_bar
 from langtable.provenance import machine
 from model import checkpoint as ckpt_lib
@@ -628,19 +629,29 @@ def main(argv: list[str] | None = None) -> int:
                     help="dataset folder (langtable generate), or several joined by commas, streamed "
                          "as one (DAgger: the oracle data plus relabelled rollouts)")
     ap.add_argument("--config", default="small", help="model preset: tiny, small, base")
-    ap.add_argument("--out", required=True, help="run folder (rerun to resume)")
+    ap.add_argument("--out", required=True, type=out_dir, help="run folder (rerun to resume)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a model config field, e.g. chunk=4 or effector_in_prompt=true")
-    ap.add_argument("--steps", type=int, default=TrainConfig.steps)
-    ap.add_argument("--batch", type=int, default=TrainConfig.batch)
-    ap.add_argument("--lr", type=float, default=TrainConfig.lr)
-    ap.add_argument("--warmup", type=int, default=TrainConfig.warmup)
-    ap.add_argument("--weights", default=",".join(f"{k}={v}" for k, v in DEFAULT_WEIGHTS.items()))
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--log-every", type=int, default=TrainConfig.log_every)
-    ap.add_argument("--eval-every", type=int, default=TrainConfig.eval_every)
-    ap.add_argument("--eval-batches", type=int, default=TrainConfig.eval_batches)
-    ap.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
+    ap.add_argument("--steps", type=int, default=TrainConfig.steps,
+                    help="optimizer steps in all (a rerun with more continues; default %(default)s)")
+    ap.add_argument("--batch", type=int, default=TrainConfig.batch, help="examples per step (default %(default)s)")
+    ap.add_argument("--lr", type=float, default=TrainConfig.lr,
+                    help="peak learning rate, after warm-up, before the cosine decay (default %(default)s)")
+    ap.add_argument("--warmup", type=int, default=TrainConfig.warmup,
+                    help="steps of linear warm-up (default %(default)s)")
+    ap.add_argument("--weights", default=",".join(f"{k}={v}" for k, v in DEFAULT_WEIGHTS.items()),
+                    metavar="TASK=W,...",
+                    help=f"the co-training mixture, each task's relative share of a batch; tasks: {', '.join(prompts.TASKS)} "
+                         "(default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="parameter init and data order (default %(default)s)")
+    ap.add_argument("--log-every", type=int, default=TrainConfig.log_every,
+                    help="steps between training rows in metrics.jsonl (default %(default)s)")
+    ap.add_argument("--eval-every", type=int, default=TrainConfig.eval_every,
+                    help="steps between held-out evaluations (default %(default)s)")
+    ap.add_argument("--eval-batches", type=int, default=TrainConfig.eval_batches,
+                    help="held-out batches per evaluation (0: none; default %(default)s)")
+    ap.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every,
+                    help="steps between checkpoints (default %(default)s)")
     ap.add_argument("--keep-every", type=int, default=TrainConfig.keep_every,
                     help="besides the last 3 checkpoints, keep those at multiples of N steps "
                          "(learning curves over a long run)")
@@ -666,6 +677,14 @@ def main(argv: list[str] | None = None) -> int:
     start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
     if not 0.0 <= args.ema < 1.0:
         ap.error(f"--ema {args.ema}: the decay must be in [0, 1) (0: off)")
+    for flag, v, least in (("--steps", args.steps, 1), ("--batch", args.batch, 1), ("--warmup", args.warmup, 0),
+                           ("--log-every", args.log_every, 1), ("--eval-every", args.eval_every, 1),
+                           ("--eval-batches", args.eval_batches, 0), ("--ckpt-every", args.ckpt_every, 1),
+                           ("--keep-every", args.keep_every, 0)):
+        if v < least:
+            ap.error(f"{flag} {v}: must be at least {least}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        ap.error(f"--lr {args.lr}: must be finite and > 0")
     if not 0.0 < args.distill_weight <= 1.0:
         ap.error(f"--distill-weight {args.distill_weight}: must be in (0, 1]")
     if args.distill_weight != TrainConfig.distill_weight and not args.distill:

@@ -403,3 +403,18 @@ def test_relabel_escape_is_resolved_recorded_and_refused_where_it_cannot_apply(t
     assert "--relabel-escape 0.0" in store.generate_command(gen.GenConfig(**base).to_args(), "d")
     with pytest.raises(ValueError, match="relabel_escape \\(--relabel-escape\\) needs relabel_with"):
         gen.GenConfig(episodes=2, tasks=("block2block",), relabel_escape=1.0)
+
+
+def test_bad_out_or_shards_are_refused_before_anything_is_written(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    for out in (afile, afile / "sub"):
+        with pytest.raises(SystemExit) as e:
+            gen.main(["--out", str(out), "--episodes", "2"])
+        assert e.value.code == 2 and "exists and is not a folder" in capsys.readouterr().err
+    out = tmp_path / "d"
+    for bad in ("3:1", "abc"):
+        assert gen.main(["--out", str(out), "--episodes", "5", "--shards", bad]) == 2
+        assert "--shards" in capsys.readouterr().err
+        assert not out.exists()  # no manifest left to block the folder
+    assert gen.main(["--out", str(out), "--episodes", "2", "--workers", "1", "--quiet"]) == 0

@@ -729,6 +729,20 @@ def test_train_cli_names_a_bad_data_path_before_making_the_run(tmp_path, capsys,
     assert not out.exists()
 
 
+@pytest.mark.parametrize("flags, message", [(["--steps", "0"], "--steps 0: must be at least 1"),
+                                            (["--log-every", "0"], "--log-every 0: must be at least 1"),
+                                            (["--batch", "-2"], "--batch -2: must be at least 1"),
+                                            (["--lr", "nan"], "--lr nan: must be finite and > 0")])
+def test_train_cli_refuses_empty_or_impossible_schedules(tmp_path, capsys, flags, message):
+    from model.train import main
+
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as e:
+        main(["--data", str(tmp_path), "--out", str(out), "--config", "tiny", *flags])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_train_cli_shift_reaches_the_train_loader_only(tmp_path, capsys, monkeypatch):
     from test_data_store import make_dataset
 

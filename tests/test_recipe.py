@@ -128,9 +128,12 @@ def test_probe_rate_and_auto_steps(tmp_path):
         recipe.probe_rate(tmp_path)
 
 
-def test_cli_refuses_a_missing_init(tmp_path, capsys):
+def test_cli_refuses_a_missing_init(tmp_path, capsys, monkeypatch):
     assert recipe.main(["--init", str(tmp_path / "nope"), "--dry-run"]) == 2
     assert "no config.json" in capsys.readouterr().err
+    monkeypatch.chdir(tmp_path)  # the card's relative paths need the repository's root
+    assert recipe.main(["--dry-run"]) == 2
+    assert "run the recipe from the repository's root" in capsys.readouterr().err
 
 
 @pytest.mark.slow
