@@ -245,7 +245,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"warning: not compared: {r['only_a']} shards only in {a.dir}, {r['only_b']} only in "
                   f"{a.compare} (unfinished generation?)", file=sys.stderr)
         return 0
-    out = a.out or str(Path(a.dir) / "inspect")
+    try:
+        out = a.out or out_dir(str(Path(a.dir) / "inspect"))
+    except argparse.ArgumentTypeError as e:
+        print(f"langtable inspect: error: {e}", file=sys.stderr)
+        return 2
     try:
         r = inspect(a.dir, out, a.sheet, a.video)
     except (ValueError, FileNotFoundError, store.ManifestError, store.CorruptShardError) as e:

@@ -41,7 +41,7 @@ def _clear(out: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="langtable demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=out_path, default=Path("runs/demo"), help="output directory")
+    p.add_argument("--out", type=out_path, default="runs/demo", help="output directory")  # a str: argparse checks it
     p.add_argument("--episodes", type=int, default=5, help="episodes per task family (default %(default)s: 25 in all, a small sample; the benchmark is langtable eval)")
     p.add_argument("--policy", default=None, help="checkpoint path, 'oracle' or 'random' (default: the shipped checkpoint)")
     p.add_argument("--split", default="seen", help=f"one of {tuple(run.SPLITS)}")

@@ -32,8 +32,12 @@ def out_dir(value: str) -> str:
     """argparse type of an output folder (`--out`): refused, with the path named, when it or a
     folder above it exists as something other than a folder, before anything is written."""
     for a in (Path(value), *Path(value).parents):
-        if a.exists():
-            if not a.is_dir():
+        try:
+            exists, is_dir = a.exists(), a.is_dir()
+        except OSError as e:  # e.g. a folder above it that may not be read
+            raise argparse.ArgumentTypeError(f"{value!r}: cannot check {str(a)!r} ({e.strerror})") from None
+        if exists:
+            if not is_dir:
                 where = "" if a == Path(value) else f" ({str(a)!r} above it)"
                 raise argparse.ArgumentTypeError(f"{value!r}{where} exists and is not a folder")
             break

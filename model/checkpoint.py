@@ -25,6 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import serialization
 
+from langtable.cli import out_dir
 from model.tokenizer import Tokenizer
 from model.vla import VLAConfig, param_shapes
 
@@ -264,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.checkpoint",
                                  description="export a training run as a compact policy folder")
     ap.add_argument("run", help="run folder (langtable train --out)")
-    ap.add_argument("out", help="export folder to write")
+    ap.add_argument("out", type=out_dir, help="export folder to write")
     which = ap.add_mutually_exclusive_group()
     which.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     which.add_argument("--average", default=None, metavar="N,M,...",

@@ -127,7 +127,7 @@ def model_sets(cfg: RecipeConfig) -> list[str]:
     """--set flags that make `langtable train --config small` build the runs' model: --init's
     own (grown by --widen/--layers), whatever preset it was made with. Empty for stage 11,
     which is `small`."""
-    from model.vla import PRESETS, VLAConfig  # here: the recipe's other steps need no JAX
+    from model.vla import PRESETS, VLAConfig  # imports JAX: here, so that importing the recipe does not
 
     src = json.loads((Path(cfg.init) / "config.json").read_text())["model"]
     grown_fields = {"width": src["width"] * cfg.widen, "heads": src["heads"] * cfg.widen,
@@ -366,7 +366,10 @@ def auto_steps(cfg: RecipeConfig, rate: float) -> int:
     return max(1, int(0.9 * cfg.minutes * 60 * rate / cfg.batch))
 
 
-# Fields that change how the recipe runs, not what it makes: a rerun may change them.
+# Fields that change how the recipe runs, not what it makes: a rerun may change them. Except
+# for the float bits: --parallel sets how many cores each side-by-side run threads over
+# (pinnable_cores), so a run resumed under another --parallel on a machine with more cores than
+# runs continues in another thread layout (the same training, other last bits).
 RUN_ONLY = ("workers", "parallel", "eval_seeds")
 RECIPE_BEFORE = {"escape": 0.0}  # what a recipe.json written before a flag existed meant by its absence
 

@@ -674,17 +674,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--init-from", default=None,
                     help="start a new run from this run/export folder's parameters (fine-tuning, DAgger)")
     args = ap.parse_args(argv)
-    start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
-    if not 0.0 <= args.ema < 1.0:
-        ap.error(f"--ema {args.ema}: the decay must be in [0, 1) (0: off)")
     for flag, v, least in (("--steps", args.steps, 1), ("--batch", args.batch, 1), ("--warmup", args.warmup, 0),
                            ("--log-every", args.log_every, 1), ("--eval-every", args.eval_every, 1),
                            ("--eval-batches", args.eval_batches, 0), ("--ckpt-every", args.ckpt_every, 1),
-                           ("--keep-every", args.keep_every, 0)):
+                           ("--keep-every", args.keep_every, 0), ("--cpu-devices", args.cpu_devices, 0)):
         if v < least:
             ap.error(f"{flag} {v}: must be at least {least}")
     if not (math.isfinite(args.lr) and args.lr > 0):
         ap.error(f"--lr {args.lr}: must be finite and > 0")
+    start_cpu_devices(cpu_devices(args.batch, args.cpu_devices))
+    if not 0.0 <= args.ema < 1.0:
+        ap.error(f"--ema {args.ema}: the decay must be in [0, 1) (0: off)")
     if not 0.0 < args.distill_weight <= 1.0:
         ap.error(f"--distill-weight {args.distill_weight}: must be in (0, 1]")
     if args.distill_weight != TrainConfig.distill_weight and not args.distill:

@@ -41,3 +41,23 @@ def test_the_recipe_refuses_it_too(tmp_path, capsys):
     with pytest.raises(SystemExit):
         recipe.main(["--out", str(afile), "--dry-run"])
     assert "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_the_export_refuses_it_too(tmp_path, capsys):
+    from model import checkpoint
+
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    with pytest.raises(SystemExit):
+        checkpoint.main([str(tmp_path), str(afile / "sub")])
+    assert "above it) exists and is not a folder" in capsys.readouterr().err
+
+
+def test_the_demos_default_out_is_checked_too(tmp_path, capsys, monkeypatch):
+    from eval import demo
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs").write_text("a file where the demo's default folder would go")
+    with pytest.raises(SystemExit):
+        demo.main(["--policy", "oracle", "--episodes", "1"])
+    assert "langtable demo: error: argument --out: 'runs/demo'" in capsys.readouterr().err

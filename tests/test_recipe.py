@@ -14,6 +14,12 @@ from model import recipe
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True)
+def _at_the_repository_root(monkeypatch):
+    """The card's paths (model/checkpoints/stage11) are the repository's, as the recipe's are."""
+    monkeypatch.chdir(ROOT)
+
+
 def card_block() -> list[str]:
     """The commands of the model card's recipe block (the first bash block), comments dropped
     and continuation lines joined."""
