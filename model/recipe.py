@@ -127,7 +127,8 @@ def model_sets(cfg: RecipeConfig) -> list[str]:
     """--set flags that make `langtable train --config small` build the runs' model: --init's
     own (grown by --widen/--layers), whatever preset it was made with. Empty for stage 11,
     which is `small`."""
-    from model.vla import PRESETS, VLAConfig  # imports JAX: here, so that importing the recipe does not
+    # imports JAX: here, so that importing the recipe does not
+    from model.vla import PRESETS, VLAConfig
 
     src = json.loads((Path(cfg.init) / "config.json").read_text())["model"]
     grown_fields = {"width": src["width"] * cfg.widen, "heads": src["heads"] * cfg.widen,
