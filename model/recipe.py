@@ -127,7 +127,7 @@ def model_sets(cfg: RecipeConfig) -> list[str]:
     """--set flags that make `langtable train --config small` build the runs' model: --init's
     own (grown by --widen/--layers), whatever preset it was made with. Empty for stage 11,
     which is `small`."""
-    # imports JAX: here, so that importing the recipe does not
+    # here, not at the top: model.vla imports JAX, which the rest of the recipe does without
     from model.vla import PRESETS, VLAConfig
 
     src = json.loads((Path(cfg.init) / "config.json").read_text())["model"]
