@@ -60,9 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(e))
     if args.episodes < 1:
         ap.error("--episodes must be at least 1")
-
     if args.workers < 1:
         ap.error("--workers must be at least 1")
+
     print(provenance.machine_line(provenance.machine()))
     chunk = max(1, math.ceil(args.episodes / (4 * args.workers)))
     jobs = [(f, list(range(s, min(s + chunk, args.episodes)))) for f in families for s in range(0, args.episodes, chunk)]

@@ -31,12 +31,10 @@ def checkpoint_steps(run: Path) -> dict[int, Path]:
 
 def training_minutes(run: Path) -> dict[int, float]:
     """{logged step: cumulative training minutes} from metrics.jsonl's train rows."""
+    from model.train import train_rates
+
     batch = json.loads((run / "config.json").read_text())["train"]["batch"]
-    rates = {}
-    for line in (run / "metrics.jsonl").read_text().splitlines():
-        row = json.loads(line)
-        if row.get("split") == "train" and row.get("examples_per_s"):
-            rates[row["step"]] = row["examples_per_s"]
+    rates = train_rates(run / "metrics.jsonl")
     minutes, total, prev = {0: 0.0}, 0.0, 0
     for step in sorted(rates):
         total += (step - prev) * batch / rates[step] / 60

@@ -352,9 +352,9 @@ def _drain(queue: list[Step], running: list, free: list[tuple[int, ...]], pinned
 def probe_rate(run_dir: Path) -> float:
     """Training examples/s of a probe run: the rate logged at its last step (the first logged
     step holds compilation). Each step logs one row per task, all with the same rate."""
-    rows = [json.loads(r) for r in (run_dir / "metrics.jsonl").read_text().splitlines() if r.strip()]
-    rates = {r["step"]: r["examples_per_s"] for r in rows
-             if r.get("split") == "train" and "examples_per_s" in r}
+    from model.train import train_rates  # here, not at the top: model.train imports JAX
+
+    rates = train_rates(run_dir / "metrics.jsonl")
     if len(rates) < 2:
         raise RuntimeError(f"{run_dir}/metrics.jsonl: training rates logged at {len(rates)} step(s); "
                            "the probe needs two (the first holds compilation)")

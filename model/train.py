@@ -344,6 +344,13 @@ def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str
     return out
 
 
+def train_rates(metrics_path: Path) -> dict[int, float]:
+    """{logged step: examples/s} from metrics.jsonl's training rows (one row per task per logged
+    step, all with the same rate)."""
+    rows = [json.loads(r) for r in Path(metrics_path).read_text().splitlines() if r.strip()]
+    return {r["step"]: r["examples_per_s"] for r in rows if r.get("split") == "train" and r.get("examples_per_s")}
+
+
 # curves.png is redrawn at a log step at most this often (and at the last step): a fast GPU
 # logging every 50 steps would otherwise spend much of its time drawing
 PLOT_EVERY_S = 30.0
