@@ -127,7 +127,8 @@ def model_sets(cfg: RecipeConfig) -> list[str]:
     """--set flags that make `langtable train --config small` build the runs' model: --init's
     own (grown by --widen/--layers), whatever preset it was made with. Empty for stage 11,
     which is `small`."""
-    # here, not at the top: model.vla imports JAX, which the rest of the recipe does without
+    # here, not at the top: model.train and model.vla import JAX, which the rest of the recipe does without
+    from model.train import format_override
     from model.vla import PRESETS, VLAConfig
 
     src = json.loads((Path(cfg.init) / "config.json").read_text())["model"]
@@ -141,14 +142,7 @@ def model_sets(cfg: RecipeConfig) -> list[str]:
     if empty:
         raise ValueError(f"--init {cfg.init}: its {empty} is empty, which `langtable train --set` cannot "
                          "express; train from it by hand")
-    return [a for k in differ for a in ("--set", f"{k}={set_value(want[k])}")]
-
-
-def set_value(v) -> str:
-    """A config value as `--set` reads it (model.train.parse_overrides): tuples as 1,2,3."""
-    if isinstance(v, (tuple, list)):
-        return ",".join(str(x) for x in v)
-    return str(v).lower() if isinstance(v, bool) else str(v)
+    return [a for k in differ for a in ("--set", f"{k}={format_override(want[k])}")]
 
 
 def num(x: float) -> str:

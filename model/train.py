@@ -613,7 +613,8 @@ def parse_weights(s: str) -> dict[str, float]:
 
 
 def parse_overrides(items: list[str]) -> dict:
-    """--set key=value pairs -> VLAConfig overrides (ints, floats, bools, tuples as 1,2,3)."""
+    """--set FIELD=VALUE items -> VLAConfig overrides: ints, floats, strings, booleans as
+    true/false (or 1/0, yes/no), tuples as 1,2,3. format_override writes a value back."""
     fields = {f.name: f for f in dataclasses.fields(VLAConfig)}
     out = {}
     for item in items:
@@ -621,13 +622,30 @@ def parse_overrides(items: list[str]) -> dict:
         if key not in fields or not val:
             raise ValueError(f"bad --set {item!r}: expected FIELD=VALUE, FIELD one of {sorted(fields)}")
         default = getattr(VLAConfig(), key)
-        if isinstance(default, bool):
-            out[key] = val.lower() in ("1", "true", "yes")
-        elif isinstance(default, tuple):
-            out[key] = tuple(int(v) for v in val.split(","))
-        else:
-            out[key] = type(default)(val)
+        try:
+            if isinstance(default, bool):
+                if val.lower() not in _BOOLS:
+                    raise ValueError(f"expected one of {sorted(_BOOLS)}")
+                out[key] = _BOOLS[val.lower()]
+            elif isinstance(default, tuple):
+                out[key] = tuple(int(v) for v in val.split(","))
+            else:
+                out[key] = type(default)(val)
+        except ValueError as e:
+            raise ValueError(f"bad --set {item!r}: {key} takes {_KIND[type(default)]} ({e})") from None
     return out
+
+
+_BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+_KIND = {bool: "true or false", tuple: "integers joined by commas", int: "an integer",
+         float: "a number", str: "a string"}
+
+
+def format_override(value) -> str:
+    """A VLAConfig value as `--set` writes it: the inverse of parse_overrides (tuples as 1,2,3)."""
+    if isinstance(value, (tuple, list)):
+        return ",".join(str(x) for x in value)
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -845,3 +845,21 @@ def test_train_cli_reports_a_dataset_without_validation_episodes_cleanly(tmp_pat
     err = capsys.readouterr().err
     assert code == 2 and "langtable train: error:" in err and "no 'val' episodes" in err
     assert "Traceback" not in err
+
+
+def test_set_overrides_round_trip_and_name_bad_values():
+    """format_override writes what parse_overrides reads, for every kind of VLAConfig field."""
+    from model.train import format_override, parse_overrides
+    from model.vla import PRESETS
+
+    cfg = PRESETS["small"].replace(layers=6, patch=8, conv_channels=(16,), history=True, plan="relative")
+    want = {k: v for k, v in cfg.to_dict().items() if k != "vocab_size" and v not in ((), [])}
+    got = parse_overrides([f"{k}={format_override(v)}" for k, v in want.items()])
+    assert PRESETS["small"].replace(**got) == cfg
+    assert parse_overrides(["history=0", "num_embed=YES"]) == {"history": False, "num_embed": True}
+    for item, message in [("history=flase", "history takes true or false"),
+                          ("layers=six", "layers takes an integer"),
+                          ("conv_channels=16,x", "conv_channels takes integers joined by commas"),
+                          ("depth=3", "FIELD one of"), ("layers=", "expected FIELD=VALUE")]:
+        with pytest.raises(ValueError, match=message):
+            parse_overrides([item])
