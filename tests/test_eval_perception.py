@@ -1,0 +1,112 @@
+"""eval.perception: the misplacement scores of a VLA's answers, and a state policy shown misplaced states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_data_store import make_dataset
+
+from data import prompts, store
+from data.loader import build_pool
+from eval import offline, perception
+from eval.rollout import env_seed, make_env, split_config
+from langtable.objects import ALL_OBJECTS
+
+
+def test_exact_rate_and_its_inverse():
+    assert perception.exact_rate(0.0, 9.0) == 1.0
+    # a sigma far below the cell keeps nearly every truth in it; far above, about cell / (sigma sqrt(2 pi))
+    assert perception.exact_rate(0.01, 9.0) > 0.99
+    assert perception.exact_rate(90.0, 9.0) == pytest.approx(9.0 / (90.0 * np.sqrt(2 * np.pi)), rel=0.02)
+    rates = [perception.exact_rate(s, 12.0) for s in (1.0, 3.0, 6.0)]
+    assert rates[0] > rates[1] > rates[2]
+    for s in (1.0, 3.0, 6.0):
+        assert perception.sigma_for_exact(perception.exact_rate(s, 12.0), 12.0) == pytest.approx(s, rel=0.01)
+    assert perception.sigma_for_exact(1.0, 9.0) == 0.0 and perception.sigma_for_exact(0.0, 9.0) == np.inf
+
+
+@pytest.fixture(scope="module")
+def pool(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds")
+    make_dataset(root, episodes=40, shard_size=20)
+    man = store.load_manifest(root)
+    shards = [store.read_shard(root, int(k), manifest=man) for k in man["shards"]]
+    return build_pool(shards, "train", tuple(man["args"]["obs_size"]))  # any split: 40 episodes hold few val ones
+
+
+class LookupDecoder:
+    """Answers the true cells of the pool's frames (keyed by the current frame's bytes and the
+    prompt); with other_for_named, the named block's question gets a third object's cell."""
+
+    def __init__(self, pool, other_for_named: bool):
+        self.cells = {}
+        for f in range(pool.num_frames):
+            e = int(pool.frame_ep[f])
+            task, names = pool.tasks[e], pool.names[e]
+            xy = {n: pool.obj_xy[f, i] for i, n in enumerate(names)}
+            key = pool.frames[f].tobytes()
+            named = xy[names[2]] if other_for_named else xy[task.block]  # names[2]: never named nor target
+            self.cells[key, prompts.locate_prompt(ALL_OBJECTS[task.block].phrase)] = prompts.position_answer(named)
+            if task.target is not None:
+                self.cells[key, prompts.locate_prompt(ALL_OBJECTS[task.target].phrase)] = \
+                    prompts.position_answer(xy[task.target])
+            self.cells[key, prompts.position_prompt()] = prompts.position_answer(pool.effector[f])
+
+    def __call__(self, frames, texts, forced=None):
+        assert forced is None and frames.shape[0] == len(texts) == offline.BATCH
+        return [self.cells[f[1].tobytes(), t] for f, t in zip(frames, texts, strict=True)]
+
+
+def test_true_answers_are_exact_and_another_objects_cell_is_a_confusion(pool):
+    s = perception.misplacement(LookupDecoder(pool, other_for_named=False), pool, history=False, every=1)
+    assert set(s) == {"named", "target", "arm"}  # the synthetic block2block episodes have a target
+    for v in s.values():
+        assert v["exact"] == [1.0, 1.0] and v["sigma_mm"] == [0.0, 0.0] and v["gross"] == 0.0
+    assert s["named"]["n"] == s["arm"]["n"] > s["target"]["n"] > 0
+    wrong = perception.misplacement(LookupDecoder(pool, other_for_named=True), pool, history=True, every=1)
+    # the synthetic poses are metres apart, so naming another object is a gross error at that object
+    v = wrong["named"]
+    assert v["gross_n"] > 0 and v["gross_at_other"] == v["gross_n"] and wrong["target"]["gross"] == 0.0
+    assert "| named |" in perception.misplacement_markdown(wrong)
+
+
+def _state(family="block2block"):
+    env = make_env(family, split_config("seen", blocks="block4"))
+    env.reset(seed=env_seed(family, 0, 0))
+    s = env.unwrapped.get_state()
+    env.close()
+    return s
+
+
+def test_misplaced_states_are_reproducible_and_per_episode_or_per_step():
+    s = _state()
+    assert perception.misplace_state(s, perception.Misplacement()) == s
+    m = perception.Misplacement(objects_mm=5.0, arm_mm=5.0)
+    a = perception.misplace_state(s, m)
+    assert a == perception.misplace_state(s, m) and a != s and s == _state()  # the input is left alone
+    later = {**s, "step": 7}
+    assert perception.misplace_state(later, m)["objects"] == a["objects"]  # one draw per episode
+    jitter = perception.Misplacement(objects_mm=5.0, per="step")
+    assert perception.misplace_state(later, jitter)["objects"] != perception.misplace_state(s, jitter)["objects"]
+    d = np.array(a["effector"]) - np.array(s["effector"])
+    assert np.allclose(np.array(a["effector_target"]) - np.array(s["effector_target"]), d)  # motion stays true
+    assert 0 < np.abs(d).max() < 0.05
+    swapped = perception.misplace_state(s, perception.Misplacement(swap=1.0))
+    pos = {o["name"]: (o["x"], o["y"]) for o in s["objects"]}
+    new = {o["name"]: (o["x"], o["y"]) for o in swapped["objects"]}
+    block = s["task"]["block"]
+    other = next(n for n in pos if n != block and new[n] != pos[n])
+    assert new[block] == pos[other] and new[other] == pos[block]
+
+
+@pytest.mark.parametrize("kw, message", [({"per": "frame"}, "per must be"), ({"objects_mm": -1.0}, "objects_mm"),
+                                         ({"arm_mm": float("nan")}, "arm_mm"), ({"swap": 1.5}, "swap")])
+def test_bad_misplacements_are_named(kw, message):
+    with pytest.raises(ValueError, match=message):
+        perception.Misplacement(**kw)
+
+
+def test_noise_cli_refuses_a_policy_that_reads_no_state(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        perception.main(["noise", str(tmp_path)])
+    assert e.value.code == 2 and "not a state-BC policy" in capsys.readouterr().err
