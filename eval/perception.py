@@ -89,7 +89,7 @@ def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict
     the board (ROLES; "target" only where the task has one). decoder(frames, texts, forced) ->
     answers, as model.decode.Decoder; `history`: the model's locate and position prompts see
     frames (t-1, t), else (t, t) (model.vla.VLAConfig.history)."""
-    frames, texts, truth, roles, others = [], [], [], [], []
+    frames, texts, truth, roles, others, eps = [], [], [], [], [], []
     for f in range(0, pool.num_frames, every):
         e = int(pool.frame_ep[f])
         task, names = pool.tasks[e], pool.names[e]
@@ -107,6 +107,7 @@ def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict
             texts.append(text)
             truth.append(prompts.position_cell(xy))
             roles.append(role)
+            eps.append(e)
             others.append([prompts.position_cell(v) for n, v in on.items() if n != name])
     answers = decode_batched(decoder, np.asarray(frames), texts) if texts else []
     out = {}
@@ -121,21 +122,28 @@ def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict
         at_other = sum(any(abs(c[0] - o[0]) + abs(c[1] - o[1]) <= GROSS_CELLS for o in others[i])
                        for i in gross if (c := _cells(answers[i])))
         exact = [float(np.mean(err[:, ax] == 0)) for ax in (0, 1)]
+        # persistence: do the gross errors fill a few episodes (a standing confusion) or spread thin?
+        ep_of = np.array([eps[i] for i in idx])
+        hit = sorted(set(ep_of[l1 > GROSS_CELLS].tolist()))
+        share = [float(np.mean(l1[ep_of == e] > GROSS_CELLS)) for e in hit]
         out[role] = {"n": len(idx), "l1_cells": {str(d): float(np.mean(l1 == d)) for d in range(GROSS_CELLS + 1)},
                      "gross": float(np.mean(l1 > GROSS_CELLS)), "gross_at_other": int(at_other),
-                     "gross_n": len(gross), "exact": exact,
+                     "gross_n": len(gross), "exact": exact, "episodes": len(set(ep_of.tolist())),
+                     "episodes_gross": len(hit), "gross_share_in_those": float(np.mean(share)) if share else 0.0,
                      "sigma_mm": [sigma_for_exact(r, c) for r, c in zip(exact, CELL_MM, strict=True)]}
     return out
 
 
 def misplacement_markdown(scores: dict[str, dict]) -> str:
     rows = ["| role | answers | exact cell | within 1 cell (L1) | sigma, mm (row, col axis) "
-            f"| more than {GROSS_CELLS} cells off | of those, at another object |", "|---|---|---|---|---|---|---|"]
+            f"| more than {GROSS_CELLS} cells off | of those, at another object | episodes with one "
+            "| their frames off, mean |", "|---|---|---|---|---|---|---|---|---|"]
     for role, v in scores.items():
         rows.append(f"| {role} | {v['n']} | {100 * v['l1_cells']['0']:.0f}% "
                     f"| {100 * (v['l1_cells']['0'] + v['l1_cells']['1']):.0f}% "
                     f"| {v['sigma_mm'][0]:.1f}, {v['sigma_mm'][1]:.1f} | {100 * v['gross']:.1f}% "
-                    f"| {v['gross_at_other']} of {v['gross_n']} |")
+                    f"| {v['gross_at_other']} of {v['gross_n']} | {v['episodes_gross']} of {v['episodes']} "
+                    f"| {100 * v['gross_share_in_those']:.0f}% |")
     return "\n".join(rows)
 
 

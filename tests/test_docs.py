@@ -22,6 +22,7 @@ LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
 FENCE = re.compile(r"^(```|~~~)")
 FLAG = re.compile(r"(?<![\w-])(--[a-z][a-z0-9-]*)")
 COMMAND = re.compile(r"(langtable [a-z-]+|python -m [a-z_.]+)")
+SUBS = re.compile(r"\{([a-z-]+(?:,[a-z-]+)+)\} \.\.\.")  # argparse's usage of subcommands, not of choices
 # every module with a command line (`def main(argv`): each runs as `python -m MODULE`
 MODULES = sorted(".".join(f.relative_to(ROOT).with_suffix("").parts)
                  for pkg in ("langtable", "data", "model", "eval") for f in (ROOT / pkg).glob("*.py")
@@ -106,12 +107,21 @@ def command_flags() -> dict[str, set[str]]:
     flags, read from its own --help."""
     modules = {f"langtable {name}": mod for name, (mod, _) in SUBCOMMANDS.items()}
     modules |= {f"python -m {mod}": mod for mod in MODULES}
-    out = {}
-    for command, mod in modules.items():
+    def help_text(main, argv):
         text = io.StringIO()
         with contextlib.redirect_stdout(text), contextlib.suppress(SystemExit):
-            importlib.import_module(mod).main(["--help"])
-        out[command] = set(FLAG.findall(text.getvalue()))
+            main(argv)
+        return text.getvalue()
+
+    out = {}
+    for command, mod in modules.items():
+        main = importlib.import_module(mod).main
+        text = help_text(main, ["--help"])
+        # a command with subcommands ("usage: ... {misplace,noise} ..."): their flags count too
+        subs = SUBS.search(text.split("\n\n")[0])
+        for sub in subs.group(1).split(",") if subs else ():
+            text += help_text(main, [sub, "--help"])
+        out[command] = set(FLAG.findall(text))
     return out
 
 
@@ -149,9 +159,10 @@ def test_flag_checker_finds_a_wrong_flag(flags):
     text = ("`langtable eval --policy P --episodes 5` and `langtable eval --polcy P`\n"
             "langtable train --data D \\\n    --stepz 3 && langtable demo --out x\n"
             "`langtable evaluate --x` `python -m model.widen SRC OUT --layers 6` `python -m json.tool --y`\n"
+            "`python -m eval.perception noise P --per step --perr 2`\n"
             "the langtable package --is fine in prose\n")
     assert unknown_flags(text, flags) == ["langtable eval --polcy", "langtable train --stepz",
-                                          "langtable evaluate: no such subcommand"]
+                                          "langtable evaluate: no such subcommand", "python -m eval.perception --perr"]
 
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))

@@ -67,6 +67,8 @@ def test_true_answers_are_exact_and_another_objects_cell_is_a_confusion(pool):
     # the synthetic poses are metres apart, so naming another object is a gross error at that object
     v = wrong["named"]
     assert v["gross_n"] > 0 and v["gross_at_other"] == v["gross_n"] and wrong["target"]["gross"] == 0.0
+    assert v["episodes_gross"] >= 1 and 0 < v["gross_share_in_those"] <= 1
+    assert s["named"]["episodes_gross"] == 0 and s["named"]["episodes"] > 0
     assert "| named |" in perception.misplacement_markdown(wrong)
 
 
