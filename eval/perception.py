@@ -3,6 +3,7 @@ gap between the privileged-state policy and the VLA into perception and control.
 
     python -m eval.perception misplace POLICY --data DIR [--shards 40] [--every 2]
     python -m eval.perception noise STATE_BC [--objects-mm 4] [--arm-mm 0.7] [--swap 0.07] [--per episode]
+    python -m eval.perception modular VLA STATE_BC
 
 `misplace` asks a VLA checkpoint where things are at the states of a dataset's validation
 episodes (every `--every`-th frame of the first `--shards` shards, contact states included): the
@@ -21,6 +22,13 @@ the named block trading places with another object. `--per episode` draws once p
 (jitter). Draws are hashed from the episode's task, the object and (per step) the step, so a run
 reproduces in any process. Given the `misplace` figures it answers: what would a policy with
 perfect control score with this VLA's perception?
+
+`modular` asks the same with the VLA's real errors, which come and go with the scene rather than
+by a chosen law: at every step the VLA answers `locate` for every object on the board (their
+names are the block set's, which the robot knows), and the state-BC policy acts on those cells'
+centres. The arm's position and its commanded target come from proprioception, the task from
+the instruction's template, as the state-BC policy reads them. It is a diagnostic, not the
+benchmark's VLA: its controller was trained on true states.
 """
 
 from __future__ import annotations
@@ -214,6 +222,55 @@ class MisplacedStatePolicy:
         return self.policy(obs, [None if s is None else misplace_state(s, self.m) for s in states])
 
 
+def cell_centre(rc: tuple[int, int]) -> np.ndarray:
+    """A position_cell (row, col) -> its centre, metres (2,); out-of-grid cells are clipped."""
+    r, c = (min(max(int(v), 0), prompts.POS_GRID - 1) for v in rc)
+    return board.from_unit((np.array([r, c], np.float64) + 0.5) / prompts.POS_GRID)
+
+
+class PerceivedStatePolicy:
+    """A state-reading policy (needs_states) shown the scene as a VLA perceives it: every object
+    at the centre of the cell the VLA's `locate` answer names (an unparsed answer leaves the
+    object at the board's centre). Only checkpoints without history (frames (t, t))."""
+
+    needs_states = True
+
+    def __init__(self, vla, policy):
+        if vla.cfg.history:
+            raise ValueError("modular perception needs a checkpoint without history (history=False)")
+        if not getattr(policy, "needs_states", False):
+            raise ValueError("the controller does not read scene states (a state-BC policy does)")
+        self.vla, self.policy = vla, policy
+        self.config = {"kind": "modular", "controller": getattr(policy, "config", {})}
+        self.unparsed = self.asked = 0
+
+    def reset(self, n: int) -> None:
+        self.policy.reset(n)
+
+    def perceive(self, rgb: np.ndarray, states: list[dict | None]) -> list[dict | None]:
+        """rgb (n, H, W, 3) uint8 and the true states -> copies whose object centres are the VLA's."""
+        frames, texts, where = [], [], []
+        for i, st in enumerate(states):
+            for j, o in enumerate(st["objects"] if st is not None else []):
+                frames.append(np.stack([rgb[i], rgb[i]]))
+                texts.append(prompts.locate_prompt(ALL_OBJECTS[o["name"]].phrase))
+                where.append((i, j))
+        answers = decode_batched(self.vla.decoder, np.asarray(frames), texts) if texts else []
+        out = [copy.deepcopy(st) for st in states]
+        for (i, j), a in zip(where, answers, strict=True):
+            rc = _cells(a)
+            self.asked += 1
+            self.unparsed += rc is None
+            xy = board.CENTER if rc is None else cell_centre(rc)
+            out[i]["objects"][j]["x"], out[i]["objects"][j]["y"] = float(xy[0]), float(xy[1])
+        return out
+
+    def __call__(self, obs: dict, states: list[dict] | None) -> np.ndarray:
+        if states is None:
+            raise ValueError("modular perception needs the scene states (states=None given)")
+        return self.policy(obs, self.perceive(np.asarray(obs["rgb"], np.uint8), states))
+
+
 # ---------------------------------------------------------------------------------- CLI
 
 def main(argv: list[str] | None = None) -> int:
@@ -231,12 +288,16 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--arm-mm", type=float, default=0.0, help="std per axis of the arm, mm")
     b.add_argument("--swap", type=float, default=0.0, help="probability that the named block trades places")
     b.add_argument("--per", choices=PERS, default="episode", help="one draw per episode or per step")
-    b.add_argument("--tasks", default="all")
-    b.add_argument("--episodes", type=int, default=50)
-    b.add_argument("--seeds", type=int, default=3)
-    b.add_argument("--split", default="seen", choices=tuple(SPLITS))
-    b.add_argument("--blocks", default="block8")
-    b.add_argument("--num-envs", type=int, default=25)
+    c = sub.add_parser("modular", help="the VLA's perception with a state-BC policy's control")
+    c.add_argument("vla", help="a VLA run or export folder")
+    c.add_argument("policy", help="a state-BC folder (langtable state-bc)")
+    for q in (b, c):
+        q.add_argument("--tasks", default="all")
+        q.add_argument("--episodes", type=int, default=50)
+        q.add_argument("--seeds", type=int, default=3)
+        q.add_argument("--split", default="seen", choices=tuple(SPLITS))
+        q.add_argument("--blocks", default="block8")
+        q.add_argument("--num-envs", type=int, default=25)
     args = p.parse_args(argv)
     if args.cmd == "misplace":
         if args.shards < 1 or args.every < 1:
@@ -246,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             man = store.load_manifest(args.data)
             policy = load_policy(args.policy, escape=0.0)  # its decoder is used directly
-        except (ValueError, OSError, store.ManifestError) as e:
+        except (ValueError, OSError, RuntimeError, store.ManifestError) as e:
             p.error(str(e))
         keys = sorted(int(k) for k in man["shards"])[:args.shards]
         pool = build_pool([store.read_shard(args.data, k, manifest=man) for k in keys], "val",
@@ -262,16 +323,27 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--episodes, --seeds and --num-envs must be >= 1")
     try:
         fams = parse_families(args.tasks)
-        m = Misplacement(args.objects_mm, args.arm_mm, args.swap, args.per)
         cfg = split_config(args.split, blocks=args.blocks)
-    except ValueError as e:
+        controller = StateBCPolicy(Path(args.policy))
+        if args.cmd == "noise":
+            policy, what = MisplacedStatePolicy(controller, Misplacement(args.objects_mm, args.arm_mm, args.swap,
+                                                                         args.per)), "misplaced"
+        else:
+            from model.policy import load_policy
+
+            vla = load_policy(args.vla, escape=0.0)
+            policy, what = PerceivedStatePolicy(vla, controller), f"perceived by {args.vla}"
+            cfg = split_config(args.split, blocks=args.blocks, obs_size=tuple(vla.cfg.image_size))
+    except (ValueError, OSError, RuntimeError) as e:  # bad tasks or blocks, a missing checkpoint
         p.error(str(e))
-    res = rollout(MisplacedStatePolicy(StateBCPolicy(Path(args.policy)), m),
-                  episode_specs(fams, args.seeds, args.episodes), cfg, num_envs=args.num_envs)
+    res = rollout(policy, episode_specs(fams, args.seeds, args.episodes), cfg, num_envs=args.num_envs)
     summary = summarize([r.to_dict() for r in res], fams, range(args.seeds))
-    print(markdown_table(summary, f"{args.policy}, misplaced: {m}"))
+    detail = f": {policy.m}" if args.cmd == "noise" else ""
+    print(markdown_table(summary, f"{args.policy}, {what}{detail}"))
     lost = sum(r.lost for r in res)
     print(f"\nfailures: {sum(not r.success for r in res)} ({lost} lost the named or reference object)")
+    if args.cmd == "modular":
+        print(f"locate answers: {policy.asked}, unparsed {policy.unparsed}")
     return 0
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from test_data_store import make_dataset
@@ -10,6 +12,7 @@ from data import prompts, store
 from data.loader import build_pool
 from eval import offline, perception
 from eval.rollout import env_seed, make_env, split_config
+from langtable import board
 from langtable.objects import ALL_OBJECTS
 
 
@@ -112,3 +115,56 @@ def test_noise_cli_refuses_a_policy_that_reads_no_state(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         perception.main(["noise", str(tmp_path)])
     assert e.value.code == 2 and "not a state-BC policy" in capsys.readouterr().err
+
+
+def test_cell_centres_lie_in_their_cells():
+    rng = np.random.default_rng(0)
+    for xy in rng.uniform(board.BOUNDS[0], board.BOUNDS[1], (50, 2)):
+        rc = prompts.position_cell(xy)
+        assert prompts.position_cell(perception.cell_centre(rc)) == rc
+    assert prompts.position_cell(perception.cell_centre((-3, 99))) == (0, prompts.POS_GRID - 1)  # clipped
+
+
+class CellDecoder:
+    """A VLA decoder that answers every locate question with one object's true cell, and a word
+    for one object (an unparsed answer)."""
+
+    def __init__(self, state, garble):
+        self.cells = {prompts.locate_prompt(ALL_OBJECTS[o["name"]].phrase): prompts.position_answer(
+            np.array([o["x"], o["y"]])) for o in state["objects"]}
+        self.garble = prompts.locate_prompt(ALL_OBJECTS[garble].phrase)
+
+    def __call__(self, frames, texts, forced=None):
+        assert forced is None and frames.shape[0] == len(texts) == offline.BATCH
+        assert (frames[:, 0] == frames[:, 1]).all()  # no history: the frame twice
+        return ["moon" if t == self.garble else self.cells.get(t, "0 0") for t in texts]
+
+
+class Recorder:
+    needs_states = True
+
+    def reset(self, n):
+        pass
+
+    def __call__(self, obs, states):
+        self.seen = states
+        return np.zeros((len(states), 2))
+
+
+def test_modular_policy_acts_on_the_vlas_cells():
+    s = _state()
+    garble = s["objects"][-1]["name"]
+    vla = SimpleNamespace(cfg=SimpleNamespace(history=False), decoder=CellDecoder(s, garble))
+    rec = Recorder()
+    pol = perception.PerceivedStatePolicy(vla, rec)
+    rgb = np.zeros((2, 96, 128, 3), np.uint8)
+    pol({"rgb": rgb}, [s, None])
+    got, true = rec.seen[0], s
+    assert rec.seen[1] is None and pol.asked == len(s["objects"]) and pol.unparsed == 1
+    for o, t in zip(got["objects"], true["objects"], strict=True):
+        want = board.CENTER if o["name"] == garble else perception.cell_centre(prompts.position_cell(
+            np.array([t["x"], t["y"]])))
+        assert np.allclose([o["x"], o["y"]], want)
+    assert got["effector"] == true["effector"] and got["task"] == true["task"] and s == _state()
+    with pytest.raises(ValueError, match="history"):
+        perception.PerceivedStatePolicy(SimpleNamespace(cfg=SimpleNamespace(history=True)), rec)
