@@ -46,6 +46,7 @@ import numpy as np
 
 from data import prompts, store
 from data.loader import build_pool
+from eval.locate import parse_cell
 from eval.metrics import markdown_table, summarize
 from eval.offline import decode_batched
 from eval.rollout import SPLITS, episode_specs, rollout, split_config
@@ -84,14 +85,6 @@ def sigma_for_exact(rate: float, cell: float) -> float:
     return 0.5 * (lo + hi)
 
 
-def _cells(answer: str) -> tuple[int, int] | None:
-    parts = answer.split()
-    try:
-        return int(parts[0]), int(parts[1])
-    except (IndexError, ValueError):
-        return None
-
-
 def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict]:
     """{role: scores} over every `every`-th frame of a data.loader.Pool whose named block is on
     the board (ROLES; "target" only where the task has one). decoder(frames, texts, forced) ->
@@ -123,12 +116,12 @@ def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict
         idx = [i for i, r in enumerate(roles) if r == role]
         if not idx:
             continue
-        err = np.array([(c[0] - truth[i][0], c[1] - truth[i][1]) if (c := _cells(answers[i])) else (99, 99)
+        err = np.array([(c[0] - truth[i][0], c[1] - truth[i][1]) if (c := parse_cell(answers[i])) else (99, 99)
                         for i in idx])
         l1 = np.abs(err).sum(1)
         gross = [i for i, d in zip(idx, l1, strict=True) if d > GROSS_CELLS]
         at_other = sum(any(abs(c[0] - o[0]) + abs(c[1] - o[1]) <= GROSS_CELLS for o in others[i])
-                       for i in gross if (c := _cells(answers[i])))
+                       for i in gross if (c := parse_cell(answers[i])))
         exact = [float(np.mean(err[:, ax] == 0)) for ax in (0, 1)]
         # persistence: do the gross errors fill a few episodes (a standing confusion) or spread thin?
         ep_of = np.array([eps[i] for i in idx])
@@ -258,7 +251,7 @@ class PerceivedStatePolicy:
         answers = decode_batched(self.vla.decoder, np.asarray(frames), texts) if texts else []
         out = [copy.deepcopy(st) for st in states]
         for (i, j), a in zip(where, answers, strict=True):
-            rc = _cells(a)
+            rc = parse_cell(a)
             self.asked += 1
             self.unparsed += rc is None
             xy = board.CENTER if rc is None else cell_centre(rc)
