@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import hashlib
 import json
 import math
@@ -45,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from data import prompts, store
-from data.loader import build_pool
+from data.loader import VAL_EVERY, build_pool
 from eval.locate import parse_cell
 from eval.metrics import markdown_table, summarize
 from eval.offline import decode_batched
@@ -89,7 +90,16 @@ def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict
     """{role: scores} over every `every`-th frame of a data.loader.Pool whose named block is on
     the board (ROLES; "target" only where the task has one). decoder(frames, texts, forced) ->
     answers, as model.decode.Decoder; `history`: the model's locate and position prompts see
-    frames (t-1, t), else (t, t) (model.vla.VLAConfig.history)."""
+    frames (t-1, t), else (t, t) (model.vla.VLAConfig.history).
+
+    Scores (fractions of the role's n answers unless named otherwise): l1_cells {"0".."3"}: the
+    share at each L1 distance; gross: more than GROSS_CELLS off (unparsed answers included);
+    gross_n, gross_at_other (counts: those within GROSS_CELLS of another object's cell; for the
+    arm that is no confusion, the arm sits beside what it pushes); unparsed (count); exact
+    [row, col]: the exact rate per axis over the answers that are not gross; sigma_mm [row (x),
+    col (y)]: the Gaussian misplacement (mm) with that exact rate (sigma_for_exact), so the gross
+    errors are counted once, apart, not also in the sigma; episodes, episodes_gross (counts) and
+    gross_share_in_those: the mean share of gross answers in the episodes that have one."""
     frames, texts, truth, roles, others, eps = [], [], [], [], [], []
     for f in range(0, pool.num_frames, every):
         e = int(pool.frame_ep[f])
@@ -116,34 +126,40 @@ def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict
         idx = [i for i, r in enumerate(roles) if r == role]
         if not idx:
             continue
-        err = np.array([(c[0] - truth[i][0], c[1] - truth[i][1]) if (c := parse_cell(answers[i])) else (99, 99)
-                        for i in idx])
+        cells = [parse_cell(answers[i]) for i in idx]
+        # an unparsed answer counts as off by more than any cell distance on the board
+        err = np.array([(c[0] - truth[i][0], c[1] - truth[i][1]) if c else (2 * prompts.POS_GRID,) * 2
+                        for i, c in zip(idx, cells, strict=True)])
         l1 = np.abs(err).sum(1)
         gross = [i for i, d in zip(idx, l1, strict=True) if d > GROSS_CELLS]
         at_other = sum(any(abs(c[0] - o[0]) + abs(c[1] - o[1]) <= GROSS_CELLS for o in others[i])
                        for i in gross if (c := parse_cell(answers[i])))
-        exact = [float(np.mean(err[:, ax] == 0)) for ax in (0, 1)]
+        near = err[l1 <= GROSS_CELLS]
+        exact = [float(np.mean(near[:, ax] == 0)) if len(near) else 0.0 for ax in (0, 1)]
         # persistence: do the gross errors fill a few episodes (a standing confusion) or spread thin?
         ep_of = np.array([eps[i] for i in idx])
         hit = sorted(set(ep_of[l1 > GROSS_CELLS].tolist()))
         share = [float(np.mean(l1[ep_of == e] > GROSS_CELLS)) for e in hit]
         out[role] = {"n": len(idx), "l1_cells": {str(d): float(np.mean(l1 == d)) for d in range(GROSS_CELLS + 1)},
                      "gross": float(np.mean(l1 > GROSS_CELLS)), "gross_at_other": int(at_other),
-                     "gross_n": len(gross), "exact": exact, "episodes": len(set(ep_of.tolist())),
+                     "gross_n": len(gross), "unparsed": sum(c is None for c in cells), "exact": exact,
+                     "episodes": len(set(ep_of.tolist())),
                      "episodes_gross": len(hit), "gross_share_in_those": float(np.mean(share)) if share else 0.0,
                      "sigma_mm": [sigma_for_exact(r, c) for r, c in zip(exact, CELL_MM, strict=True)]}
     return out
 
 
 def misplacement_markdown(scores: dict[str, dict]) -> str:
-    rows = ["| role | answers | exact cell | within 1 cell (L1) | sigma, mm (row, col axis) "
-            f"| more than {GROSS_CELLS} cells off | of those, at another object | episodes with one "
+    """misplacement's scores as one table row per role."""
+    rows = ["| role | answers | exact cell | within 1 cell (L1) | sigma of the rest, mm (row, col axis) "
+            f"| more than {GROSS_CELLS} cells off (unparsed) | of those, at another object | episodes with one "
             "| their frames off, mean |", "|---|---|---|---|---|---|---|---|---|"]
     for role, v in scores.items():
+        other = "" if role == "arm" else f"{v['gross_at_other']} of {v['gross_n']}"
         rows.append(f"| {role} | {v['n']} | {100 * v['l1_cells']['0']:.0f}% "
                     f"| {100 * (v['l1_cells']['0'] + v['l1_cells']['1']):.0f}% "
-                    f"| {v['sigma_mm'][0]:.1f}, {v['sigma_mm'][1]:.1f} | {100 * v['gross']:.1f}% "
-                    f"| {v['gross_at_other']} of {v['gross_n']} | {v['episodes_gross']} of {v['episodes']} "
+                    f"| {v['sigma_mm'][0]:.1f}, {v['sigma_mm'][1]:.1f} | {100 * v['gross']:.1f}% ({v['unparsed']}) "
+                    f"| {other} | {v['episodes_gross']} of {v['episodes']} "
                     f"| {100 * v['gross_share_in_those']:.0f}% |")
     return "\n".join(rows)
 
@@ -172,14 +188,18 @@ class Misplacement:
 
 
 def _rng(*key) -> np.random.Generator:
+    """A generator seeded by a JSON-able key through sha256: the same in every process (Python's
+    hash() of a string is salted per process)."""
     h = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).digest()[:8]
     return np.random.default_rng(int.from_bytes(h, "little"))
 
 
-def misplace_state(state: dict, m: Misplacement) -> dict:
-    """A copy of an env.get_state() dict with m's misplacements (the input is left alone)."""
+def misplace_state(state: dict, m: Misplacement, episode: int | None = None) -> dict:
+    """A copy of an env.get_state() dict with m's misplacements (the input is left alone). The
+    draws follow `episode` (its seed) with the object and, per step, the step; without it they
+    follow the task, which two episodes may share."""
     s = copy.deepcopy(state)
-    ep, step = s["task"], (s["step"] if m.per == "step" else -1)
+    ep, step = (s["task"] if episode is None else int(episode)), (s["step"] if m.per == "step" else -1)
     for o in s["objects"]:
         d = _rng(ep, o["name"], step).normal(0.0, m.objects_mm / 1000.0, 2)
         o["x"], o["y"] = o["x"] + float(d[0]), o["y"] + float(d[1])
@@ -187,10 +207,11 @@ def misplace_state(state: dict, m: Misplacement) -> dict:
     s["effector"] = [s["effector"][0] + float(d[0]), s["effector"][1] + float(d[1])]
     s["effector_target"] = [s["effector_target"][0] + float(d[0]), s["effector_target"][1] + float(d[1])]
     objs = {o["name"]: o for o in s["objects"]}
-    others = sorted(n for n in objs if n != ep["block"])
+    block = s["task"]["block"]
+    others = sorted(n for n in objs if n != block)
     u = _rng(ep, "swap", step)
-    if ep["block"] in objs and others and u.uniform() < m.swap:
-        a, b = objs[ep["block"]], objs[others[int(u.integers(len(others)))]]
+    if block in objs and others and u.uniform() < m.swap:
+        a, b = objs[block], objs[others[int(u.integers(len(others)))]]
         a["x"], b["x"], a["y"], b["y"] = b["x"], a["x"], b["y"], a["y"]
     return s
 
@@ -204,15 +225,25 @@ class MisplacedStatePolicy:
         if not getattr(policy, "needs_states", False):
             raise ValueError("the policy does not read scene states (a state-BC policy does)")
         self.policy, self.m = policy, m
-        self.config = {**getattr(policy, "config", {}), "misplacement": m.__dict__}
+        self.config = {**getattr(policy, "config", {}), "misplacement": dataclasses.asdict(m)}
+        self.episodes: list[int | None] = []
 
-    def reset(self, n: int) -> None:
+    def reset(self, n: int, seeds: list[int] | None = None) -> None:
+        """n envs' episodes, with their seeds (eval.rollout passes them) for the draws."""
         self.policy.reset(n)
+        self.episodes = list(seeds) if seeds is not None else [None] * n
+
+    def reset_slots(self, slots: list[int], seeds: list[int]) -> None:
+        """New episodes in some slots (eval.rollout's continuous batching)."""
+        for i, seed in zip(slots, seeds, strict=True):
+            self.episodes[i] = seed
 
     def __call__(self, obs: dict, states: list[dict] | None) -> np.ndarray:
         if states is None:
             raise ValueError("a misplaced-state policy needs the scene states (states=None given)")
-        return self.policy(obs, [None if s is None else misplace_state(s, self.m) for s in states])
+        eps = self.episodes if len(self.episodes) == len(states) else [None] * len(states)
+        return self.policy(obs, [None if s is None else misplace_state(s, self.m, e)
+                                 for s, e in zip(states, eps, strict=True)])
 
 
 def cell_centre(rc: tuple[int, int]) -> np.ndarray:
@@ -224,7 +255,8 @@ def cell_centre(rc: tuple[int, int]) -> np.ndarray:
 class PerceivedStatePolicy:
     """A state-reading policy (needs_states) shown the scene as a VLA perceives it: every object
     at the centre of the cell the VLA's `locate` answer names (an unparsed answer leaves the
-    object at the board's centre). Only checkpoints without history (frames (t, t))."""
+    object at the board's centre). vla: a model.policy.VLAPolicy (its .cfg.history must be False:
+    the frame is shown twice, and its .decoder answers); policy: one with needs_states."""
 
     needs_states = True
 
@@ -300,13 +332,21 @@ def main(argv: list[str] | None = None) -> int:
         try:
             man = store.load_manifest(args.data)
             policy = load_policy(args.policy, escape=0.0)  # its decoder is used directly
-        except (ValueError, OSError, RuntimeError, store.ManifestError) as e:
+            hw = tuple(policy.cfg.image_size)
+            if tuple(man["args"]["obs_size"]) != hw:
+                raise ValueError(f"{args.data} holds {tuple(man['args']['obs_size'])} frames; the model sees {hw}")
+            keys = sorted(int(k) for k in man["shards"])[:args.shards]
+            pool = build_pool([store.read_shard(args.data, k, manifest=man) for k in keys], "val", hw)
+        except (ValueError, OSError, RuntimeError, store.ManifestError, store.CorruptShardError) as e:
             p.error(str(e))
-        keys = sorted(int(k) for k in man["shards"])[:args.shards]
-        pool = build_pool([store.read_shard(args.data, k, manifest=man) for k in keys], "val",
-                          tuple(policy.cfg.image_size))
+        if pool.num_frames == 0:
+            p.error(f"{args.data}: no validation episodes in its first {args.shards} shards (one in "
+                    f"{VAL_EVERY} episodes is one); give more --shards")
         scores = misplacement(policy.decoder, pool, policy.cfg.history, args.every)
-        print(json.dumps(scores, indent=1) if args.json else misplacement_markdown(scores))
+        # an exact rate of 0 gives an infinite sigma, which JSON cannot hold: null
+        clean = {r: {**v, "sigma_mm": [x if math.isfinite(x) else None for x in v["sigma_mm"]]}
+                 for r, v in scores.items()}
+        print(json.dumps(clean, indent=1) if args.json else misplacement_markdown(scores))
         return 0
     from model.state_bc import StateBCPolicy, is_state_bc
 

@@ -15,6 +15,8 @@ from eval.rollout import env_seed, make_env, split_config
 from langtable import board
 from langtable.objects import ALL_OBJECTS
 
+PINNED_DRAW = -0.36766405486727133  # perception._rng("langtable", 1).normal() when the hashing was written
+
 
 def test_exact_rate_and_its_inverse():
     assert perception.exact_rate(0.0, 9.0) == 1.0
@@ -55,22 +57,34 @@ class LookupDecoder:
                     prompts.position_answer(xy[task.target])
             self.cells[key, prompts.position_prompt()] = prompts.position_answer(pool.effector[f])
 
+        self.prev = {pool.frames[f].tobytes(): pool.frames[f - 1 if pool.frame_t[f] > 0 else f].tobytes()
+                     for f in range(pool.num_frames)}
+        self.history = None
+
     def __call__(self, frames, texts, forced=None):
         assert forced is None and frames.shape[0] == len(texts) == offline.BATCH
+        for a, b in frames:  # the pair the model's locate prompt sees: (t-1, t), or (t, t) without history
+            assert a.tobytes() == (self.prev[b.tobytes()] if self.history else b.tobytes())
         return [self.cells[f[1].tobytes(), t] for f, t in zip(frames, texts, strict=True)]
 
 
 def test_true_answers_are_exact_and_another_objects_cell_is_a_confusion(pool):
-    s = perception.misplacement(LookupDecoder(pool, other_for_named=False), pool, history=False, every=1)
+    dec = LookupDecoder(pool, other_for_named=False)
+    dec.history = False
+    s = perception.misplacement(dec, pool, history=False, every=1)
     assert set(s) == {"named", "target", "arm"}  # the synthetic block2block episodes have a target
     for v in s.values():
         assert v["exact"] == [1.0, 1.0] and v["sigma_mm"] == [0.0, 0.0] and v["gross"] == 0.0
     assert s["named"]["n"] == s["arm"]["n"] > s["target"]["n"] > 0
-    wrong = perception.misplacement(LookupDecoder(pool, other_for_named=True), pool, history=True, every=1)
+    dec = LookupDecoder(pool, other_for_named=True)
+    dec.history = True
+    wrong = perception.misplacement(dec, pool, history=True, every=1)
     # the synthetic poses are metres apart, so naming another object is a gross error at that object
     v = wrong["named"]
     assert v["gross_n"] > 0 and v["gross_at_other"] == v["gross_n"] and wrong["target"]["gross"] == 0.0
-    assert v["episodes_gross"] >= 1 and 0 < v["gross_share_in_those"] <= 1
+    if v["gross_n"] == v["n"]:  # every named answer is off: every episode holds only gross ones
+        assert v["episodes_gross"] == v["episodes"] and v["gross_share_in_those"] == 1.0
+    assert v["episodes_gross"] >= 1 and 0 < v["gross_share_in_those"] <= 1 and v["unparsed"] == 0
     assert s["named"]["episodes_gross"] == 0 and s["named"]["episodes"] > 0
     assert "| named |" in perception.misplacement_markdown(wrong)
 
@@ -96,6 +110,11 @@ def test_misplaced_states_are_reproducible_and_per_episode_or_per_step():
     d = np.array(a["effector"]) - np.array(s["effector"])
     assert np.allclose(np.array(a["effector_target"]) - np.array(s["effector_target"]), d)  # motion stays true
     assert 0 < np.abs(d).max() < 0.05
+    # the draws follow the episode's seed when given: same task, other episode, other draw
+    assert perception.misplace_state(s, m, episode=1)["objects"] != a["objects"]
+    assert perception.misplace_state(s, m, episode=1) == perception.misplace_state(s, m, episode=1)
+    # pinned: a change of hashing (Python's salted hash(), another key layout) shows here
+    assert perception._rng("langtable", 1).normal() == pytest.approx(PINNED_DRAW)
     swapped = perception.misplace_state(s, perception.Misplacement(swap=1.0))
     pos = {o["name"]: (o["x"], o["y"]) for o in s["objects"]}
     new = {o["name"]: (o["x"], o["y"]) for o in swapped["objects"]}
@@ -168,3 +187,38 @@ def test_modular_policy_acts_on_the_vlas_cells():
     assert got["effector"] == true["effector"] and got["task"] == true["task"] and s == _state()
     with pytest.raises(ValueError, match="history"):
         perception.PerceivedStatePolicy(SimpleNamespace(cfg=SimpleNamespace(history=True)), rec)
+
+
+def test_misplaced_policy_keys_draws_on_the_rollouts_episode_seeds():
+    rec = Recorder()
+    pol = perception.MisplacedStatePolicy(rec, perception.Misplacement(objects_mm=5.0))
+    s = _state()
+    pol.reset(2, seeds=[11, 12])
+    pol({"rgb": None}, [s, s])
+    assert rec.seen[0] == perception.misplace_state(s, pol.m, 11) and rec.seen[1] != rec.seen[0]
+    pol.reset_slots([1], [11])
+    pol({"rgb": None}, [s, s])
+    assert rec.seen[1] == rec.seen[0]
+
+
+def test_misplace_cli_names_a_missing_checkpoint_and_a_dataset_without_validation_episodes(tmp_path, capsys):
+    from model.checkpoint import export
+    from model.tokenizer import Tokenizer
+    from model.vla import preset
+
+    ds = tmp_path / "ds"
+    make_dataset(ds, episodes=4, shard_size=2)  # 4 episodes: no validation one (1 in 20)
+    with pytest.raises(SystemExit) as e:
+        perception.main(["misplace", str(tmp_path / "missing"), "--data", str(ds)])
+    assert e.value.code == 2 and "missing" in capsys.readouterr().err
+    tok = Tokenizer.build()
+    cfg = preset("tiny", vocab_size=len(tok), image_size=tuple(store.load_manifest(ds)["args"]["obs_size"]), patch=8)
+    from model.vla import init_params
+
+    export(init_params(cfg), cfg, tok, tmp_path / "tiny")
+    with pytest.raises(SystemExit) as e:
+        perception.main(["misplace", str(tmp_path / "tiny"), "--data", str(ds)])
+    assert e.value.code == 2 and "no validation episodes" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        perception.main(["modular", str(tmp_path / "tiny"), str(tmp_path / "tiny")])
+    assert e.value.code == 2 and "not a state-BC policy" in capsys.readouterr().err
