@@ -27,6 +27,7 @@ import numpy as np
 from data import store
 from langtable import codec
 from langtable.cli import out_dir
+from langtable.render import webm_writer
 
 
 def scan(root: Path, manifest: dict) -> dict:
@@ -140,9 +141,7 @@ def write_video(eps: list[store.Episode], path: Path, scale: int = 4, fps: int =
     """Episodes one after another, upscaled, instruction overlaid; VP8 WebM."""
     h, w = eps[0].frames.shape[1:3]
     size = (w * scale, h * scale + 24)
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP80"), fps, size)
-    if not vw.isOpened():
-        raise RuntimeError("cv2.VideoWriter cannot write VP8 WebM here")
+    vw = webm_writer(path, fps, size)
     for ep in eps:
         for t, f in enumerate(ep.frames):
             img = np.full((size[1], size[0], 3), 255, np.uint8)

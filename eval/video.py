@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from eval.rollout import EpisodeRecorder, EpisodeResult
+from langtable.render import webm_writer
 
 FPS = 10  # the env's control rate: one frame per step plays in real time
 MAX_WIDTH = 480  # pixels; larger render frames are scaled down
@@ -64,9 +65,7 @@ class VideoWriter:
             ]
             self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
         else:
-            self._cv = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"VP80"), self.fps, (w, h))
-            if not self._cv.isOpened():
-                raise RuntimeError(f"OpenCV cannot write VP8 WebM to {str(self._tmp)!r}")
+            self._cv = webm_writer(self._tmp, self.fps, (w, h))
         self._size = (h, w)
 
     def write(self, frame: np.ndarray) -> None:

@@ -15,6 +15,8 @@ of sub-pixel precision. Colours are ObjectSpec.rgb; images are RGB uint8.
 from __future__ import annotations
 
 import functools
+import os
+import sys
 
 import cv2
 import numpy as np
@@ -153,3 +155,27 @@ def annotate(frame: np.ndarray, text: str, band: int | None = None) -> np.ndarra
     for i, line in enumerate(lines):
         cv2.putText(out, line, (8, h + 6 + line_h * (i + 1) - 6), font, scale, (240, 240, 240), thick, cv2.LINE_AA)
     return out
+
+
+def webm_writer(path: str | os.PathLike, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
+    """An opened OpenCV VP8 WebM writer for frames of `size` (W, H) pixels; RuntimeError if it
+    cannot open. While it opens, FFmpeg writes "tag 0x30385056/'VP80' is not supported ..." to the
+    process's stderr although the file it makes is valid, so stderr's file descriptor is pointed
+    at the null device for the open alone (a real failure still raises, below)."""
+    sys.stderr.flush()
+    try:
+        saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    except OSError:  # no descriptor 2 to quiet: open as is
+        saved = null = None
+    try:
+        if saved is not None:
+            os.dup2(null, 2)
+        vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP80"), float(fps), tuple(size))
+    finally:
+        if saved is not None:
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(null)
+    if not vw.isOpened():
+        raise RuntimeError(f"OpenCV cannot write VP8 WebM to {str(path)!r}")
+    return vw

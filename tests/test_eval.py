@@ -5,6 +5,7 @@ episodes of a few families with short step limits."""
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
@@ -203,15 +204,25 @@ def test_episode_videos_decode_with_one_frame_per_step(tmp_path):
 
 
 @pytest.mark.parametrize("suffix", [".mp4", ".webm"])
-def test_video_round_trip(tmp_path, suffix):
+def test_video_round_trip(tmp_path, suffix, capfd):
     rng = np.random.default_rng(0)
     frames = [np.repeat(np.repeat(rng.integers(0, 255, (9, 13, 3), dtype=np.uint8), 8, 0), 8, 1)
               for _ in range(17)]  # 72 x 104, blocky so lossy codecs keep it
     path = write_video(tmp_path / f"v{suffix}", frames)
+    assert "VP80" not in capfd.readouterr().err  # FFmpeg's harmless tag warning is kept off stderr
     back = read_video(path)
     assert len(back) == 17 and back[0].shape == (72, 104, 3)
     assert np.abs(back[5].astype(int) - frames[5].astype(int)).mean() < 20
     assert not list(tmp_path.glob(".*"))  # no temporary left behind
+
+
+def test_webm_writer_names_a_path_it_cannot_open(tmp_path, capfd):
+    from langtable.render import webm_writer
+
+    with pytest.raises(RuntimeError, match="cannot write VP8 WebM"):
+        webm_writer(tmp_path / "no" / "such" / "dir" / "v.webm", 10, (64, 48))
+    print("stderr still works", file=sys.stderr)
+    assert "stderr still works" in capfd.readouterr().err
 
 
 def test_gif_is_shrunk_under_the_limit(tmp_path):
