@@ -108,18 +108,19 @@ def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict
         if task.block not in on:
             continue
         pair = np.stack([pool.frames[f - 1 if history and pool.frame_t[f] > 0 else f], pool.frames[f]])
-        asks = [("named", prompts.locate_prompt(ALL_OBJECTS[task.block].phrase), on[task.block], task.block)]
+        cell = {n: prompts.position_cell(v) for n, v in on.items()}
+        asks = [("named", prompts.locate_prompt(ALL_OBJECTS[task.block].phrase), cell[task.block], task.block)]
         if task.target is not None and task.target in on:
-            asks.append(("target", prompts.locate_prompt(ALL_OBJECTS[task.target].phrase), on[task.target],
+            asks.append(("target", prompts.locate_prompt(ALL_OBJECTS[task.target].phrase), cell[task.target],
                          task.target))
-        asks.append(("arm", prompts.position_prompt(), pool.effector[f], None))
-        for role, text, xy, name in asks:
+        asks.append(("arm", prompts.position_prompt(), prompts.position_cell(pool.effector[f]), None))
+        for role, text, true_cell, name in asks:
             frames.append(pair)
             texts.append(text)
-            truth.append(prompts.position_cell(xy))
+            truth.append(true_cell)
             roles.append(role)
             eps.append(e)
-            others.append([prompts.position_cell(v) for n, v in on.items() if n != name])
+            others.append([c for n, c in cell.items() if n != name])
     answers = decode_batched(decoder, np.asarray(frames), texts) if texts else []
     out = {}
     for role in ROLES:
@@ -131,9 +132,9 @@ def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict
         err = np.array([(c[0] - truth[i][0], c[1] - truth[i][1]) if c else (2 * prompts.POS_GRID,) * 2
                         for i, c in zip(idx, cells, strict=True)])
         l1 = np.abs(err).sum(1)
-        gross = [i for i, d in zip(idx, l1, strict=True) if d > GROSS_CELLS]
+        gross = [(i, c) for i, c, d in zip(idx, cells, l1, strict=True) if d > GROSS_CELLS]
         at_other = sum(any(abs(c[0] - o[0]) + abs(c[1] - o[1]) <= GROSS_CELLS for o in others[i])
-                       for i in gross if (c := parse_cell(answers[i])))
+                       for i, c in gross if c)
         near = err[l1 <= GROSS_CELLS]
         exact = [float(np.mean(near[:, ax] == 0)) if len(near) else 0.0 for ax in (0, 1)]
         # persistence: do the gross errors fill a few episodes (a standing confusion) or spread thin?
@@ -216,15 +217,20 @@ def misplace_state(state: dict, m: Misplacement, episode: int | None = None) -> 
     return s
 
 
+def _state_reader(policy):
+    """`policy`, checked to read scene states (needs_states), as the wrappers below need."""
+    if not getattr(policy, "needs_states", False):
+        raise ValueError("the policy does not read scene states (a state-BC policy does)")
+    return policy
+
+
 class MisplacedStatePolicy:
     """Wraps a policy that reads scene states (needs_states) and shows it misplaced ones."""
 
     needs_states = True
 
     def __init__(self, policy, m: Misplacement):
-        if not getattr(policy, "needs_states", False):
-            raise ValueError("the policy does not read scene states (a state-BC policy does)")
-        self.policy, self.m = policy, m
+        self.policy, self.m = _state_reader(policy), m
         self.config = {**getattr(policy, "config", {}), "misplacement": dataclasses.asdict(m)}
         self.episodes: list[int | None] = []
 
@@ -263,9 +269,7 @@ class PerceivedStatePolicy:
     def __init__(self, vla, policy):
         if vla.cfg.history:
             raise ValueError("modular perception needs a checkpoint without history (history=False)")
-        if not getattr(policy, "needs_states", False):
-            raise ValueError("the controller does not read scene states (a state-BC policy does)")
-        self.vla, self.policy = vla, policy
+        self.vla, self.policy = vla, _state_reader(policy)
         self.config = {"kind": "modular", "controller": getattr(policy, "config", {})}
         self.unparsed = self.asked = 0
 
