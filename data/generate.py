@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import math
 import multiprocessing as mp
 import os
 import queue
@@ -47,7 +46,7 @@ import numpy as np
 
 import langtable
 from data import store
-from langtable import codec, provenance, tasks
+from langtable import checks, codec, provenance, tasks
 from langtable.cli import out_dir
 from langtable.env import EnvConfig, positions
 from langtable.oracle import Oracle
@@ -79,8 +78,7 @@ class GenConfig:
     relabel_escape: float = 0.0
 
     def __post_init__(self):
-        if not (math.isfinite(self.noise) and self.noise >= 0):
-            raise ValueError(f"noise (--noise) must be a finite std in metres >= 0, got {self.noise}")
+        checks.nonneg("noise (--noise)", self.noise, "a finite std in metres >= 0")
         for family in self.tasks:  # a setting the env refuses fails here, before any file is written
             EnvConfig(**self.env_kwargs(family))
         if self.label_with and not self.relabel_with:
@@ -89,8 +87,7 @@ class GenConfig:
             raise ValueError(f"relabel_beta must be in [0, 1], got {self.relabel_beta}")
         if self.relabel_beta > 0 and not self.relabel_with:
             raise ValueError("relabel_beta needs relabel_with (a policy to mix with the oracle)")
-        if not (math.isfinite(self.relabel_escape) and self.relabel_escape >= 0):
-            raise ValueError(f"relabel_escape (--relabel-escape) must be finite and >= 0, got {self.relabel_escape}")
+        checks.nonneg("relabel_escape (--relabel-escape)", self.relabel_escape)
         if self.relabel_escape > 0 and not self.relabel_with:
             raise ValueError("relabel_escape (--relabel-escape) needs relabel_with (the policy that decodes with it)")
 

@@ -51,7 +51,7 @@ from eval.locate import parse_cell
 from eval.metrics import markdown_table, summarize
 from eval.offline import decode_batched
 from eval.rollout import SPLITS, episode_specs, rollout, split_config
-from langtable import board
+from langtable import board, checks
 from langtable.objects import ALL_OBJECTS
 from langtable.tasks import parse_families
 
@@ -181,9 +181,7 @@ class Misplacement:
         if self.per not in PERS:
             raise ValueError(f"per must be one of {PERS}, got {self.per!r}")
         for name in ("objects_mm", "arm_mm"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+            checks.nonneg(name, getattr(self, name))
         if not 0.0 <= self.swap <= 1.0:
             raise ValueError(f"swap must be a probability in [0, 1], got {self.swap}")
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import queue as queue_mod
 import shlex
@@ -43,7 +42,7 @@ from eval.rollout import (
     episode_specs,
     split_config,
 )
-from langtable import provenance
+from langtable import checks, provenance
 from langtable.cli import out_path
 from langtable.progress import progress_bar
 
@@ -304,10 +303,9 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
         raise ValueError(f"--pick, --stick, --escape and --ensemble apply to checkpoint policies, not {args.policy!r}")
     for name in ("stick", "escape"):
         value = getattr(args, name)
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"--{name} must be finite and >= 0, got {value}")
-    if not (math.isfinite(args.oracle_noise) and args.oracle_noise >= 0):
-        raise ValueError(f"--oracle-noise must be a finite std in metres >= 0, got {args.oracle_noise}")
+        if value is not None:
+            checks.nonneg(f"--{name}", value)
+    checks.nonneg("--oracle-noise", args.oracle_noise, "a finite std in metres >= 0")
     if args.oracle_noise and args.policy != "oracle":
         raise ValueError(f"--oracle-noise applies to --policy oracle, not {args.policy!r}")
     env_cfg = split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)

@@ -25,6 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import serialization
 
+from langtable import checks
 from langtable.cli import out_dir
 from model.tokenizer import Tokenizer
 from model.vla import VLAConfig, param_shapes
@@ -286,8 +287,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--base and --scale go together")
     if args.scale is not None and not np.isfinite(args.scale):
         ap.error(f"--scale must be finite, got {args.scale}")
-    if args.escape is not None and not (np.isfinite(args.escape) and args.escape >= 0):
-        ap.error(f"--escape must be finite and >= 0, got {args.escape}")
+    if args.escape is not None:
+        try:
+            checks.nonneg("--escape", args.escape)
+        except ValueError as e:
+            ap.error(str(e))
     try:
         if args.average is not None:
             try:

@@ -16,14 +16,13 @@ new episode, which `escape`'s draws follow).
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from data import prompts
-from langtable import codec
+from langtable import checks, codec
 from langtable.env import positions
 from langtable.tasks import Task
 from model import checkpoint as ckpt_lib
@@ -59,14 +58,11 @@ class VLAPolicy:
         self.pick = pick  # model.decode.PICKS: how each action integer is chosen
         # stick >= 0: the first action's integers pay stick nats per bin of distance from the
         # env's last executed decoded action (hysteresis: near-ties go the way it was going)
-        if not (math.isfinite(stick) and stick >= 0):
-            raise ValueError(f"stick must be finite and >= 0, got {stick}")
-        self.stick = float(stick)
+        self.stick = checks.nonneg("stick", stick)
         # escape > 0: an env whose arm is back where it was (ESCAPE_RADIUS, ESCAPE_WINDOW) samples
         # that call's action at temperature `escape` instead of taking the argmax (Gumbel noise
         # on the logits), from a generator seeded by (seed, its episode's seed)
-        if not (math.isfinite(escape) and escape >= 0):
-            raise ValueError(f"escape must be finite and >= 0, got {escape}")
+        checks.nonneg("escape", escape)
         if escape and self.cfg.chunk != 1:
             raise PolicyOptionError("escape needs a checkpoint without action chunks (chunk = 1)")
         if escape and pick != "argmax":  # the median of noisy logits is not a draw at temperature T
@@ -231,7 +227,8 @@ def decode_defaults(path: str | Path) -> dict:
         raise ckpt_lib.CheckpointError(f"checkpoint {path}: config.json's \"decode\" must be an object with keys "
                                        f"from {sorted(DECODE_DEFAULTS)}, got {own!r}")
     out = {**DECODE_DEFAULTS, **own}
-    esc = out["escape"]
-    if isinstance(esc, bool) or not isinstance(esc, (int, float)) or not (math.isfinite(esc) and esc >= 0):
-        raise ckpt_lib.CheckpointError(f"checkpoint {path}: config.json's decode.escape must be a number >= 0, got {esc!r}")
-    return {**out, "escape": float(esc)}
+    try:
+        esc = checks.nonneg("decode.escape", out["escape"])
+    except ValueError as e:
+        raise ckpt_lib.CheckpointError(f"checkpoint {path}: config.json's {e}") from None
+    return {**out, "escape": esc}

@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import shlex
 import shutil
@@ -45,6 +44,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from langtable import checks
 from langtable.cli import out_dir
 
 WEIGHTS = "action=0.8,locate=0.1,position=0.1"
@@ -87,8 +87,7 @@ class RecipeConfig:
                         ("widen", self.widen), ("workers", self.workers), ("parallel", self.parallel)):
             if v < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
-        if not (math.isfinite(self.escape) and self.escape >= 0):
-            raise ValueError(f"--escape must be finite and >= 0, got {self.escape}")
+        checks.nonneg("--escape", self.escape)
 
 
 @dataclass(frozen=True)

@@ -48,6 +48,7 @@ from pathlib import Path
 import flax
 import numpy as np
 
+from langtable import checks
 from model import checkpoint as ckpt_lib
 from model.vla import VLAConfig
 
@@ -66,8 +67,7 @@ def widen(params: dict, cfg: VLAConfig, k: int = 2, noise: float = 0.0, seed: in
         raise ValueError(f"widen factor must be an integer >= 2, got {k!r}") from None
     if k < 2:
         raise ValueError(f"widen factor must be an integer >= 2, got {k!r}")
-    if noise < 0 or not math.isfinite(noise):
-        raise ValueError(f"noise must be a finite fraction >= 0, got {noise!r}")
+    checks.nonneg("noise", noise, "a finite fraction >= 0")
     c_e = 1 / math.sqrt(k) if cfg.scaled_embed else 1.0  # token / position tables
     c_f = 1 / (k * c_e)  # ln_f: logits = k * c_f * c_e * (ln_f(x) . E) must equal ln_f(x) . E
     flat = {"/".join(p): np.asarray(v, np.float32) for p, v in flax.traverse_util.flatten_dict(params).items()}

@@ -49,8 +49,8 @@ def test_the_shipped_policy_carries_its_decoding_and_a_bad_one_is_refused(tmp_pa
     bad = tmp_path / "bad"
     shutil.copytree(DEFAULT_CHECKPOINT, bad)
     conf = json.loads((bad / "config.json").read_text())
-    for section, message in (({"escape": -1}, "decode.escape must be a number >= 0"),
-                             ({"escape": "1"}, "decode.escape must be a number >= 0"),
+    for section, message in (({"escape": -1}, "decode.escape must be finite and >= 0"),
+                             ({"escape": "1"}, "decode.escape must be finite and >= 0"),
                              ({"temperature": 1.0}, "keys from \\['escape'\\]"),
                              ([1.0], "must be an object")):
         (bad / "config.json").write_text(json.dumps({**conf, "decode": section}))
