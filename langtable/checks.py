@@ -1,4 +1,4 @@
-"""Argument checks shared by every entry point, so each names its own flag in one way."""
+"""The finite-and-non-negative argument check the entry points share, so each names its own flag one way."""
 
 from __future__ import annotations
 

@@ -62,7 +62,7 @@ class VLAPolicy:
         # escape > 0: an env whose arm is back where it was (ESCAPE_RADIUS, ESCAPE_WINDOW) samples
         # that call's action at temperature `escape` instead of taking the argmax (Gumbel noise
         # on the logits), from a generator seeded by (seed, its episode's seed)
-        checks.nonneg("escape", escape)
+        escape = checks.nonneg("escape", escape)
         if escape and self.cfg.chunk != 1:
             raise PolicyOptionError("escape needs a checkpoint without action chunks (chunk = 1)")
         if escape and pick != "argmax":  # the median of noisy logits is not a draw at temperature T
@@ -71,7 +71,7 @@ class VLAPolicy:
                                     f"not {pick!r}; decode with escape 0 (`--escape 0`) for that")
         if int(seed) < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
-        self.escape, self.seed = float(escape), int(seed)
+        self.escape, self.seed = escape, int(seed)
         # envs x calls that sampled, over the policy's life (a diagnostic: an idle slot, whose
         # observation no longer changes, counts on every call)
         self.escapes = 0
