@@ -13,6 +13,10 @@ Every prompt and answer comes from data/prompts.py (its table documents them); p
   Only from episodes the oracle solved, or from any relabelled episode (its labels are oracle
   actions whatever the executing policy did). With plan ("relative" or "absolute") the target
   starts with prompts.plan_answer at frame t: where the named block and the goal are.
+  With cells, the prompt carries the arm's cell and the named objects' cells at frame t
+  (prompts.named_objects), each made wrong as the `locate` answers are: with probability
+  CELL_SWAP another on-table object's cell, else each coordinate off by one with probability
+  CELL_JITTER. The draws have their own stream, as shift's offsets.
 - goal: the frames of an action example + its instruction -> prompts.goal_answer at frame t
   (the grid cell the named block must reach).
 - counterfactual: the frames of an action example, another task of its family posed on frame
@@ -224,9 +228,37 @@ class Plan:
     #                  locate, relative: object index into the pool's obj_xy; counterfactual: the
     #                  seed of the task posed on the frame
     shift: np.ndarray | None = None  # int64 (n, 2) (rows, cols) pixels the frames move (augmentation)
+    cell_seed: np.ndarray | None = None  # int64 (n,): the seed of each example's cell noise (cells)
 
     def __len__(self) -> int:
         return int(self.task.shape[0])
+
+
+# The cells option's training noise, from stage 13's `locate` answers (research log, "Perception
+# or control, at stage 13"): 5-7% of the named block's answers land on another object; most of
+# the rest are exact or one cell off (59-72% exact).
+CELL_SWAP = 0.06
+CELL_JITTER = 0.25
+
+
+def noisy_cells(names: list[str], cells: dict[str, tuple[int, int]], fallback: tuple[int, int],
+                rng: np.random.Generator) -> list[tuple[int, int]]:
+    """The cells option's prompt cells: for each of `names`, its cell in `cells` ({on-table
+    object: (row, col)}; `fallback`, the arm's, for one that fell), swapped with probability
+    CELL_SWAP for another on-table object's, else each coordinate moved by one cell with
+    probability CELL_JITTER (clipped to the grid)."""
+    out = []
+    others = sorted(cells)
+    for n in names:
+        rc = cells.get(n, fallback)
+        rest = [o for o in others if o != n]
+        if rest and rng.random() < CELL_SWAP:
+            rc = cells[rest[int(rng.integers(len(rest)))]]
+        else:
+            step = rng.choice((-1, 1), size=2) * (rng.random(2) < CELL_JITTER)
+            rc = tuple(int(v) for v in np.clip(np.asarray(rc) + step, 0, prompts.POS_GRID - 1))
+        out.append((int(rc[0]), int(rc[1])))
+    return out
 
 
 def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator, history: bool = True) -> Plan:
@@ -328,7 +360,7 @@ class CotrainLoader:
                  split: str = "train", chunk: int = 1, effector_in_prompt: bool = False, history: bool = True,
                  plan: str = "", *,
                  pool_shards: int = 8, reuse: float = 4.0, skip_corrupt: bool = False, prefetch: bool = True,
-                 scenes: bool = False, shift: int = 0):
+                 scenes: bool = False, shift: int = 0, cells: bool = False):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: expected one of {SPLITS}")
         bad = sorted(set(weights) - set(prompts.TASKS))
@@ -353,7 +385,9 @@ class CotrainLoader:
             raise ValueError(f"unknown plan {plan!r}: expected one of {prompts.PLANS}")
         self.plan = plan
         self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
-        self.scenes = bool(scenes)
+        self.scenes, self.cells = bool(scenes), bool(cells)
+        if self.cells and effector_in_prompt:
+            raise ValueError("cells already writes the arm's cell: give cells or effector_in_prompt, not both")
         self.hw = sizes.pop()
         if isinstance(shift, bool) or not isinstance(shift, (int, np.integer)) or not 0 <= shift <= max_shift(self.hw):
             raise ValueError(f"shift={shift!r}: must be a whole number of pixels from 0 to {max_shift(self.hw)} "
@@ -362,7 +396,7 @@ class CotrainLoader:
             raise ValueError(f"the counterfactual task needs chunk=1 (got {chunk}): the oracle labels "
                              "the frame's state, not the steps after it")
         self._oracle = Oracle()
-        if shift and (plan == "absolute" or effector_in_prompt):
+        if shift and (plan == "absolute" or effector_in_prompt or cells):
             raise ValueError(f"shift={shift} moves the frames but not the absolute grid cells that "
                              "plan='absolute' and effector_in_prompt put in the action example")
         self.shift = int(shift)
@@ -439,6 +473,9 @@ class CotrainLoader:
             rng = np.random.default_rng(np.random.SeedSequence([self.seed, SPLITS.index(self.split), epoch, group, 2]))
             offsets = rng.integers(-self.shift, self.shift + 1, size=(len(plan), 2))
             plan.shift = np.where((plan.task == prompts.TASKS.index("action"))[:, None], offsets, 0)
+        if self.cells:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, SPLITS.index(self.split), epoch, group, 3]))
+            plan.cell_seed = rng.integers(2**62, size=len(plan))
         return pool, plan
 
     def _alloc(self, n: int) -> np.ndarray:
@@ -485,12 +522,21 @@ class CotrainLoader:
 
     # ------------------------------------------------------------------ examples
 
-    def _text(self, pool: Pool, task: int, fb: int, aux: int) -> tuple[str, str]:
+    def _cells(self, pool: Pool, fb: int, instruction: str, names, seed: int) -> list[tuple[int, int]] | None:
+        """The cells option's prompt cells for an action example at frame fb (None when off)."""
+        if not self.cells:
+            return None
+        scene = store.object_positions(pool.obj_xy[fb], names)
+        cells = {n: prompts.position_cell(xy) for n, xy in scene.items()}
+        arm = prompts.position_cell(pool.effector[fb].astype(np.float64))
+        return noisy_cells(prompts.named_objects(instruction, names), cells, arm, np.random.default_rng(seed))
+
+    def _text(self, pool: Pool, task: int, fb: int, aux: int, cell_seed: int = 0) -> tuple[str, str]:
         name = prompts.TASKS[task]
         ep = int(pool.frame_ep[fb])
         instr = pool.instructions[ep]
         if name == "action":
-            eff = pool.effector[fb].astype(np.float64) if self.effector_in_prompt else None
+            eff = pool.effector[fb].astype(np.float64) if self.effector_in_prompt or self.cells else None
             end = pool.ep_step0[ep] + pool.ep_len[ep]
             take = min(self.chunk, int(end - aux))
             bins = pool.action[aux:aux + take]
@@ -500,7 +546,7 @@ class CotrainLoader:
             if self.plan:  # the closed-loop twin is model.policy's --true-plan: one function
                 scene = store.object_positions(pool.obj_xy[fb], pool.names[ep])
                 answer = f"{prompts.true_plan(pool.tasks[ep], scene, pool.effector[fb], self.plan)} {answer}"
-            return prompts.action_prompt(instr, eff), answer
+            return prompts.action_prompt(instr, eff, self._cells(pool, fb, instr, pool.names[ep], cell_seed)), answer
         if name == "instruction":
             return prompts.instruction_prompt(), instr
         if name == "position":
@@ -511,7 +557,7 @@ class CotrainLoader:
             scene = store.object_positions(pool.obj_xy[fb], pool.names[ep])
             return prompts.goal_prompt(instr), prompts.goal_answer(pool.tasks[ep], scene)
         if name == "counterfactual":
-            return self._counterfactual(pool, fb, aux)
+            return self._counterfactual(pool, fb, aux, cell_seed)
         if name in ("locate", "relative"):
             xy = pool.obj_xy[fb, aux].astype(np.float64)
             phrase = pool.phrases[ep][aux]
@@ -520,13 +566,15 @@ class CotrainLoader:
             return prompts.relative_prompt(phrase), prompts.relative_answer(xy, pool.effector[fb])
         return prompts.success_prompt(instr), prompts.YES if aux else prompts.NO
 
-    def _counterfactual(self, pool: Pool, fb: int, seed: int) -> tuple[str, str]:
+    def _counterfactual(self, pool: Pool, fb: int, seed: int, cell_seed: int = 0) -> tuple[str, str]:
         """(action prompt, oracle action) for a task of the episode's family posed on frame fb."""
         sc = counterfactual_scene(pool, fb, seed)
         answer = action_text(codec.to_bins(self._oracle.delta_for(sc.task, sc.positions, sc.effector, sc.target))[None])
         if self.plan:
             answer = f"{prompts.true_plan(sc.task, sc.positions, pool.effector[fb], self.plan)} {answer}"
-        return prompts.action_prompt(sc.task.instruction, sc.effector if self.effector_in_prompt else None), answer
+        cells = self._cells(pool, fb, sc.task.instruction, pool.names[int(pool.frame_ep[fb])], cell_seed)
+        return prompts.action_prompt(sc.task.instruction, sc.effector if self.effector_in_prompt or self.cells else None,
+                                     cells), answer
 
     def next_batch(self) -> dict:
         B = self.batch_size
@@ -546,8 +594,10 @@ class CotrainLoader:
                 for j, (dy, dx) in enumerate(plan.shift[sl].tolist()):
                     if dy or dx:
                         frames[filled + j] = shift_frames(frames[filled + j], dy, dx)
-            for t, fb, aux in zip(plan.task[sl].tolist(), plan.frame_b[sl].tolist(), plan.aux[sl].tolist(), strict=True):
-                p, y = self._text(pool, t, fb, aux)
+            seeds = plan.cell_seed[sl].tolist() if plan.cell_seed is not None else [0] * n
+            for t, fb, aux, cs in zip(plan.task[sl].tolist(), plan.frame_b[sl].tolist(), plan.aux[sl].tolist(), seeds,
+                                      strict=True):
+                p, y = self._text(pool, t, fb, aux, cs)
                 prompt.append(p)
                 target.append(y)
                 task.append(prompts.TASKS[t])
@@ -576,7 +626,8 @@ class CotrainLoader:
                 "effector_in_prompt": self.effector_in_prompt, "history": self.history, "pool_shards": self.pool_shards,
                 "reuse": self.reuse, "shards": [list(s) for s in self.shards],
                 **({"plan": self.plan} if self.plan else {}),  # absent when off: older states restore
-                **({"shift": self.shift} if self.shift else {})}
+                **({"shift": self.shift} if self.shift else {}),
+                **({"cells": True} if self.cells else {})}
 
     def state(self) -> dict:
         """The stream position as JSON-able data (taken between batches)."""

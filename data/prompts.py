@@ -44,15 +44,27 @@ action is conditioned on which block and which goal it found. `action_part` keep
 
 With the effector option, the action prompt carries the arm's grid cell as integers:
 `Q: the arm is at R C. what action should the robot take to <instr>? A:`.
+
+With the cells option (model.vla.VLAConfig.cells), the action prompt carries the arm's cell and
+the cells of the objects the instruction names, in the order it names them (`named_objects`:
+the block to push, then the reference object or the first one to separate it from):
+`Q: arm at R C, block at R C, other at R C. what action should the robot take to <instr>? A:`.
+The model acts on where things are written to be, RT-2's plan as input rather than output: the
+answer stays the action alone, at the position every other checkpoint writes it. At training
+time the cells are the stored state's with noise like the `locate` answers' errors (the
+loader's CELL_SWAP, CELL_JITTER); at rollout they are the model's own `locate` answers
+(model.policy), so perception and control stay in one network and one prompt.
 Positions are written as a row and column on a POS_GRID x POS_GRID grid over the board
 (row along x, column along y, 0-based; board.py's image convention).
 """
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
-from langtable import board, codec
+from langtable import board, codec, objects
 from langtable.tasks import Task, goal_point
 
 TASKS = ("action", "instruction", "position", "timesteps", "success", "locate", "relative", "goal",
@@ -67,6 +79,7 @@ YES, NO = "yes", "no"
 REL_UNIT = 0.03  # metres per step of the relative task's offsets: +-10 steps span +-30 cm
 PLAN_INTS = 4  # integers the plan option writes before the action: the block, then the goal
 PLANS = ("", "relative", "absolute")  # the plan option's values; "" is off
+CELL_WORDS = ("block", "other")  # the cells option's names for the first and second named object
 
 
 def position_cell(xy: np.ndarray) -> tuple[int, int]:
@@ -76,13 +89,57 @@ def position_cell(xy: np.ndarray) -> tuple[int, int]:
     return int(r), int(c)
 
 
-def action_prompt(instruction: str, effector: np.ndarray | None = None) -> str:
-    """The action task's prompt (RT-2's VQA form); `effector` (2,) metres adds the arm cell."""
+def action_prompt(instruction: str, effector: np.ndarray | None = None,
+                  cells: list[tuple[int, int]] | None = None) -> str:
+    """The action task's prompt (RT-2's VQA form); `effector` (2,) metres adds the arm cell.
+    cells (the cells option; needs effector): the (row, col) of each object named_objects
+    finds in the instruction, at most len(CELL_WORDS), written after the arm's."""
     arm = ""
-    if effector is not None:
+    if cells is not None:
+        if effector is None:
+            raise ValueError("an action prompt with object cells needs the effector position")
+        if len(cells) > len(CELL_WORDS):
+            raise ValueError(f"at most {len(CELL_WORDS)} object cells, got {len(cells)}")
+        r, c = position_cell(effector)
+        parts = [f"arm at {r} {c}"] + [f"{w} at {int(cr)} {int(cc)}" for w, (cr, cc) in zip(CELL_WORDS, cells, strict=False)]
+        arm = ", ".join(parts) + ". "
+    elif effector is not None:
         r, c = position_cell(effector)
         arm = f"the arm is at {r} {c}. "
     return f"Q: {arm}what action should the robot take to {instruction}? A:"
+
+
+def named_objects(instruction: str, names: list[str] | tuple[str, ...]) -> list[str]:
+    """The objects of a scene (`names`, every object it started with) that an instruction names,
+    in the order it first names them, at most len(CELL_WORDS): the block to push comes first in
+    every template. Phrases are objects.display_names's (the scene's naming rule), matched on
+    whole words, longest first, so "red moon" is not also read as "moon"."""
+    found = []  # (start, end, name)
+    for name, phrases in objects.display_names(tuple(names)).items():
+        for phrase in phrases:
+            found += [(m.start(), m.end(), name) for m in re.finditer(rf"\b{re.escape(phrase)}\b", instruction)]
+    out, covered = [], -1
+    for start, end, name in sorted(found, key=lambda f: (f[0], -f[1])):
+        if start >= covered:
+            covered = end
+            if name not in out:
+                out.append(name)
+    return out[: len(CELL_WORDS)]
+
+
+def true_cells(instruction: str, names, positions: dict[str, np.ndarray], effector: np.ndarray) -> list[tuple[int, int]]:
+    """The cells option's cells without noise: position_cell of each object named_objects finds
+    (positions: {on-table name: (2,) metres}; one that fell stands at the arm, (2,) metres)."""
+    return [position_cell(np.asarray(positions.get(n, effector), np.float64)) for n in named_objects(instruction, names)]
+
+
+def parse_cell(answer: str) -> tuple[int, int] | None:
+    """An answer "r c ..." -> (row, col); None when it does not start with two integers."""
+    parts = answer.split()
+    try:
+        return int(parts[0]), int(parts[1])
+    except (IndexError, ValueError):
+        return None
 
 
 def instruction_prompt() -> str:

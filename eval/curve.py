@@ -53,8 +53,8 @@ def _matches(results: Path, args: argparse.Namespace) -> bool:
     if not results.exists():
         return False
     r = json.loads(results.read_text())
-    return ((r["episodes_per_family"], r["seeds"], r["split"], r["families"])
-            == (args.episodes, args.seeds, args.split, families_from(args.tasks)))
+    return ((r["episodes_per_family"], r["seeds"], r.get("first_seed", 0), r["split"], r["families"])
+            == (args.episodes, args.seeds, 0, args.split, families_from(args.tasks)))
 
 
 def export_step(run: Path, step: int, folder: Path, out: Path) -> Path:

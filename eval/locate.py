@@ -37,19 +37,10 @@ ROLES = ("named", "target", "other")
 NEAR_CELLS = 4  # "located": within 4 cells (about 4 cm) in L1
 
 
-def parse_cell(answer: str) -> tuple[int, int] | None:
-    """An answer "r c ..." -> (row, col); None when it does not start with two integers."""
-    parts = answer.split()
-    try:
-        return int(parts[0]), int(parts[1])
-    except (IndexError, ValueError):
-        return None
-
-
 def cell_error(answer: str, truth: tuple[int, int]) -> int | None:
     """L1 distance in cells between an answer "r c" and the true (row, col); None when the
     answer does not start with two integers."""
-    rc = parse_cell(answer)
+    rc = prompts.parse_cell(answer)
     return None if rc is None else abs(rc[0] - truth[0]) + abs(rc[1] - truth[1])
 
 

@@ -88,8 +88,13 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
                 continue
             cur = ep.frames[:n]
             prev = np.concatenate([cur[:1], cur[:-1]])
+            # a cells checkpoint is scored given the true cells (its rollouts write its own answers)
             texts = [prompts.action_prompt(ep.instruction, ep.effector[t].astype(np.float64)
-                                           if cfg.effector_in_prompt else None) for t in range(n)]
+                                           if cfg.effector_in_prompt or cfg.cells else None,
+                                           prompts.true_cells(ep.instruction, ep.names,
+                                                              store.object_positions(ep.poses[t], ep.names),
+                                                              ep.effector[t]) if cfg.cells else None)
+                     for t in range(n)]
             seen = _answers(dec, np.stack([prev if cfg.history else cur, cur], 1), texts, cfg)
             lab = ep.action.astype(np.int64)
             err["as_trained"].append(np.abs(seen - lab))

@@ -47,7 +47,6 @@ import numpy as np
 
 from data import prompts, store
 from data.loader import VAL_EVERY, build_pool
-from eval.locate import parse_cell
 from eval.metrics import markdown_table, summarize
 from eval.offline import decode_batched
 from eval.rollout import SPLITS, episode_specs, rollout, split_config
@@ -127,7 +126,7 @@ def misplacement(decoder, pool, history: bool, every: int = 2) -> dict[str, dict
         idx = [i for i, r in enumerate(roles) if r == role]
         if not idx:
             continue
-        cells = [parse_cell(answers[i]) for i in idx]
+        cells = [prompts.parse_cell(answers[i]) for i in idx]
         # an unparsed answer counts as off by more than any cell distance on the board
         err = np.array([(c[0] - truth[i][0], c[1] - truth[i][1]) if c else (2 * prompts.POS_GRID,) * 2
                         for i, c in zip(idx, cells, strict=True)])
@@ -285,7 +284,7 @@ class PerceivedStatePolicy:
         answers = decode_batched(self.vla.decoder, np.asarray(frames), texts) if texts else []
         out = [copy.deepcopy(st) for st in states]
         for (i, j), a in zip(where, answers, strict=True):
-            rc = parse_cell(a)
+            rc = prompts.parse_cell(a)
             self.asked += 1
             self.unparsed += rc is None
             xy = board.CENTER if rc is None else cell_centre(rc)

@@ -81,9 +81,12 @@ class EpisodeSpec:
         return (self.family, self.seed, self.episode)
 
 
-def episode_specs(families: list[str] | tuple[str, ...], seeds: int, episodes: int) -> list[EpisodeSpec]:
-    """Every episode of a run, ordered seed-major then family, so a batch holds one family."""
-    return [EpisodeSpec(f, s, e) for s in range(seeds) for f in families for e in range(episodes)]
+def episode_specs(families: list[str] | tuple[str, ...], seeds: int, episodes: int,
+                  first_seed: int = 0) -> list[EpisodeSpec]:
+    """Every episode of a run (seed repeats first_seed .. first_seed + seeds - 1), ordered
+    seed-major then family, so a batch holds one family."""
+    return [EpisodeSpec(f, s, e) for s in range(first_seed, first_seed + seeds) for f in families
+            for e in range(episodes)]
 
 
 @dataclass

@@ -111,9 +111,9 @@ class EpisodeLog:
         self._f.close()
 
 
-def video_specs(families: list[str], episodes: int, k: int) -> list[EpisodeSpec]:
-    """The K episodes to film: seed repeat 0, cycling through the families."""
-    out = [EpisodeSpec(families[i % len(families)], 0, i // len(families)) for i in range(k)]
+def video_specs(families: list[str], episodes: int, k: int, seed: int = 0) -> list[EpisodeSpec]:
+    """The K episodes to film: seed repeat `seed` (the run's first), cycling through the families."""
+    out = [EpisodeSpec(families[i % len(families)], seed, i // len(families)) for i in range(k)]
     return [s for s in out if s.episode < episodes]
 
 
@@ -235,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--blocks", default="block8", help="block mode (langtable.objects.MODES)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per family per seed repeat")
     p.add_argument("--seeds", type=int, default=3, help="seed repeats (error bars over them)")
+    p.add_argument("--first-seed", type=int, default=0, metavar="S",
+                   help="run seed repeats S .. S + seeds - 1 (held-out scenes: e.g. --first-seed 30 --seeds 15)")
     p.add_argument("--split", default="seen", help=f"one of {tuple(SPLITS)}")
     p.add_argument("--max-steps", type=int, default=200, help="step limit per episode")
     p.add_argument("--out", required=True, type=out_path, help="output directory")
@@ -249,7 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: the checkpoint's own; 1..chunk)")
     p.add_argument("--true-plan", action="store_true",
                    help="checkpoints trained with a plan: hand the decoder the scene's true plan, so "
-                        "that it writes only the action (success given perfect perception)")
+                        "that it writes only the action (success given perfect perception); with cells: "
+                        "write the true cells into the prompt instead of the model's locate answers")
     p.add_argument("--pick", default="argmax",
                    help="checkpoint policies: decode each action integer by 'argmax' (greedy) or by the "
                         "'median' of the model's distribution over the integers (model.decode.PICKS)")
@@ -278,6 +281,8 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
     for name in ("episodes", "seeds", "max_steps", "num_envs", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.first_seed < 0:
+        raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.video < 0:
         raise ValueError(f"--video must be >= 0, got {args.video}")
     if args.policy_seed < 0:
@@ -359,7 +364,8 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
 
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "run.json", config)
-    specs = episode_specs(families, args.seeds, args.episodes)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    specs = episode_specs(families, args.seeds, args.episodes, args.first_seed)
     wanted = {s.key for s in specs}
     done = {}
     for e in read_episodes(jsonl):
@@ -368,7 +374,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     if done:
         log(f"resume: {sum(k in wanted for k in done)} finished episodes kept, {len(todo)} to run")
 
-    filmed = {s.key: s for s in video_specs(families, args.episodes, args.video)}
+    filmed = {s.key: s for s in video_specs(families, args.episodes, args.video, args.first_seed)}
     job = _Job(args.policy, kw, env_cfg, args.num_envs, str(out), tuple(filmed), args.oracle_labels)
     episode_log = EpisodeLog(jsonl)
     t0 = time.perf_counter()
@@ -383,7 +389,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     wall = time.perf_counter() - t0
 
     episodes = [done[s.key] for s in specs]
-    summary = metrics.summarize(episodes, families, range(args.seeds))
+    summary = metrics.summarize(episodes, families, seeds)
     failed = failures.failure_summary(episodes, families)
     videos = []
     if filmed:
@@ -397,6 +403,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         "families": families,
         "episodes_per_family": args.episodes,
         "seeds": args.seeds,
+        "first_seed": args.first_seed,
         "std": "sample std (ddof=1) over seed repeats of the success rate",
         "env_seed_rule": "first 4 bytes (little-endian) of sha256('langtable-eval/{family}/{seed}/{episode}')",
         "version": code_version(),
@@ -414,7 +421,8 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     _write_json(out / "results.json", results)
     name = args.policy + (f" + {len(args.ensemble)} more (ensemble)" if args.ensemble else "")
     title = (f"**{name}**, split `{args.split}`, {args.blocks}, {args.episodes} episodes x "
-             f"{args.seeds} seeds per family, max {args.max_steps} steps")
+             f"{args.seeds} seeds per family{f' (seeds {seeds[0]}-{seeds[-1]})' if args.first_seed else ''}, "
+             f"max {args.max_steps} steps")
     table = (metrics.markdown_table(summary, title) + "\n\nHow the failures failed (eval/failures.py):\n\n"
              + failures.markdown_failures(failed))
     oracle = failures.markdown_oracle(failed)

@@ -10,6 +10,10 @@ call (the first call of an episode uses the current frame twice, so the two-fram
 defined from step 0), prompts with data.prompts.action_prompt, decodes under the action
 grammar (each integer by argmax, or by the median of its distribution: `pick`), drops a plan (cfg.plan: the model's own "bR bC gR gC") and converts "X Y" to metres with langtable.codec.decode. With chunks (cfg.chunk = k)
 the policy executes the first cfg.execute actions of each decoded chunk before asking again.
+With cfg.cells the policy first asks the model's own `locate` question for each object the
+instruction names (data.prompts.named_objects, over the names of the objects the scene started
+with: the one thing it reads from the scene states) and writes those cells, with the arm's, into
+the action prompt.
 Vector envs that autoreset one member: call `policy.reset_env(i, seed)` for it (the seed of its
 new episode, which `escape`'s draws follow).
 """
@@ -24,6 +28,7 @@ import numpy as np
 from data import prompts
 from langtable import checks, codec
 from langtable.env import positions
+from langtable.objects import ALL_OBJECTS
 from langtable.tasks import Task
 from model import checkpoint as ckpt_lib
 from model.decode import Decoder
@@ -31,6 +36,8 @@ from model.tokenizer import Tokenizer
 from model.vla import VLAConfig
 
 PROMPT_LEN = 40  # fixed prompt padding: one compiled decoder for every instruction
+LOCATE_LEN = 16  # the same for the cells option's `locate` prompts
+CELLS_PROMPT_LEN = 48  # and its action prompts, which carry three cells (up to 48 tokens seen)
 # `escape`: the arm is back where it was (within ESCAPE_RADIUS metres of its position on one of
 # the last ESCAPE_WINDOW calls). A memoryless greedy policy that returns to a state repeats
 # what it did there, so it is caught in a loop (a 2-cycle A -> B -> A, or standing still).
@@ -49,12 +56,16 @@ class VLAPolicy:
     def __init__(self, params, cfg: VLAConfig, tok: Tokenizer, prompt_len: int = PROMPT_LEN,
                  true_plan: bool = False, pick: str = "argmax", stick: float = 0.0,
                  ensemble: tuple[str, ...] = (), escape: float = 0.0, seed: int = 0):
-        if true_plan and not cfg.plan:
-            raise PolicyOptionError("true_plan needs a checkpoint trained with a plan (VLAConfig.plan)")
+        if true_plan and not (cfg.plan or cfg.cells):
+            raise PolicyOptionError("true_plan needs a checkpoint trained with a plan or with cells "
+                                    "(VLAConfig.plan, VLAConfig.cells)")
         self.cfg, self.tok = cfg, tok
         # A diagnostic: the decoder is handed the scene's true plan (from the env state) and
         # writes only the action, so success measures the action given perfect perception.
-        self.true_plan = self.needs_states = bool(true_plan)
+        # With cells, the true cells are written into the prompt instead of its `locate` answers.
+        self.true_plan = bool(true_plan)
+        # cells: the names of the objects on the table come from the scene states (not their places)
+        self.needs_states = self.true_plan or cfg.cells
         self.pick = pick  # model.decode.PICKS: how each action integer is chosen
         # stick >= 0: the first action's integers pay stick nats per bin of distance from the
         # env's last executed decoded action (hysteresis: near-ties go the way it was going)
@@ -83,9 +94,15 @@ class VLAPolicy:
             if lead != {len(self.ensemble) + 1}:
                 raise ValueError(f"an ensemble of {len(self.ensemble) + 1} needs params stacked on a leading axis "
                                  f"of that size (model.checkpoint.ensemble); got leading sizes {sorted(lead, key=str)}")
+        if cfg.cells:
+            prompt_len = max(prompt_len, CELLS_PROMPT_LEN)
         self.decoder = Decoder(jax.device_put(params), cfg, tok, prompt_len=prompt_len, pick=pick,
                                ensemble=bool(self.ensemble))
         self.answer_ints = self.decoder.ints  # integers in an action answer (plan + 2k)
+        # cells: the model's `locate` answers ("R C" <eos>), two questions per env per call
+        self.locator = (Decoder(self.decoder.params, cfg, tok, max_new=3, prompt_len=LOCATE_LEN, ensemble=bool(self.ensemble))
+                        if cfg.cells else None)
+        self.unparsed = 0  # cells: `locate` answers that were not two integers (the arm's cell used)
         self.reset(1)
 
     def reset(self, n: int, seeds: list[int] | None = None) -> None:
@@ -128,10 +145,13 @@ class VLAPolicy:
         if need:
             frames = np.stack([np.stack([rgb[i] if self.prev[i] is None else self.prev[i], rgb[i]])
                                for i in range(n)])
-            texts = [prompts.action_prompt(instr[i], eff[i] if self.cfg.effector_in_prompt else None)
-                     for i in range(n)]
+            cells = [None] * n
+            if self.cfg.cells:
+                cells = self._true_cells(instr, states) if self.true_plan else self._locate(frames, instr, eff, states)
+            texts = [prompts.action_prompt(instr[i], eff[i] if self.cfg.effector_in_prompt or self.cfg.cells else None,
+                                           cells[i]) for i in range(n)]
             forced = None
-            if self.true_plan:
+            if self.true_plan and self.cfg.plan:
                 if states is None:
                     raise ValueError("true_plan needs the scene states (states=None given)")
                 forced = [prompts.true_plan(Task.from_dict(s["task"]), positions(s), s["effector"], self.cfg.plan)
@@ -149,6 +169,42 @@ class VLAPolicy:
             for i in range(n):
                 self.prev[i] = rgb[i].copy()
         return np.stack([self.queue[i].pop(0) for i in range(n)]).astype(np.float64)
+
+    def _true_cells(self, instr: list[str], states: list[dict] | None) -> list[list[tuple[int, int]]]:
+        """The cells option with true_plan: the scene's own cells of the named objects."""
+        if states is None:
+            raise ValueError("true_plan needs the scene states (states=None given)")
+        return [prompts.true_cells(instr[i], [o["name"] for o in s["objects"]] + list(s["fallen"]), positions(s),
+                                   np.asarray(s["effector"], np.float64)) if s is not None else []
+                for i, s in enumerate(states)]
+
+    def _locate(self, frames: np.ndarray, instr: list[str], eff: np.ndarray,
+                states: list[dict] | None) -> list[list[tuple[int, int]]]:
+        """The cells option: frames (n, 2, H, W, 3) -> per env, the model's `locate` cell of each
+        object its instruction names (an answer that is not two integers gives the arm's cell)."""
+        if states is None:
+            raise ValueError("a cells checkpoint needs the scene states, for the names of the objects "
+                             "on the table (states=None given)")
+        k = len(prompts.CELL_WORDS)
+        named = [prompts.named_objects(instr[i], [o["name"] for o in s["objects"]] + list(s["fallen"]))
+                 if s is not None else [] for i, s in enumerate(states)]
+        # k questions per env, whether or not it names k objects: one compiled batch shape (the
+        # spare ones repeat its last; an env that names nothing, an idle slot, asks a placeholder)
+        texts = []
+        for names in named:
+            asked = names or ["red_moon"]
+            texts += [prompts.locate_prompt(ALL_OBJECTS[asked[min(j, len(asked) - 1)]].phrase) for j in range(k)]
+        answers = self.locator(np.repeat(frames, k, axis=0), texts)
+        out = []
+        for i, names in enumerate(named):
+            arm = prompts.position_cell(eff[i])
+            got = []
+            for j in range(len(names)):
+                rc = prompts.parse_cell(answers[i * k + j])
+                self.unparsed += rc is None
+                got.append(arm if rc is None else tuple(min(max(v, 0), prompts.POS_GRID - 1) for v in rc))
+            out.append(got)
+        return out
 
     def _escape_bias(self, need: list[int], eff: np.ndarray, bias: np.ndarray | None) -> np.ndarray | None:
         """`bias` plus, for each env in `need` whose arm is back where it was, `escape` times

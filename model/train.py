@@ -430,7 +430,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     if init_from is not None and not (Path(out) / "config.json").exists():
         init_params_from, cfg_init, tok = ckpt_lib.load(init_from)
         # Only the parameters must fit: options that leave them alone (history, chunk,
-        # effector_in_prompt, plan) may change between a run and the one it starts, and
+        # effector_in_prompt, cells, plan) may change between a run and the one it starts, and
         # parameters the source lacks (num_embed's projection) start from their init.
         theirs_p = _shapes(init_params_from)
         want = _shapes(param_shapes(cfg.replace(vocab_size=len(tok))))
@@ -723,9 +723,9 @@ def main(argv: list[str] | None = None) -> int:
         cfg = preset(args.config, **parse_overrides(args.set))
     except ValueError as e:
         ap.error(str(e))
-    if args.shift and (cfg.plan == "absolute" or cfg.effector_in_prompt):
-        ap.error("--shift moves the frames but not the absolute grid cells that plan=absolute and "
-                 "effector_in_prompt put in the action example")
+    if args.shift and (cfg.plan == "absolute" or cfg.effector_in_prompt or cfg.cells):
+        ap.error("--shift moves the frames but not the absolute grid cells that plan=absolute, "
+                 "effector_in_prompt and cells put in the action example")
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
                        seed=args.seed, log_every=args.log_every, eval_every=args.eval_every,
                        eval_batches=args.eval_batches, ckpt_every=args.ckpt_every,
@@ -749,7 +749,7 @@ def main(argv: list[str] | None = None) -> int:
     def make_loader(split: str, seed: int):
         return CotrainLoader(data, weights, batch_size=tcfg.batch, seed=seed, split=split,
                              chunk=cfg.chunk, effector_in_prompt=cfg.effector_in_prompt, history=cfg.history,
-                             plan=cfg.plan, scenes=bool(args.distill) and split == "train",
+                             plan=cfg.plan, cells=cfg.cells, scenes=bool(args.distill) and split == "train",
                              shift=tcfg.shift if split == "train" else 0)
 
     tok = Tokenizer.build()

@@ -69,6 +69,9 @@ class VLAConfig:
     chunk: int = 1  # actions per action target ("X1 Y1 ... Xk Yk")
     execute: int = 1  # actions of a chunk the policy executes before asking again
     effector_in_prompt: bool = False  # action prompt carries the arm's grid cell
+    # The action prompt carries the arm's cell and the named objects' cells (data.prompts, the
+    # cells option): the model's own `locate` answers at rollout, noisy true cells in training.
+    cells: bool = False
     # The action (and position, locate, relative) inputs are frames (t-1, t); False: (t, t).
     # With the previous frame the model reads the last action off the motion between the two
     # and repeats it (the "copycat" shortcut of behaviour cloning from observation histories,
@@ -113,6 +116,8 @@ class VLAConfig:
             raise ValueError(f"plan must be '', 'relative' or 'absolute', got {self.plan!r}")
         if self.matmul_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"matmul_dtype must be 'float32' or 'bfloat16', got {self.matmul_dtype!r}")
+        if self.cells and self.effector_in_prompt:
+            raise ValueError("cells already writes the arm's cell: give cells or effector_in_prompt, not both")
         if not 1 <= self.execute <= self.chunk:
             raise ValueError(f"execute must lie in [1, chunk={self.chunk}], got {self.execute}")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -365,3 +366,58 @@ def test_action_part_drops_the_plan_and_names_a_short_answer():
         prompts.plan_answer(np.zeros(2), np.zeros(2), np.zeros(2), "polar")
     with pytest.raises(ValueError, match="plan must be"):
         preset("tiny", plan="yes")
+
+
+def _named(ep: store.Episode) -> store.Episode:
+    """An episode whose instruction names its block and the reference object (the cells option)."""
+    return dataclasses.replace(ep, instruction=f"push the red moon to the blue cube {ep.index}")
+
+
+def test_cells_write_the_arm_and_the_named_objects_cells(tmp_path):
+    from data.loader import noisy_cells
+
+    make_dataset(tmp_path, episodes=40, shard_size=10, edit=_named)
+    kw = {"weights": {"action": 1.0, "locate": 1.0}, "batch_size": 64, "seed": 2, "pool_shards": 2, "prefetch": False}
+    loader = CotrainLoader(tmp_path, **kw, cells=True)
+    eps = {ep.index: ep for ep in (_named(synthetic_episode(i)) for i in range(40))}
+    exact = seen = 0
+    for _ in range(4):
+        b = next(loader)
+        for frames, p, task in zip(b["frames"], b["prompt"], b["task"], strict=True):
+            if task != "action":
+                assert "arm at" not in p
+                continue
+            ep = eps[int(_instr(p).rsplit(" ", 1)[1])]
+            t = _find(frames[1], ep)
+            head = p.split(". what action")[0]
+            want = (f"Q: arm at {prompts.position_answer(ep.effector[t].astype(np.float64))}, "
+                    f"block at {prompts.position_answer(ep.poses[t, 0, :2].astype(np.float64))}, "
+                    f"other at {prompts.position_answer(ep.poses[t, 1, :2].astype(np.float64))}")
+            seen += 1
+            exact += head == want
+            arm = want.split(", block")[0]
+            assert head.startswith(arm + ", block at ") and ", other at " in head  # the arm's cell is never noisy
+    # noise moves some cells (CELL_JITTER per coordinate, CELL_SWAP per object), most stay
+    assert 0.2 < exact / seen < 0.6, (exact, seen)
+    state = json.loads(json.dumps(loader.state()))
+    want = [next(loader)["prompt"] for _ in range(2)]
+    resumed = CotrainLoader(tmp_path, **kw, cells=True).restore(state)
+    assert [next(resumed)["prompt"] for _ in range(2)] == want  # the noise resumes with the stream
+    with pytest.raises(ValueError, match="cells"):
+        CotrainLoader(tmp_path, **kw).restore(state)
+    with pytest.raises(ValueError, match="absolute grid cells"):
+        CotrainLoader(tmp_path, **kw, cells=True, shift=1)
+    with pytest.raises(ValueError, match="not both"):
+        CotrainLoader(tmp_path, **kw, cells=True, effector_in_prompt=True)
+    for each in (loader, resumed):
+        each.close()
+
+    cells = {"a": (10, 10), "b": (30, 40)}
+    rng = np.random.default_rng(0)
+    draws = [noisy_cells(["a", "gone"], cells, (5, 6), rng) for _ in range(4000)]
+    swapped = np.mean([d[0] == (30, 40) for d in draws])
+    assert 0.04 < swapped < 0.08  # CELL_SWAP = 0.06
+    assert all(abs(d[0][0] - 10) <= 1 and abs(d[0][1] - 10) <= 1 for d in draws if d[0] != (30, 40))
+    assert {d[1] for d in draws} <= {(r, c) for r in (4, 5, 6) for c in (5, 6, 7)} | set(cells.values())
+    edge = [noisy_cells(["a"], {"a": (0, 49)}, (0, 0), rng)[0] for _ in range(200)]
+    assert all(0 <= r < prompts.POS_GRID and 0 <= c < prompts.POS_GRID for r, c in edge)

@@ -379,3 +379,17 @@ def test_one_block_evals_run_the_one_block_families_and_refuse_the_others(tmp_pa
                   "--out", str(tmp_path / "all"), "--no-progress"])
     assert "need two objects (block2block)" in capsys.readouterr().err
     assert not (tmp_path / "all").exists()
+
+
+def test_first_seed_runs_only_the_later_seed_repeats(tmp_path):
+    common = ["--policy", "random", "--tasks", ",".join(FAMS), "--episodes", "2", "--max-steps", "5", "--no-progress"]
+    assert run.main([*common, "--seeds", "3", "--out", str(tmp_path / "all")]) == 0
+    assert run.main([*common, "--seeds", "2", "--first-seed", "1", "--out", str(tmp_path / "late")]) == 0
+    every = json.loads((tmp_path / "all" / "results.json").read_text())
+    late = json.loads((tmp_path / "late" / "results.json").read_text())
+    assert {e["seed"] for e in late["episodes"]} == {1, 2} and late["first_seed"] == 1
+    assert late["episodes"] == [e for e in every["episodes"] if e["seed"] >= 1]  # the same scenes and outcomes
+    assert set(late["overall"]["per_seed"]) == {"1", "2"}
+    assert late["overall"]["per_seed"] == {k: v for k, v in every["overall"]["per_seed"].items() if k != "0"}
+    with pytest.raises(SystemExit):
+        run.main([*common, "--first-seed", "-1", "--out", str(tmp_path / "never")])

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from data import prompts
-from langtable import codec
+from langtable import codec, objects
 from model import checkpoint as ckpt_lib
 from model.policy import VLAPolicy, load_policy
 from model.tokenizer import Tokenizer
@@ -863,3 +863,57 @@ def test_set_overrides_round_trip_and_name_bad_values():
                           ("depth=3", "FIELD one of"), ("layers=", "expected FIELD=VALUE")]:
         with pytest.raises(ValueError, match=message):
             parse_overrides([item])
+
+
+def test_cells_policy_writes_its_own_locate_answers_into_the_action_prompt(tok):
+    gym = pytest.importorskip("gymnasium")
+    import langtable  # noqa: F401  (registers the env id)
+
+    cfg = preset("tiny", vocab_size=len(tok), cells=True)
+    params = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, np.float32), param_shapes(cfg))
+    pol = VLAPolicy(params, cfg, tok)
+    assert pol.needs_states
+    env = gym.make("langtable/LanguageTable-v0", task="block2block", blocks="block4", max_steps=5)
+    obs, _ = env.reset(seed=3)
+    batch = {k: (obs[k][None] if k != "instruction" else [obs[k]]) for k in obs}
+    state = env.unwrapped.get_state()
+    pol.reset(1)
+    pol(batch, [state])  # the real decoders, zero weights: any answer parses or falls back
+    assert pol.last_answers[0] is not None
+
+    asked, said = [], []
+
+    class Locator:  # the block's answer parses, the reference's does not
+        def __call__(self, frames, texts):
+            asked.extend(texts)
+            return ["12 70", "moon"] * (len(texts) // 2)
+
+    class Decoder:
+        def __call__(self, frames, texts, forced=None, bias=None):
+            said.extend(texts)
+            return ["1 -2"] * len(texts)
+
+    pol.locator, pol.decoder = Locator(), Decoder()
+    pol.reset(1)
+    before = pol.unparsed  # counted over the policy's life, as escapes are
+    np.testing.assert_array_equal(pol(batch, [state])[0], codec.decode("1 -2"))
+    task = state["task"]
+    phrase = {n: objects.ALL_OBJECTS[n].phrase for n in (task["block"], task["target"])}
+    assert asked == [prompts.locate_prompt(phrase[task["block"]]), prompts.locate_prompt(phrase[task["target"]])]
+    eff = np.asarray(state["effector"])
+    arm = prompts.position_cell(eff)
+    # out-of-grid columns are clipped; an unparsed answer stands at the arm's cell and is counted
+    assert said == [prompts.action_prompt(obs["instruction"], eff, [(12, prompts.POS_GRID - 1), arm])]
+    assert pol.unparsed == before + 1
+    with pytest.raises(ValueError, match="needs the scene states"):
+        pol(batch, None)
+    truth = VLAPolicy(params, cfg, tok, true_plan=True)  # the diagnostic: the scene's own cells
+    truth.decoder, said[:] = Decoder(), []
+    truth.reset(1)
+    truth(batch, [state])
+    pos = {o["name"]: np.array([o["x"], o["y"]]) for o in state["objects"]}
+    assert said == [prompts.action_prompt(obs["instruction"], eff, [prompts.position_cell(pos[task["block"]]),
+                                                                     prompts.position_cell(pos[task["target"]])])]
+    with pytest.raises(ValueError, match="not both"):
+        cfg.replace(effector_in_prompt=True)
+    env.close()
