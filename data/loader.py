@@ -572,7 +572,8 @@ class CotrainLoader:
         answer = action_text(codec.to_bins(self._oracle.delta_for(sc.task, sc.positions, sc.effector, sc.target))[None])
         if self.plan:
             answer = f"{prompts.true_plan(sc.task, sc.positions, pool.effector[fb], self.plan)} {answer}"
-        cells = self._cells(pool, fb, sc.task.instruction, pool.names[int(pool.frame_ep[fb])], cell_seed)
+        # posed on the frame's on-table objects, so named by their naming rule, not the episode's
+        cells = self._cells(pool, fb, sc.task.instruction, list(sc.positions), cell_seed)
         return prompts.action_prompt(sc.task.instruction, sc.effector if self.effector_in_prompt or self.cells else None,
                                      cells), answer
 

@@ -37,7 +37,8 @@ from model.vla import VLAConfig
 
 PROMPT_LEN = 40  # fixed prompt padding: one compiled decoder for every instruction
 LOCATE_LEN = 16  # the same for the cells option's `locate` prompts
-CELLS_PROMPT_LEN = 48  # and its action prompts, which carry three cells (up to 48 tokens seen)
+CELLS_PROMPT_LEN = 48  # and its action prompts, which carry three cells (up to 48 tokens on the
+# seen split, 51 with unseen objects' spelled-out names: those pad to 56, one more compile)
 # `escape`: the arm is back where it was (within ESCAPE_RADIUS metres of its position on one of
 # the last ESCAPE_WINDOW calls). A memoryless greedy policy that returns to a state repeats
 # what it did there, so it is caught in a loop (a 2-cycle A -> B -> A, or standing still).
@@ -181,7 +182,8 @@ class VLAPolicy:
     def _locate(self, frames: np.ndarray, instr: list[str], eff: np.ndarray,
                 states: list[dict] | None) -> list[list[tuple[int, int]]]:
         """The cells option: frames (n, 2, H, W, 3) -> per env, the model's `locate` cell of each
-        object its instruction names (an answer that is not two integers gives the arm's cell)."""
+        object its instruction names (an answer that is not two integers gives the arm's cell, and
+        so does an object that fell off, as in training)."""
         if states is None:
             raise ValueError("a cells checkpoint needs the scene states, for the names of the objects "
                              "on the table (states=None given)")
@@ -200,6 +202,9 @@ class VLAPolicy:
             arm = prompts.position_cell(eff[i])
             got = []
             for j in range(len(names)):
+                if names[j] in states[i]["fallen"]:  # only a separate task's neighbour: the others end the episode
+                    got.append(arm)
+                    continue
                 rc = prompts.parse_cell(answers[i * k + j])
                 self.unparsed += rc is None
                 got.append(arm if rc is None else tuple(min(max(v, 0), prompts.POS_GRID - 1) for v in rc))

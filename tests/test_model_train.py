@@ -730,6 +730,8 @@ def test_train_cli_names_a_bad_data_path_before_making_the_run(tmp_path, capsys,
 
 
 @pytest.mark.parametrize("flags, message", [(["--steps", "0"], "--steps 0: must be at least 1"),
+                                            (["--set", "cells=true", "--weights", "action=1"],
+                                             "give the locate task a weight"),
                                             (["--log-every", "0"], "--log-every 0: must be at least 1"),
                                             (["--batch", "-2"], "--batch -2: must be at least 1"),
                                             (["--lr", "nan"], "--lr nan: must be finite and > 0")])
@@ -907,6 +909,11 @@ def test_cells_policy_writes_its_own_locate_answers_into_the_action_prompt(tok):
     assert pol.unparsed == before + 1
     with pytest.raises(ValueError, match="needs the scene states"):
         pol(batch, None)
+    gone = {**state, "objects": [o for o in state["objects"] if o["name"] != task["target"]], "fallen": [task["target"]]}  # a named object off the table stands at the arm, as in training
+    said[:] = []
+    pol.reset(1)
+    pol(batch, [gone])
+    assert said == [prompts.action_prompt(obs["instruction"], eff, [(12, prompts.POS_GRID - 1), arm])]
     truth = VLAPolicy(params, cfg, tok, true_plan=True)  # the diagnostic: the scene's own cells
     truth.decoder, said[:] = Decoder(), []
     truth.reset(1)
