@@ -48,6 +48,11 @@ ESCAPE_WINDOW = 8
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
 
 
+def _scene_names(state: dict) -> list[str]:
+    """Every object a scene started with, on the table or fallen: the names named_objects reads."""
+    return [o["name"] for o in state["objects"]] + list(state["fallen"])
+
+
 class PolicyOptionError(ValueError):
     """An option that this checkpoint cannot take (an execute longer than its chunk, a true plan
     for a model without plans): the checkpoint is fine, the option is not."""
@@ -175,7 +180,7 @@ class VLAPolicy:
         """The cells option with true_plan: the scene's own cells of the named objects."""
         if states is None:
             raise ValueError("true_plan needs the scene states (states=None given)")
-        return [prompts.true_cells(instr[i], [o["name"] for o in s["objects"]] + list(s["fallen"]), positions(s),
+        return [prompts.true_cells(instr[i], _scene_names(s), positions(s),
                                    np.asarray(s["effector"], np.float64)) if s is not None else []
                 for i, s in enumerate(states)]
 
@@ -188,8 +193,8 @@ class VLAPolicy:
             raise ValueError("a cells checkpoint needs the scene states, for the names of the objects "
                              "on the table (states=None given)")
         k = len(prompts.CELL_WORDS)
-        named = [prompts.named_objects(instr[i], [o["name"] for o in s["objects"]] + list(s["fallen"]))
-                 if s is not None else [] for i, s in enumerate(states)]
+        named = [prompts.named_objects(instr[i], _scene_names(s)) if s is not None else []
+                 for i, s in enumerate(states)]
         # k questions per env, whether or not it names k objects: one compiled batch shape (the
         # spare ones repeat its last; an env that names nothing, an idle slot, asks a placeholder)
         texts = []
