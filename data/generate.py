@@ -209,9 +209,10 @@ class Roller:
         self.teacher = None  # labels in place of the oracle (--label-with)
         if cfg.label_with:
             self.teacher = self.policies.make_policy(cfg.label_with)
-            if not getattr(self.teacher, "needs_states", False):
+            # needs_states alone is not enough: a cells VLA reads the states but acts from pixels
+            if not getattr(self.teacher, "state_only", False):
                 raise ValueError(f"--label-with {cfg.label_with!r}: a teacher must read the scene "
-                                 "state (a langtable state-bc policy)")
+                                 "state alone, not the pixels (a langtable state-bc policy)")
 
     def close(self) -> None:
         """Close the pooled envs (a worker process's are closed when it exits)."""

@@ -388,6 +388,7 @@ class CotrainLoader:
         self.scenes, self.cells = bool(scenes), bool(cells)
         if self.cells and effector_in_prompt:
             raise ValueError("cells already writes the arm's cell: give cells or effector_in_prompt, not both")
+        self.arm_in_prompt = self.effector_in_prompt or self.cells  # as model.vla.VLAConfig.arm_in_prompt
         self.hw = sizes.pop()
         if isinstance(shift, bool) or not isinstance(shift, (int, np.integer)) or not 0 <= shift <= max_shift(self.hw):
             raise ValueError(f"shift={shift!r}: must be a whole number of pixels from 0 to {max_shift(self.hw)} "
@@ -536,7 +537,7 @@ class CotrainLoader:
         ep = int(pool.frame_ep[fb])
         instr = pool.instructions[ep]
         if name == "action":
-            eff = pool.effector[fb].astype(np.float64) if self.effector_in_prompt or self.cells else None
+            eff = pool.effector[fb].astype(np.float64) if self.arm_in_prompt else None
             end = pool.ep_step0[ep] + pool.ep_len[ep]
             take = min(self.chunk, int(end - aux))
             bins = pool.action[aux:aux + take]
@@ -574,7 +575,7 @@ class CotrainLoader:
             answer = f"{prompts.true_plan(sc.task, sc.positions, pool.effector[fb], self.plan)} {answer}"
         # posed on the frame's on-table objects, so named by their naming rule, not the episode's
         cells = self._cells(pool, fb, sc.task.instruction, list(sc.positions), cell_seed)
-        return prompts.action_prompt(sc.task.instruction, sc.effector if self.effector_in_prompt or self.cells else None,
+        return prompts.action_prompt(sc.task.instruction, sc.effector if self.arm_in_prompt else None,
                                      cells), answer
 
     def next_batch(self) -> dict:

@@ -90,7 +90,7 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
             prev = np.concatenate([cur[:1], cur[:-1]])
             # a cells checkpoint is scored given the true cells (its rollouts write its own answers)
             texts = [prompts.action_prompt(ep.instruction, ep.effector[t].astype(np.float64)
-                                           if cfg.effector_in_prompt or cfg.cells else None,
+                                           if cfg.arm_in_prompt else None,
                                            prompts.true_cells(ep.instruction, ep.names,
                                                               store.object_positions(ep.poses[t], ep.names),
                                                               ep.effector[t]) if cfg.cells else None)

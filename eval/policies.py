@@ -8,6 +8,8 @@ list[str]) and `states` the scene states (env.unwrapped.get_state()) or None.
 Two optional extensions the rollout uses when a policy has them:
 - `needs_states = True`: the rollout collects the scene states (the oracle); otherwise None.
   The state of a slot with no running episode is None (its action is dropped anyway).
+- `state_only = True`: it acts on the scene states alone, never the pixels (the oracle, the
+  state-BC MLP): what `langtable generate --label-with` requires of a teacher.
 - `reset_slots(slots, seeds)` (or a bare `reset_env(i)`): reset only some batch slots,
   so a finished episode's slot takes the next episode at once (continuous batching). Without
   either the rollout runs in waves.
@@ -80,6 +82,7 @@ class OraclePolicy:
     """The scripted oracle (langtable.oracle.Oracle) on each env's scene state: the ceiling."""
 
     needs_states = True
+    state_only = True
 
     def __init__(self, noise: float = 0.0, seed: int = 0):
         self.noise = float(noise)

@@ -108,6 +108,7 @@ class VLAPolicy:
         # cells: the model's `locate` answers ("R C" <eos>), two questions per env per call
         self.locator = (Decoder(self.decoder.params, cfg, tok, max_new=3, prompt_len=LOCATE_LEN, ensemble=bool(self.ensemble))
                         if cfg.cells else None)
+        self._named: dict[tuple[str, tuple[str, ...]], list[str]] = {}  # _named_objects' answers
         self.unparsed = 0  # cells: `locate` answers that were not two integers (the arm's cell used)
         self.reset(1)
 
@@ -154,7 +155,7 @@ class VLAPolicy:
             cells = [None] * n
             if self.cfg.cells:
                 cells = self._true_cells(instr, states) if self.true_plan else self._locate(frames, instr, eff, states)
-            texts = [prompts.action_prompt(instr[i], eff[i] if self.cfg.effector_in_prompt or self.cfg.cells else None,
+            texts = [prompts.action_prompt(instr[i], eff[i] if self.cfg.arm_in_prompt else None,
                                            cells[i]) for i in range(n)]
             forced = None
             if self.true_plan and self.cfg.plan:
@@ -184,6 +185,14 @@ class VLAPolicy:
                                    np.asarray(s["effector"], np.float64)) if s is not None else []
                 for i, s in enumerate(states)]
 
+    def _named_objects(self, instruction: str, state: dict) -> list[str]:
+        """prompts.named_objects for an episode, once: its instruction and names are fixed (a fall
+        moves a name between the state's two lists, a new key with the same answer)."""
+        key = (instruction, tuple(_scene_names(state)))
+        if key not in self._named:
+            self._named[key] = prompts.named_objects(instruction, list(key[1]))
+        return self._named[key]
+
     def _locate(self, frames: np.ndarray, instr: list[str], eff: np.ndarray,
                 states: list[dict] | None) -> list[list[tuple[int, int]]]:
         """The cells option: frames (n, 2, H, W, 3) -> per env, the model's `locate` cell of each
@@ -193,8 +202,7 @@ class VLAPolicy:
             raise ValueError("a cells checkpoint needs the scene states, for the names of the objects "
                              "on the table (states=None given)")
         k = len(prompts.CELL_WORDS)
-        named = [prompts.named_objects(instr[i], _scene_names(s)) if s is not None else []
-                 for i, s in enumerate(states)]
+        named = [self._named_objects(instr[i], s) if s is not None else [] for i, s in enumerate(states)]
         # k questions per env, whether or not it names k objects: one compiled batch shape (the
         # spare ones repeat its last; an env that names nothing, an idle slot, asks a placeholder)
         texts = []

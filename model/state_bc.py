@@ -221,6 +221,7 @@ class StateBCPolicy:
     """The eval Policy protocol; needs the scene states (eval.rollout passes them)."""
 
     needs_states = True
+    state_only = True  # never reads the pixels: a --label-with teacher (data.generate)
 
     def __init__(self, path: str | Path):
         self.params, self.meta = load(path)

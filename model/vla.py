@@ -122,6 +122,11 @@ class VLAConfig:
             raise ValueError(f"execute must lie in [1, chunk={self.chunk}], got {self.execute}")
 
     @property
+    def arm_in_prompt(self) -> bool:
+        """The action prompt carries the arm's grid cell (effector_in_prompt, or cells with it)."""
+        return self.effector_in_prompt or self.cells
+
+    @property
     def bf16(self) -> bool:
         return self.matmul_dtype == "bfloat16"
 

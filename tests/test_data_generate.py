@@ -185,6 +185,7 @@ def test_label_with_a_state_teacher_stores_its_labels(tmp_path, monkeypatch):
 
     class Teacher:  # stands in for a state-BC policy: an action that is a function of the state
         needs_states = True
+        state_only = True
 
         def reset(self, n):
             pass
@@ -209,8 +210,8 @@ def test_label_with_a_state_teacher_stores_its_labels(tmp_path, monkeypatch):
     assert m["args"]["label_with"] == "teacher" and "--label-with teacher" in store.generate_command(m["args"], "d")
     with pytest.raises(ValueError, match="label_with needs relabel_with"):
         gen.GenConfig(episodes=1, tasks=("block2block",), label_with="teacher")
-    monkeypatch.setattr(Teacher, "needs_states", False)
-    with pytest.raises(ValueError, match="a teacher must read the scene state"):
+    monkeypatch.setattr(Teacher, "state_only", False)  # reads the states, acts from pixels (a cells VLA)
+    with pytest.raises(ValueError, match="a teacher must read the scene state alone"):
         gen.generate(tmp_path / "e", cfg, progress=False, workers=1)
     assert not (tmp_path / "e").exists()
 
