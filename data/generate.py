@@ -212,7 +212,7 @@ class Roller:
             # needs_states alone is not enough: a cells VLA reads the states but acts from pixels
             if not getattr(self.teacher, "state_only", False):
                 raise ValueError(f"--label-with {cfg.label_with!r}: a teacher must read the scene "
-                                 "state alone, not the pixels (a langtable state-bc policy)")
+                                 "state alone, not the pixels (the oracle or a langtable state-bc policy)")
 
     def close(self) -> None:
         """Close the pooled envs (a worker process's are closed when it exits)."""

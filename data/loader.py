@@ -397,9 +397,9 @@ class CotrainLoader:
             raise ValueError(f"the counterfactual task needs chunk=1 (got {chunk}): the oracle labels "
                              "the frame's state, not the steps after it")
         self._oracle = Oracle()
-        if shift and (plan == "absolute" or effector_in_prompt or cells):
+        if shift and (plan == "absolute" or self.arm_in_prompt):
             raise ValueError(f"shift={shift} moves the frames but not the absolute grid cells that "
-                             "plan='absolute' and effector_in_prompt put in the action example")
+                             "plan='absolute', effector_in_prompt and cells put in the action example")
         self.shift = int(shift)
         self.shards = [(d, k) for d in range(len(self.roots)) for k in self._check_shards(d)]
         if not self.shards:

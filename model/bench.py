@@ -144,7 +144,7 @@ def attention_timing(cfg: VLAConfig, examples: int, tokens: int, reps: int = 10)
 def synthetic_batch(batch: int, cfg, rng: np.random.Generator) -> dict:
     h, w = cfg.image_size
     instr = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(batch)]
-    eff = [np.array([0.3, 0.0]) if cfg.effector_in_prompt else None] * batch
+    eff = [np.array([0.3, 0.0]) if cfg.arm_in_prompt else None] * batch  # cells' object cells left out
     return {"frames": rng.integers(0, 256, (batch, cfg.frames, h, w, 3), dtype=np.uint8),
             "prompt": [prompts.action_prompt(s, e) for s, e in zip(instr, eff, strict=True)],
             "target": [codec.format_bins(rng.integers(-10, 11, (cfg.chunk, 2))) for _ in instr],

@@ -726,7 +726,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.cells and not weights.get("locate", 0.0) > 0:
         ap.error("cells writes the model's own locate answers into the action prompt at rollout: give the "
                  "locate task a weight (e.g. --weights action=0.8,locate=0.1,position=0.1)")
-    if args.shift and (cfg.plan == "absolute" or cfg.effector_in_prompt or cfg.cells):
+    if args.shift and (cfg.plan == "absolute" or cfg.arm_in_prompt):
         ap.error("--shift moves the frames but not the absolute grid cells that plan=absolute, "
                  "effector_in_prompt and cells put in the action example")
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,

@@ -50,6 +50,7 @@ def test_trains_saves_and_acts_in_the_env(data, tmp_path):
     assert json.loads((tmp_path / "p" / state_bc.CONFIG_FILE).read_text())["config"]["steps"] == 300
     pol = policies.make_policy(str(tmp_path / "p"))
     assert isinstance(pol, state_bc.StateBCPolicy) and pol.needs_states
+    assert pol.state_only and policies.make_policy("oracle").state_only  # --label-with takes them
     specs = episode_specs(["separate"], 1, 2)
     res = list(rollout(pol, specs, EnvConfig(blocks="block4", max_steps=5, obs_size=(24, 32)),
                        num_envs=2, progress=False))
