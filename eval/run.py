@@ -254,8 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "that it writes only the action (success given perfect perception); with cells: "
                         "write the true cells into the prompt instead of the model's locate answers")
     p.add_argument("--pick", default="argmax",
-                   help="checkpoint policies: decode each action integer by 'argmax' (greedy) or by the "
-                        "'median' of the model's distribution over the integers (model.decode.PICKS)")
+                   help="checkpoint policies: decode each action integer by 'argmax' (greedy), by the "
+                        "'median' of the model's distribution over the integers, or the action as the "
+                        "'joint' argmax of p(X) p(Y | X) (model.decode.PICKS)")
     p.add_argument("--stick", type=float, default=0.0, metavar="NATS",
                    help="checkpoint policies: subtract NATS per bin of distance from the env's last "
                         "executed action from the first action's logits (hysteresis; 0: off)")

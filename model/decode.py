@@ -17,7 +17,11 @@ that slot's integers in value order: the smallest value whose cumulative probabi
 1/2. The median minimises expected L1 in bins, the error the control pays for; argmax
 minimises the chance of a wrong bin and, when the mass is spread over neighbouring bins, can
 sit far from the middle. Every later token is conditioned on the integers picked before it,
-and free-text prompts are greedy either way.
+and free-text prompts are greedy either way. "joint" takes, for a one-action answer ("X Y"),
+the pair that maximises p(X) p(Y | X) over all 21 x 21 pairs (the most likely action, where
+greedy takes the most likely X and then its best Y): one cached step per candidate X, batched.
+Rows whose logits carry a bias (the policy's `escape` draws, `stick`) or a forced prefix keep
+the sequential rule, so a sampled row is still a draw at its temperature.
 """
 
 from __future__ import annotations
@@ -72,7 +76,7 @@ def allowed_tokens(tok: Tokenizer, slots: list[np.ndarray], steps: int) -> np.nd
     return table
 
 
-PICKS = ("argmax", "median")
+PICKS = ("argmax", "median", "joint")
 
 
 def ordinal_table(slots: list[np.ndarray], steps: int) -> np.ndarray:
@@ -133,7 +137,7 @@ def _mixture(apply, in_axes):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "steps", "ensemble"))
 def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, steps: int, forced=None,
-           order=None, bias=None, ensemble: bool = False):
+           order=None, bias=None, ensemble: bool = False, joint=None):
     """KV-cached decode -> int32 (B, steps) tokens (<pad> after <eos>).
 
     frames uint8 (B, F, H, W, 3); prompt int32 (B, P); lens (B,); is_action bool (B,);
@@ -143,7 +147,8 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
     (B, steps, V) or None: added to step t's logits before choosing (the policy's `stick`).
     ensemble: params is E models' params stacked on a leading axis
     (model.checkpoint.stack_params), and each token is chosen from the mean of their
-    distributions (`_mixture`).
+    distributions (`_mixture`). joint: int32 (K,) the action integers' token ids, or None: the
+    "joint" pick rule for one-action answers (`_joint_pair`).
     """
     model = VLA(cfg)
     b = prompt.shape[0]
@@ -174,8 +179,31 @@ def greedy(params, cfg: VLAConfig, allowed, frames, prompt, lens, is_action, ste
         tok, done = _pick(logits, allowed[:, t], is_action, done, forced[:, t], row(t), add(t))
         return out.at[:, t].set(tok), caches, key_valid, done
 
+    if joint is not None:  # before the loop: the prefix's caches, only the prompt's keys valid
+        pair = _joint_pair(joint, logits, caches, key_valid, lens, s0, step, params)
     out, *_ = jax.lax.fori_loop(1, steps, body, (out, caches, key_valid, done))
-    return out
+    if joint is None:
+        return out
+    free = is_action & jnp.all(forced < 0, axis=1)  # rows the rule applies to
+    if bias is not None:
+        free = free & jnp.all(bias == 0, axis=(1, 2))
+    return out.at[:, :2].set(jnp.where(free[:, None], pair, out[:, :2]))
+
+
+def _joint_pair(ids, logits0, caches, key_valid, lens, s0, step, params):
+    """The "joint" rule: ids (K,) the action integers' token ids in value order; logits0 (B, V)
+    the prefix's last logits, caches and key_valid the prefix's -> the token pair (B, 2) that
+    maximises log p(X) + log p(Y | X), one cached step for each of the K candidate X (batched
+    B * K)."""
+    b, k = logits0.shape[0], ids.shape[0]
+    lp0 = jax.nn.log_softmax(logits0[:, ids], axis=-1)  # (B, K)
+    tiled = jax.tree_util.tree_map(lambda c: jnp.repeat(c, k, axis=0), caches)
+    kv = jnp.repeat(key_valid, k, axis=0).at[:, s0].set(True)
+    logits1, _ = step(params, tiled, jnp.tile(ids, b), jnp.repeat(lens + 1, k), kv, s0)
+    lp1 = jax.nn.log_softmax(logits1[:, ids], axis=-1).reshape(b, k, k)  # (B, X, Y)
+    best = jnp.argmax((lp0[:, :, None] + lp1).reshape(b, k * k), axis=-1)
+    pair = jnp.stack([ids[best // k], ids[best % k]], axis=1).astype(jnp.int32)
+    return pair
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -233,7 +261,12 @@ class Decoder:
         self.ints = len(slots)
         steps = max(max_new, self.ints + 1)
         self.allowed = jnp.asarray(allowed_tokens(tok, slots, steps))
-        self.order = None if pick == "argmax" else jnp.asarray(ordinal_table(slots, steps))
+        self.order = jnp.asarray(ordinal_table(slots, steps)) if pick == "median" else None
+        self.joint = None
+        if pick == "joint":
+            if self.ints != 2 or self.ensemble:
+                raise ValueError("pick 'joint' needs a one-action answer (no plan, chunk 1) and no ensemble")
+            self.joint = jnp.asarray(tok.action_ids, jnp.int32)
 
     def ids(self, frames, texts: list[str], forced: list[str] | None = None,
             bias: np.ndarray | None = None) -> np.ndarray:
@@ -260,7 +293,7 @@ class Decoder:
                                  jnp.asarray(prompt), jnp.asarray(lens), jnp.asarray(is_action),
                                  steps, jnp.asarray(force), self.order,
                                  None if bias is None else jnp.asarray(bias, jnp.float32),
-                                 self.ensemble))
+                                 self.ensemble, self.joint))
 
     def __call__(self, frames, texts: list[str], forced: list[str] | None = None,
                  bias: np.ndarray | None = None) -> list[str]:

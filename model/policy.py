@@ -82,9 +82,11 @@ class VLAPolicy:
         escape = checks.nonneg("escape", escape)
         if escape and self.cfg.chunk != 1:
             raise PolicyOptionError("escape needs a checkpoint without action chunks (chunk = 1)")
-        if escape and pick != "argmax":  # the median of noisy logits is not a draw at temperature T
+        # the median of noisy logits is not a draw at temperature T ("joint" keeps the sequential
+        # rule on the rows that escape, model.decode)
+        if escape and pick not in ("argmax", "joint"):
             raise PolicyOptionError(f"escape {escape} (a checkpoint's default comes from its config.json "
-                                    f"decode.escape) samples where greedy decoding loops: it needs pick='argmax', "
+                                    f"decode.escape) samples where greedy decoding loops: it needs pick='argmax' or 'joint', "
                                     f"not {pick!r}; decode with escape 0 (`--escape 0`) for that")
         if int(seed) < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")

@@ -374,6 +374,47 @@ def test_median_pick_takes_the_middle_of_the_integers(tok):
         Decoder(params, cfg, tok, pick="mode")
 
 
+def test_joint_pick_is_the_most_likely_action_pair(tok):
+    """The joint rule: each action row gets argmax over (X, Y) of log p(X) + log p(Y | X), scored
+    here by the uncached full forward pass for every X; free text, forced and biased rows keep
+    the sequential rule; a model whose answer is not one action is refused."""
+    cfg = preset("tiny", vocab_size=len(tok))
+    params = noisy_params(cfg)
+    rng = np.random.default_rng(4)
+    n = 12
+    frames = rng.integers(0, 256, (n, 2, 96, 128, 3), dtype=np.uint8)
+    texts = [prompts.action_prompt(t) for t in ("push the red moon to the blue cube", "slide the star up",
+                                               "move the green star to the top left corner")] * 4
+    joint = Decoder(params, cfg, tok, prompt_len=40, pick="joint")
+    greedy_ = Decoder(params, cfg, tok, prompt_len=40)
+    got, seq = joint(frames, texts), greedy_(frames, texts)
+    ids = np.asarray(tok.action_ids)
+    model = VLA(cfg)
+    for b in range(n):
+        p = tok.encode(texts[b])
+        toks = np.array([p + [BOS_ID, int(x)] for x in ids], np.int32)
+        mask_ar = np.zeros_like(toks)
+        mask_ar[:, len(p):] = 1
+        pos = np.tile(np.arange(toks.shape[1], dtype=np.int32), (len(ids), 1))
+        logits = np.asarray(model.apply({"params": params}, np.repeat(frames[b:b + 1], len(ids), 0),
+                                        toks, pos, mask_ar, np.ones_like(toks, bool)))
+        score = (jax.nn.log_softmax(logits[0, len(p), ids])[:, None]
+                 + jax.nn.log_softmax(logits[:, len(p) + 1][:, ids], axis=-1))
+        x, y = np.unravel_index(int(np.argmax(score)), score.shape)
+        assert codec.parse(got[b]).tolist() == [codec.VALUES[x], codec.VALUES[y]]
+    assert got != seq  # the rule is used: some pairs differ from greedy X then Y
+    # a biased row (the policy's escape draws) and a forced prefix keep the sequential rule
+    bias = np.zeros((n, 2, len(tok)), np.float32)
+    bias[0] = rng.normal(0, 3, (2, len(tok)))
+    assert joint(frames, texts, bias=bias)[0] == greedy_(frames, texts, bias=bias)[0]
+    assert joint(frames, texts, bias=bias)[1:] == got[1:]
+    assert joint(frames, texts, forced=["3"] + [None] * (n - 1))[0].split()[0] == "3"
+    free = [prompts.instruction_prompt()] + texts[1:]
+    assert joint(frames, free)[0] == greedy_(frames, free)[0]
+    with pytest.raises(ValueError, match="one-action answer"):
+        Decoder(params, preset("tiny", vocab_size=len(tok), chunk=2), tok, pick="joint")
+
+
 def test_bf16_matmul_and_its_gradients_follow_float32():
     """matmul_bf16's custom VJP gives the float32 product's value and both gradients to
     bfloat16's precision (8 bits of mantissa: a relative error near 2**-8 per operand)."""
