@@ -31,6 +31,7 @@ cannot mix two decodings.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib
 import json
 import multiprocessing as mp
@@ -413,13 +414,17 @@ def adopt_unlisted(root: Path, manifest: dict, ks: list[int]) -> dict[int, dict]
 
 
 def missing_shards(root: Path, manifest: dict, ks: list[int]) -> list[int]:
-    """Shards of `ks` without a complete, listed file (a listed file that is gone or has the wrong
-    size is regenerated)."""
+    """Shards of `ks` without a complete, listed file: a listed file that is gone, has the wrong
+    size or fails its sha256 (a few ms per shard) is regenerated, and said so on stderr."""
     todo = []
     for k in ks:
         e = manifest["shards"].get(str(k))
         p = store.shard_path(root, k)
-        if e is None or not p.exists() or p.stat().st_size != e["bytes"]:
+        if e is None or not p.exists():
+            todo.append(k)
+        elif p.stat().st_size != e["bytes"] or hashlib.sha256(p.read_bytes()).hexdigest() != e["sha256"]:
+            print(f"langtable generate: {p} does not match its manifest entry (size or sha256): "
+                  "regenerating it", file=sys.stderr)
             todo.append(k)
     return todo
 

@@ -331,6 +331,18 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator,
     return Plan(task, fa, fb, aux)
 
 
+def check_weights(weights: dict[str, float]) -> np.ndarray:
+    """A mixture {task: weight} -> the weights in prompts.TASKS order (len(TASKS),); raises
+    ValueError naming an unknown task, or weights that are negative, not finite or all zero."""
+    bad = sorted(set(weights) - set(prompts.TASKS))
+    if bad:
+        raise ValueError(f"unknown tasks {bad} in weights: expected keys from {prompts.TASKS}")
+    w = np.array([float(weights.get(t, 0.0)) for t in prompts.TASKS])
+    if np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
+        raise ValueError(f"task weights must be finite, non-negative and not all zero: {weights}")
+    return w
+
+
 class CotrainLoader:
     """Batches of the co-training tasks from a generated dataset (see module docstring).
 
@@ -363,12 +375,7 @@ class CotrainLoader:
                  scenes: bool = False, shift: int = 0, cells: bool = False):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: expected one of {SPLITS}")
-        bad = sorted(set(weights) - set(prompts.TASKS))
-        if bad:
-            raise ValueError(f"unknown tasks {bad} in weights: expected keys from {prompts.TASKS}")
-        w = np.array([float(weights.get(t, 0.0)) for t in prompts.TASKS])
-        if np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
-            raise ValueError(f"task weights must be finite, non-negative and not all zero: {weights}")
+        w = check_weights(weights)
         if batch_size < 1 or chunk < 1 or pool_shards < 1 or reuse <= 0:
             raise ValueError("batch_size, chunk, pool_shards and reuse must be positive")
         dirs = list(data_dir) if isinstance(data_dir, (list, tuple)) else [data_dir]

@@ -29,6 +29,16 @@ import numpy as np
 from langtable import codec
 
 SPECS = ("oracle", "random")  # plus a checkpoint path
+SHIPPED = "default"  # the spec that names the shipped policy (model.policy.DEFAULT_CHECKPOINT) from any folder
+
+
+def resolve_spec(spec: str) -> str:
+    """"default" -> the shipped policy's folder (an absolute path); any other spec unchanged."""
+    if spec != SHIPPED:
+        return spec
+    from model.policy import DEFAULT_CHECKPOINT  # lazily: jax
+
+    return str(DEFAULT_CHECKPOINT)
 
 
 @runtime_checkable
@@ -119,10 +129,11 @@ class OraclePolicy:
 
 
 def check_checkpoint(path: str | Path) -> Path:
-    """A checkpoint path that exists, or ValueError naming the problem."""
-    p = Path(path)
+    """A checkpoint path that exists ("default": the shipped one), or ValueError naming the problem."""
+    p = Path(resolve_spec(str(path)))
     if not p.exists():
-        raise ValueError(f"checkpoint not found: {str(path)!r} (expected 'oracle', 'random' or a checkpoint path)")
+        raise ValueError(f"checkpoint not found: {str(path)!r} (expected 'oracle', 'random', 'default' for the "
+                         f"shipped policy, or a checkpoint path; a relative one is read from {Path.cwd()})")
     return p
 
 
@@ -171,13 +182,14 @@ def load_checkpoint_policy(path: str | Path, **kw) -> Policy:
 
 
 def make_policy(spec: str, **kw) -> Policy:
-    """"oracle" | "random" | a checkpoint path -> a Policy. kw go to the policy's constructor
-    (oracle: noise, seed; random: seed; checkpoint: model.policy.load_policy's keywords)."""
+    """"oracle" | "random" | "default" (the shipped policy) | a checkpoint path -> a Policy. kw go
+    to the policy's constructor (oracle: noise, seed; random: seed; checkpoint:
+    model.policy.load_policy's keywords)."""
     if spec == "oracle":
         return OraclePolicy(**kw)
     if spec == "random":
         return RandomPolicy(**kw)
-    return load_checkpoint_policy(spec, **kw)
+    return load_checkpoint_policy(resolve_spec(spec), **kw)
 
 
 def policy_config(policy: Any, spec: str) -> dict:

@@ -32,7 +32,14 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from eval import failures, metrics
-from eval.policies import SPECS, check_checkpoint, decoding_kwargs, make_policy, policy_config
+from eval.policies import (
+    SPECS,
+    check_checkpoint,
+    decoding_kwargs,
+    make_policy,
+    policy_config,
+    resolve_spec,
+)
 from eval.rollout import (
     SPLITS,
     BatchRollout,
@@ -230,7 +237,7 @@ def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: Ro
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="langtable eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", required=True, help="'oracle', 'random' or a checkpoint path")
+    p.add_argument("--policy", required=True, help="'oracle', 'random', 'default' (the shipped policy, from any folder) or a checkpoint path")
     p.add_argument("--tasks", default="all", help="'all' or a comma list of task families")
     p.add_argument("--blocks", default="block8", help="block mode (langtable.objects.MODES)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per family per seed repeat")
@@ -293,6 +300,7 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
     if args.blocks not in MODES:
         raise ValueError(f"unknown block mode {args.blocks!r}: expected one of {MODES}")
     families = families_from(args.tasks)
+    args.policy = resolve_spec(args.policy)  # "default": the shipped policy's path, as the records say
     if args.policy not in SPECS:
         check_checkpoint(args.policy)
         from model.decode import PICKS  # jax: only for checkpoint policies

@@ -320,9 +320,19 @@ class LanguageTableEnv(gym.Env):
                                  f"{lo.tolist()}..{hi.tolist()}" + (f" (+-{margin} m)" if margin else ""))
         if isinstance(state["step"], bool) or not isinstance(state["step"], numbers.Integral) or state["step"] < 0:
             raise ValueError(f"state step must be an integer >= 0, got {state['step']!r}")
+        fallen = list(state["fallen"])
+        if bad := [n for n in fallen if n not in objects.ALL_OBJECTS or n in names]:
+            raise ValueError(f"state lists {bad} as fallen: a fallen object must be a known one that is "
+                             "not on the table")
+        task = tasks.Task.from_dict(state["task"])
+        # a task about an object the scene never had could never succeed, nor fail by a fall
+        for role, n in (("block", task.block), ("target", task.target)):
+            if n is not None and n not in names and n not in fallen:
+                raise ValueError(f"state's task names {n!r} as its {role}, which is neither on the table "
+                                 f"{list(names)} nor fallen {fallen}")
         self._scene = physics.Scene(physics.SceneState(
-            names, nums[:, :3], nums[:, 3:], vecs[0], vecs[1], vecs[2], fallen=list(state["fallen"])))
-        self.task = tasks.Task.from_dict(state["task"])
+            names, nums[:, :3], nums[:, 3:], vecs[0], vecs[1], vecs[2], fallen=fallen))
+        self.task = task
         self._step = int(state["step"])
 
     # ------------------------------------------------------------------ rendering

@@ -44,8 +44,11 @@ of it at the start of every control step, so a scene is fully described by the n
 
 from __future__ import annotations
 
+import atexit
 import functools
+import gc
 import math
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -151,10 +154,25 @@ def _anisotropic_velocity_func(mu_along: float, mu_across: float):
     return velocity_func
 
 
+# Scenes still alive when the interpreter exits. pymunk frees a space from a cffi callback, and
+# one that lives until the interpreter's own teardown (an env never closed; more often with JAX
+# imported) finds pymunk's ffi gone and prints a traceback; freeing them at exit, while pymunk
+# is still whole, does not.
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _free_live_scenes() -> None:
+    for scene in list(_LIVE):
+        scene.__dict__.clear()  # its space, bodies, shapes and joints
+    gc.collect()
+
+
 class Scene:
     """One pymunk space holding the on-table objects, the pusher and its control body."""
 
     def __init__(self, state: SceneState):
+        _LIVE.add(self)
         self.names: tuple[str, ...] = tuple(state.names)
         self.fallen: list[str] = list(state.fallen)
         self.space = space = pymunk.Space()

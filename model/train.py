@@ -105,6 +105,15 @@ class TrainConfig:
 
 
 LoaderFactory = Callable[[str, int], Iterator[dict]]  # (split, seed) -> batch iterator
+# TrainConfig fields a resume must repeat: they shape the trajectory (ema, distill and shift
+# have their own checks, with their own messages). The rest (steps, intervals) may change,
+# and config.json is rewritten with them.
+RESUME_FIXED = ("batch", "lr", "warmup", "weight_decay", "clip", "seed", "ema", "weights")
+
+
+def _jsonable(x):
+    """A value as config.json gives it back (tuples as lists), for comparing saved with new."""
+    return json.loads(json.dumps(x))
 
 
 def encode_examples(tok: Tokenizer, cfg: VLAConfig, prompts_: list[str], targets: list[str],
@@ -414,6 +423,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     Returns a summary dict (final step, last metrics)."""
     if not 0.0 <= tcfg.ema < 1.0:
         raise ValueError(f"ema={tcfg.ema}: the moving average's decay must be in [0, 1) (0: off)")
+    from data.loader import check_weights
+    check_weights(dict(tcfg.weights))  # before the run folder is written
     if tcfg.keep_every % tcfg.ckpt_every:
         raise ValueError(f"keep_every={tcfg.keep_every} must be a multiple of ckpt_every={tcfg.ckpt_every}")
     teacher = None
@@ -473,8 +484,19 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         if saved.get("shift", 0) != tcfg.shift:
             raise ValueError(f"{out} was trained with --shift {saved.get('shift', 0)}, not {tcfg.shift}: "
                              "a run resumes only with its own augmentation; use a new --out")
+        # the rest of what shapes the trajectory must match too, or config.json would describe
+        # a run that did not happen (the loader refuses batch, seed and weights itself, later)
+        now_d = dataclasses.asdict(tcfg)
+        changed = {k: (saved[k], now_d[k]) for k in RESUME_FIXED
+                   if k in saved and _jsonable(saved[k]) != _jsonable(now_d[k])}
+        if changed:
+            raise ValueError(f"{out} was trained with other settings (saved vs now: {changed}): a run resumes "
+                             "only with its own; change only --steps and the logging, evaluation and "
+                             "checkpoint intervals, or use a new --out")
         # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots
         tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or saved.get("keep_every", 0))
+        if _jsonable(dataclasses.asdict(tcfg)) != _jsonable(saved):  # more steps, other intervals
+            ckpt_lib.write_json(conf_path, {**conf, "train": dataclasses.asdict(tcfg)})
     else:
         tok = tok or Tokenizer.build()
         cfg = cfg.replace(vocab_size=len(tok))
@@ -525,8 +547,13 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     # examples and a missing validation split fails now rather than mid-run.
     val_batches = []
     if tcfg.eval_batches:
-        val_batches = [b for _, b in zip(range(tcfg.eval_batches), make_loader("val", 12345),
-                                         strict=False)]
+        try:
+            val_batches = [b for _, b in zip(range(tcfg.eval_batches), make_loader("val", 12345),
+                                             strict=False)]
+        except ValueError as e:
+            if "no 'val' episodes" not in str(e):
+                raise
+            raise ValueError(f"{e}, or train without held-out evaluation (--eval-batches 0)") from None
 
     def run_eval(step: int) -> dict:
         res = evaluate(params if avg is None else avg, cfg, tok, eval_step, val_batches, mesh)
@@ -603,12 +630,22 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
 
 
 def parse_weights(s: str) -> dict[str, float]:
+    """--weights TASK=W,... -> {task: weight}, checked as the loader checks a mixture."""
+    from data.loader import check_weights
+
     out = {}
     for part in s.split(","):
         name, _, val = part.partition("=")
         if name not in prompts.TASKS or not val:
             raise ValueError(f"bad --weights entry {part!r}: expected TASK=W with TASK in {prompts.TASKS}")
-        out[name] = float(val)
+        try:
+            out[name] = float(val)
+        except ValueError:
+            raise ValueError(f"bad --weights entry {part!r}: W must be a number") from None
+    try:
+        check_weights(out)
+    except ValueError as e:
+        raise ValueError(f"--weights {s}: {e}") from None
     return out
 
 

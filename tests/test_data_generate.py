@@ -341,6 +341,21 @@ def test_regenerate_hint_restores_a_corrupt_shard(tmp_path, reference):
     assert p.read_bytes() == store.shard_path(reference, 1).read_bytes()
 
 
+def test_resume_regenerates_a_shard_that_fails_its_checksum(tmp_path, reference, capsys):
+    """A listed shard of the right size whose bytes were changed is not taken as done: a rerun
+    regenerates it, says so, and the dataset is byte-identical to the reference again."""
+    root = tmp_path / "ds"
+    shutil.copytree(reference, root)
+    p = store.shard_path(root, 2)
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, one byte flipped
+    p.write_bytes(bytes(data))
+    assert gen.missing_shards(root, store.load_manifest(root), list(range(store.num_shards(CFG.to_args())))) == [2]
+    assert f"{p} does not match its manifest entry" in capsys.readouterr().err
+    gen.generate(root, CFG, workers=1, progress=False)
+    assert _shas(root) == _shas(reference)
+
+
 def test_inspect_compare_checks_the_states_and_measures_the_labels(tmp_path, capsys):
     import dataclasses
 

@@ -227,7 +227,18 @@ def test_bad_state_raises():
         env.reset(options={"state": {**s, "step": -3}})
     with pytest.raises(ValueError, match="unknown reset option.*'stat'"):
         env.reset(options={"stat": s})  # a typo must not silently give a random scene
+    on_table = [o["name"] for o in s["objects"]]
+    absent = next(n for n in objects.ALL_OBJECTS if n not in on_table)
+    for name in ("nosuch", absent):  # a task about an object the scene does not hold
+        with pytest.raises(ValueError, match=f"task names '{name}' as its block, which is neither on the table"):
+            env.reset(options={"state": {**s, "task": {**s["task"], "block": name}}})
+    with pytest.raises(ValueError, match="as fallen: a fallen object must be a known one"):
+        env.reset(options={"state": {**s, "fallen": [on_table[0]]}})
     env.reset(options={"state": s})  # the state itself restores
+    block = s["task"]["block"]  # and so does one whose named block has fallen (an episode that failed)
+    gone = {**s, "objects": [o for o in s["objects"] if o["name"] != block], "fallen": [block]}
+    env.reset(options={"state": gone})
+    assert env.get_state()["fallen"] == [block]
 
 
 def test_rendering_colours_sizes_and_render_frame():
@@ -278,3 +289,20 @@ def test_nchoosek_scenes_come_from_their_split(split):
         names = tuple(sorted(env.positions()))
         assert objects.NCHOOSEK_RANGE[0] <= len(names) <= objects.NCHOOSEK_RANGE[1]
         assert objects.nchoosek_split(names) == split
+
+
+def test_an_env_left_open_exits_without_a_pymunk_traceback():
+    """pymunk frees a space from a cffi callback; one alive at the interpreter's teardown (an
+    env never closed, in a script that imported JAX) printed a traceback. physics frees the
+    live scenes at exit instead."""
+    script = textwrap.dedent("""
+        import jax  # noqa: F401  (the teardown order that showed it)
+        from langtable.env import LanguageTableEnv
+        env = LanguageTableEnv()
+        env.reset(seed=0)
+        env.step([0.01, 0.0])
+    """)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    assert "Exception ignored" not in r.stderr, r.stderr

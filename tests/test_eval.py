@@ -159,7 +159,7 @@ def test_resume_refuses_to_mix_labelled_and_unlabelled_episodes(tmp_path, capsys
      "--escape must be finite and >= 0"),
     (["--policy-seed", "-1"], "--policy-seed must be >= 0"),
     (["--policy", str(Path(__file__).resolve().parents[1] / "model/checkpoints/default"), "--pick", "median"],
-     "needs pick='argmax', not 'median'"),
+     "needs pick='argmax' or 'joint', not 'median'"),
 ])
 def test_bad_input_is_a_clear_error_before_any_work(tmp_path, capsys, bad, message):
     out = tmp_path / "never"
@@ -323,6 +323,21 @@ def test_checkpoint_flags_reach_the_policy_and_the_escape_is_resolved():
     assert kw("--policy", SHIPPED, "--policy-seed", "3") == {"escape": 1.0, "seed": 3}
     with pytest.raises(ValueError, match="checkpoint not found"):
         kw("--policy", "no/such/ckpt")
+
+
+def test_default_names_the_shipped_policy_from_any_folder(tmp_path, monkeypatch):
+    """--policy default is the shipped checkpoint wherever the command runs, and the records
+    name its path; a relative path that is not there says which folder it was read from."""
+    from eval.policies import check_checkpoint, resolve_spec
+
+    monkeypatch.chdir(tmp_path)
+    assert resolve_spec("default") == SHIPPED and resolve_spec("oracle") == "oracle"
+    assert check_checkpoint("default") == Path(SHIPPED)
+    args = run.build_parser().parse_args(["--out", "x", "--policy", "default", "--tasks", "block2block"])
+    run.validate(args)
+    assert args.policy == SHIPPED
+    with pytest.raises(ValueError, match=f"'default' for the shipped policy, .* read from {tmp_path}"):
+        check_checkpoint("model/checkpoints/default")
 
 
 def test_a_state_bc_policy_takes_no_decoding(tmp_path):

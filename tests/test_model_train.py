@@ -182,9 +182,13 @@ def _opt_like(res):
     return jax.jit(make_optimizer(TCFG.clip, TCFG.weight_decay).init)(res["params"])
 
 
-def test_nan_loss_stops_and_keeps_last_good_checkpoint(run, tmp_path, tok):
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(run, tmp_path, tok, monkeypatch):
+    import model.train as mt
+
     out = tmp_path / "nan"
     shutil.copytree(run[0], out)  # a finished 8-step run, checkpoints at 4 and 8
+    # the NaN comes from resuming at a NaN learning rate, which a resume normally refuses
+    monkeypatch.setattr(mt, "RESUME_FIXED", tuple(k for k in mt.RESUME_FIXED if k != "lr"))
     bad = dataclasses.replace(TCFG, steps=12, lr=float("nan"), eval_batches=0, ckpt_every=2)
     # step 9 turns the parameters into NaN, step 10's loss is NaN: stop before saving step 10
     with pytest.raises(NonFiniteLoss, match=r"loss is nan at step 10.*step 8"):
@@ -795,6 +799,39 @@ def test_a_run_resumes_only_with_its_own_shift(tmp_path, tok):
         train(preset("tiny"), dataclasses.replace(tcfg, shift=2), tmp_path / "new", unshifted, tok=tok, progress=False)
 
 
+def test_a_resume_repeats_the_trajectory_settings_and_config_json_follows_the_rest(tmp_path, tok):
+    """A resume with another learning rate (or warm-up, clip, ...) is refused, so config.json
+    never describes a run that did not happen; more steps and other intervals are taken, and
+    config.json is rewritten with them. Bad weights are refused before the folder is made."""
+    tcfg = TrainConfig(steps=1, batch=4, warmup=1, log_every=1, eval_every=100, ckpt_every=1)
+    out = tmp_path / "run"
+    train(preset("tiny"), tcfg, out, _factory(), tok=tok, progress=False)
+    for change in (dict(lr=0.5), dict(warmup=3), dict(clip=0.5), dict(weight_decay=0.0)):
+        with pytest.raises(ValueError, match=f"trained with other settings .*'{next(iter(change))}'"):
+            train(preset("tiny"), dataclasses.replace(tcfg, steps=2, **change), out, _factory(), tok=tok,
+                  progress=False)
+    train(preset("tiny"), dataclasses.replace(tcfg, steps=2, log_every=2), out, _factory(), tok=tok, progress=False)
+    saved = json.loads((out / "config.json").read_text())["train"]
+    assert (saved["steps"], saved["log_every"], saved["lr"]) == (2, 2, tcfg.lr)
+    for weights in ((("action", -1.0),), (("action", 0.0),), (("action", 1.0), ("locate", float("nan")))):
+        with pytest.raises(ValueError, match="task weights must be finite, non-negative and not all zero"):
+            train(preset("tiny"), dataclasses.replace(tcfg, weights=weights), tmp_path / "bad", _factory(),
+                  tok=tok, progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_parse_weights_names_the_bad_entry():
+    from model.train import parse_weights
+
+    assert parse_weights("action=0.8,locate=0.2") == {"action": 0.8, "locate": 0.2}
+    with pytest.raises(ValueError, match="bad --weights entry 'action=abc': W must be a number"):
+        parse_weights("action=abc")
+    with pytest.raises(ValueError, match="bad --weights entry 'nosuch=1'"):
+        parse_weights("nosuch=1")
+    with pytest.raises(ValueError, match="--weights action=-1: task weights must be finite"):
+        parse_weights("action=-1")
+
+
 def test_moves_and_extrapolated_soup(run, tmp_path, tok, capsys):
     """model.moves measures each run's move from the init and the cosines between moves;
     --base/--scale exports init + scale x (soup - init), and scale 1 is the soup itself."""
@@ -842,11 +879,15 @@ def test_train_cli_reports_a_dataset_without_validation_episodes_cleanly(tmp_pat
     from model.train import main
 
     make_dataset(tmp_path / "ds", episodes=10, shard_size=10)  # 1 in 20 episodes is val: none here
-    code = main(["--data", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--config", "tiny",
-                 "--cpu-devices", "1", "--steps", "2", "--batch", "4"])
+    base = ["--data", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--config", "tiny", "--cpu-devices", "1",
+            "--steps", "2", "--batch", "4", "--set", "image_size=24,32", "--set", "patch=8"]  # the dataset's frames
+    code = main(base)
     err = capsys.readouterr().err
     assert code == 2 and "langtable train: error:" in err and "no 'val' episodes" in err
+    assert "or train without held-out evaluation (--eval-batches 0)" in err
     assert "Traceback" not in err
+    # the way round it names works, in the same folder
+    assert main([*base, "--eval-batches", "0"]) == 0
 
 
 def test_set_overrides_round_trip_and_name_bad_values():
