@@ -56,3 +56,25 @@ def test_the_shipped_policy_carries_its_decoding_and_a_bad_one_is_refused(tmp_pa
         (bad / "config.json").write_text(json.dumps({**conf, "decode": section}))
         with pytest.raises(CheckpointError, match=message):
             load_policy(bad)
+
+
+def test_the_readmes_python_example_runs_as_written():
+    """The README's "shipped policy and the oracle from Python" block, run as it stands (in a
+    subprocess, from another folder): the shipped policy's five block2block episodes and one
+    oracle step, whose text parses."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    block = re.search(r"The shipped policy and the oracle from Python.*?```python\n(.*?)```", readme, re.S)
+    assert block, "the README's Python example is gone"
+    r = subprocess.run([sys.executable, "-c", block.group(1)], capture_output=True, text=True, timeout=600,
+                       cwd=root.parent)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    outcomes = [line.rsplit(" -> ", 1)[1] for line in lines[:5]]
+    assert set(outcomes) <= {"True", "False"} and outcomes.count("True") >= 1  # 3 of 5 on the machines measured
+    assert codec.parse(lines[5]).shape == (2,)  # the oracle's "X Y"
