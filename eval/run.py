@@ -301,6 +301,8 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
         raise ValueError(f"unknown block mode {args.blocks!r}: expected one of {MODES}")
     families = families_from(args.tasks)
     args.policy = resolve_spec(args.policy)  # "default": the shipped policy's path, as the records say
+    if args.ensemble:
+        args.ensemble = [resolve_spec(m) for m in args.ensemble]
     if args.policy not in SPECS:
         check_checkpoint(args.policy)
         from model.decode import PICKS  # jax: only for checkpoint policies
@@ -326,6 +328,13 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
     for family in families:  # a family the env cannot pose with these blocks fails before any work
         replace(env_cfg, task=family)
     return families, env_cfg
+
+
+def _policy_key(spec: str | None) -> str | None:
+    """A policy spec as a --resume compares it: a checkpoint by its resolved path."""
+    if spec is None or spec in SPECS:
+        return spec
+    return str(Path(resolve_spec(spec)).resolve())
 
 
 def policy_kwargs(args: argparse.Namespace) -> dict:
@@ -365,8 +374,11 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         old = {**CONFIG_DEFAULTS, **old}
         if "escape" in kw:  # a VLA checkpoint (not a state-BC folder)
             old["policy_kw"] = {**VLA_KW_DEFAULTS, **old.get("policy_kw", {})}
+        # a checkpoint is the same one however it was named (relative, absolute, "default")
+        old["policy"] = _policy_key(old.get("policy"))
         diff = [k for k in CONFIG_KEYS
-                if json.dumps(old.get(k), sort_keys=True) != json.dumps(config[k], sort_keys=True)]
+                if json.dumps(old.get(k), sort_keys=True)
+                != json.dumps(_policy_key(config[k]) if k == "policy" else config[k], sort_keys=True)]
         if diff:
             raise UsageError(f"--resume: {out} was run with a different {', '.join(diff)}: "
                              f"{ {k: old.get(k) for k in diff} } vs { {k: config[k] for k in diff} }")

@@ -88,6 +88,11 @@ class VLAPolicy:
             raise PolicyOptionError(f"escape {escape} (a checkpoint's default comes from its config.json "
                                     f"decode.escape) samples where greedy decoding loops: it needs pick='argmax' or 'joint', "
                                     f"not {pick!r}; decode with escape 0 (`--escape 0`) for that")
+        if pick == "joint" and (cfg.plan or cfg.chunk != 1 or ensemble):
+            raise PolicyOptionError("pick 'joint' scores one-action answers \"X Y\": it needs a checkpoint "
+                                    "without a plan or action chunks, and no ensemble")
+        if pick == "joint" and stick:  # stick's bias on every row would leave the rule unused
+            raise PolicyOptionError("pick 'joint' and stick do not combine: give one of them")
         if int(seed) < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
         self.escape, self.seed = escape, int(seed)

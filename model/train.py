@@ -116,6 +116,15 @@ def _jsonable(x):
     return json.loads(json.dumps(x))
 
 
+def _resume_value(field: str, value):
+    """A RESUME_FIXED field's value in the form a resume compares: a mixture as its weights in
+    task order (so the order of --weights and explicit zeros do not count), the rest as JSON."""
+    if field == "weights":
+        from data.loader import check_weights
+        return check_weights(dict(value)).tolist()
+    return _jsonable(value)
+
+
 def encode_examples(tok: Tokenizer, cfg: VLAConfig, prompts_: list[str], targets: list[str],
                     soft: tuple[np.ndarray, np.ndarray] | None = None,
                     soft_weight: float = 1.0) -> dict[str, np.ndarray]:
@@ -488,16 +497,26 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         # a run that did not happen (the loader refuses batch, seed and weights itself, later)
         now_d = dataclasses.asdict(tcfg)
         changed = {k: (saved[k], now_d[k]) for k in RESUME_FIXED
-                   if k in saved and _jsonable(saved[k]) != _jsonable(now_d[k])}
+                   if k in saved and _resume_value(k, saved[k]) != _resume_value(k, now_d[k])}
         if changed:
             raise ValueError(f"{out} was trained with other settings (saved vs now: {changed}): a run resumes "
                              "only with its own; change only --steps and the logging, evaluation and "
                              "checkpoint intervals, or use a new --out")
-        # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots
-        tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or saved.get("keep_every", 0))
-        if _jsonable(dataclasses.asdict(tcfg)) != _jsonable(saved):  # more steps, other intervals
-            ckpt_lib.write_json(conf_path, {**conf, "train": dataclasses.asdict(tcfg)})
+        # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots,
+        # and another period would: Orbax applies the new one to the snapshots already kept
+        kept = saved.get("keep_every", 0)
+        if kept and tcfg.keep_every not in (0, kept):
+            raise ValueError(f"{out} keeps the checkpoints at multiples of {kept} steps: a resume keeps "
+                             f"that period (--keep-every {kept}, or none given), not {tcfg.keep_every}; "
+                             "use a new --out")
+        tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or kept)
+        if tcfg.keep_every % tcfg.ckpt_every:
+            raise ValueError(f"keep_every={tcfg.keep_every} (this run's) must be a multiple of "
+                             f"ckpt_every={tcfg.ckpt_every}")
+        # config.json takes the new steps and intervals once the resume has been accepted (below)
+        rewrite = _jsonable(dataclasses.asdict(tcfg)) != _jsonable(saved)
     else:
+        rewrite = False
         tok = tok or Tokenizer.build()
         cfg = cfg.replace(vocab_size=len(tok))
         tok.save(out / "tokenizer.json")
@@ -554,6 +573,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             if "no 'val' episodes" not in str(e):
                 raise
             raise ValueError(f"{e}, or train without held-out evaluation (--eval-batches 0)") from None
+    if rewrite:  # a resume with more steps or other intervals, accepted by every check above
+        ckpt_lib.write_json(conf_path, {**conf, "train": dataclasses.asdict(tcfg)})
 
     def run_eval(step: int) -> dict:
         res = evaluate(params if avg is None else avg, cfg, tok, eval_step, val_batches, mesh)

@@ -338,6 +338,11 @@ def test_default_names_the_shipped_policy_from_any_folder(tmp_path, monkeypatch)
     assert args.policy == SHIPPED
     with pytest.raises(ValueError, match=f"'default' for the shipped policy, .* read from {tmp_path}"):
         check_checkpoint("model/checkpoints/default")
+    args = run.build_parser().parse_args(["--out", "x", "--policy", STAGE12, "--ensemble", "default"])
+    run.validate(args)
+    assert args.ensemble == [SHIPPED]
+    assert run._policy_key("default") == run._policy_key(SHIPPED) == str(Path(SHIPPED).resolve())
+    assert run._policy_key("oracle") == "oracle"
 
 
 def test_a_state_bc_policy_takes_no_decoding(tmp_path):

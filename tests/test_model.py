@@ -413,6 +413,15 @@ def test_joint_pick_is_the_most_likely_action_pair(tok):
     assert joint(frames, free)[0] == greedy_(frames, free)[0]
     with pytest.raises(ValueError, match="one-action answer"):
         Decoder(params, preset("tiny", vocab_size=len(tok), chunk=2), tok, pick="joint")
+    # the policy names what does not fit as an option error (the checkpoint itself is fine)
+    from model.policy import PolicyOptionError, VLAPolicy
+
+    chunked = preset("tiny", vocab_size=len(tok), chunk=2)
+    with pytest.raises(PolicyOptionError, match="pick 'joint' scores one-action answers"):
+        VLAPolicy(noisy_params(chunked), chunked, tok, pick="joint")
+    with pytest.raises(PolicyOptionError, match="pick 'joint' and stick do not combine"):
+        VLAPolicy(params, cfg, tok, pick="joint", stick=0.5)
+    assert VLAPolicy(params, cfg, tok, pick="joint", escape=1.0).escape == 1.0
 
 
 def test_bf16_matmul_and_its_gradients_follow_float32():

@@ -810,9 +810,32 @@ def test_a_resume_repeats_the_trajectory_settings_and_config_json_follows_the_re
         with pytest.raises(ValueError, match=f"trained with other settings .*'{next(iter(change))}'"):
             train(preset("tiny"), dataclasses.replace(tcfg, steps=2, **change), out, _factory(), tok=tok,
                   progress=False)
-    train(preset("tiny"), dataclasses.replace(tcfg, steps=2, log_every=2), out, _factory(), tok=tok, progress=False)
+    # a resume that a later check refuses (here the loader: another --data) rewrites nothing
+    def other_data(split, seed):
+        loader = FakeLoader(8, seed)
+
+        def restore(state):
+            raise ValueError("loader state is from a different loader config")
+        loader.restore = restore
+        return loader
+
+    before = (out / "config.json").read_text()
+    with pytest.raises(ValueError, match="different loader config"):
+        train(preset("tiny"), dataclasses.replace(tcfg, steps=2), out, other_data, tok=tok, progress=False)
+    assert (out / "config.json").read_text() == before
+    # the same mixture in another order, with an explicit zero, is the same mixture
+    same = dataclasses.replace(tcfg, steps=2, log_every=2, weights=(*reversed(tcfg.weights), ("goal", 0.0)))
+    train(preset("tiny"), same, out, _factory(), tok=tok, progress=False)
     saved = json.loads((out / "config.json").read_text())["train"]
     assert (saved["steps"], saved["log_every"], saved["lr"]) == (2, 2, tcfg.lr)
+    # kept snapshots: a resume keeps the run's period (or none given), never another one
+    kept = tmp_path / "kept"
+    train(preset("tiny"), dataclasses.replace(tcfg, keep_every=2), kept, _factory(), tok=tok, progress=False)
+    for change, message in ((dict(keep_every=3), "keeps the checkpoints at multiples of 2 steps"),
+                            (dict(ckpt_every=4), "keep_every=2 .* must be a multiple of ckpt_every=4")):
+        with pytest.raises(ValueError, match=message):
+            train(preset("tiny"), dataclasses.replace(tcfg, steps=4, **change), kept, _factory(), tok=tok,
+                  progress=False)
     for weights in ((("action", -1.0),), (("action", 0.0),), (("action", 1.0), ("locate", float("nan")))):
         with pytest.raises(ValueError, match="task weights must be finite, non-negative and not all zero"):
             train(preset("tiny"), dataclasses.replace(tcfg, weights=weights), tmp_path / "bad", _factory(),

@@ -58,9 +58,9 @@ def test_the_shipped_policy_carries_its_decoding_and_a_bad_one_is_refused(tmp_pa
             load_policy(bad)
 
 
-def test_the_readmes_python_example_runs_as_written():
+def test_the_readmes_python_example_runs_as_written(tmp_path):
     """The README's "shipped policy and the oracle from Python" block, run as it stands (in a
-    subprocess, from another folder): the shipped policy's five block2block episodes and one
+    subprocess, from an empty folder): the shipped policy's five block2block episodes and one
     oracle step, whose text parses."""
     import re
     import subprocess
@@ -72,7 +72,7 @@ def test_the_readmes_python_example_runs_as_written():
     block = re.search(r"The shipped policy and the oracle from Python.*?```python\n(.*?)```", readme, re.S)
     assert block, "the README's Python example is gone"
     r = subprocess.run([sys.executable, "-c", block.group(1)], capture_output=True, text=True, timeout=600,
-                       cwd=root.parent)
+                       cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     outcomes = [line.rsplit(" -> ", 1)[1] for line in lines[:5]]
