@@ -37,6 +37,7 @@ import json
 import multiprocessing as mp
 import os
 import queue
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -83,14 +84,14 @@ class GenConfig:
         for family in self.tasks:  # a setting the env refuses fails here, before any file is written
             EnvConfig(**self.env_kwargs(family))
         if self.label_with and not self.relabel_with:
-            raise ValueError("label_with needs relabel_with (it labels a policy's rollouts)")
+            raise ValueError("--label-with needs --relabel-with (it labels a policy's rollouts)")
         if not 0.0 <= self.relabel_beta <= 1.0:
-            raise ValueError(f"relabel_beta must be in [0, 1], got {self.relabel_beta}")
+            raise ValueError(f"--relabel-beta must be in [0, 1], got {self.relabel_beta}")
         if self.relabel_beta > 0 and not self.relabel_with:
-            raise ValueError("relabel_beta needs relabel_with (a policy to mix with the oracle)")
+            raise ValueError("--relabel-beta needs --relabel-with (a policy to mix with the oracle)")
         checks.nonneg("relabel_escape (--relabel-escape)", self.relabel_escape)
         if self.relabel_escape > 0 and not self.relabel_with:
-            raise ValueError("relabel_escape (--relabel-escape) needs relabel_with (the policy that decodes with it)")
+            raise ValueError("--relabel-escape needs --relabel-with (the policy that decodes with it)")
 
     def to_args(self) -> dict:
         return {"episodes": self.episodes, "tasks": list(self.tasks), "blocks": self.blocks,
@@ -311,6 +312,8 @@ _WORKER: dict = {}  # per worker process: its Roller, progress queue and parent 
 
 
 def _init_worker(args: dict, progress) -> None:
+    # Ctrl-C reaches the whole process group: the parent stops the pool and says how to resume
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER.update(progress=progress, parent=os.getppid())
     try:
         if args.get("relabel_with") not in (None, "oracle", "random"):
@@ -367,9 +370,13 @@ def _describe_diff(old: dict, new: dict) -> str:
     return ", ".join(f"{k}: manifest {old.get(k)!r} vs now {new.get(k)!r}" for k in keys if old.get(k) != new.get(k))
 
 
-def open_dataset(root: Path, cfg: GenConfig) -> dict:
-    """Create DIR/manifest.json, or check that the existing one has the same args."""
+def open_dataset(root: Path, cfg: GenConfig, weights: dict | None = None) -> dict:
+    """Create DIR/manifest.json, or check that the existing one has the same args. weights:
+    {"relabel_with" / "label_with": the policy's parameters' fingerprint}, recorded beside the
+    args (not in them: a dataset's shards do not change with it) and checked on resume, so that
+    a checkpoint trained on or re-exported between two runs does not label half the shards."""
     args = cfg.to_args()
+    weights = weights or {}
     with store.manifest_lock(root):
         store.remove_stale_temps(root)
         if store.manifest_path(root).exists():
@@ -379,11 +386,19 @@ def open_dataset(root: Path, cfg: GenConfig) -> dict:
                     f"{store.manifest_path(root)} was generated with different args ({_describe_diff(manifest['args'], args)}); "
                     f"rerun with the same args to resume (`{store.generate_command(manifest['args'], root)}`) "
                     "or choose another --out")
+            was = manifest.get("weights", weights)  # a manifest from before the key: unchecked
+            if was != weights:
+                raise store.ManifestError(
+                    f"{store.manifest_path(root)}'s shards were made with other weights at the same path "
+                    f"({was} vs {weights} now): the checkpoint changed since (trained on or re-exported); "
+                    "generate into another --out")
             if manifest["code_version"].get("git_commit") != code_version()["git_commit"]:
                 print(f"warning: {root} was started at commit {manifest['code_version'].get('git_commit')}, "
                       f"resuming at {code_version().get('git_commit')}", file=sys.stderr)
             return manifest
         manifest = store.new_manifest(args, env_config(cfg), code_version())
+        if weights:
+            manifest["weights"] = weights
         store.write_manifest(root, manifest)
         return manifest
 
@@ -453,10 +468,14 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
              progress: bool = True) -> dict:
     """Generate the missing shards of `shards` (default all); returns the final manifest."""
     root = Path(root)
+    weights = {}
     if cfg.relabel_with:  # fail fast on a bad policy or teacher, before any manifest or worker
-        Roller(cfg).close()
+        roller = Roller(cfg)
+        weights = {k: w for k, p in (("relabel_with", roller.policy), ("label_with", roller.teacher))
+                   if (w := getattr(p, "weights", None)) is not None}
+        roller.close()
     ks = parse_range(shards, store.num_shards(cfg.to_args()))  # before anything is written
-    manifest = open_dataset(root, cfg)
+    manifest = open_dataset(root, cfg, weights)
     adopted = adopt_unlisted(root, manifest, ks)
     if adopted:
         manifest = store.add_shards(root, adopted)
@@ -558,6 +577,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, store.ManifestError, store.CorruptShardError) as e:
         print(f"langtable generate: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        try:
+            m = store.load_manifest(a.out)
+            done = f"{len(m['shards'])} of {m['num_shards']} shards are done in {a.out}"
+        except (FileNotFoundError, store.ManifestError):
+            done = "nothing was written"
+        print(f"\nlangtable generate: interrupted; {done}: rerun the same command to make the rest "
+              "(a shard being written when it stopped is not listed, and is made again)", file=sys.stderr)
+        return 130
     return 0
 
 

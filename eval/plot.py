@@ -52,7 +52,8 @@ def plot_success(results: list[dict], path: str | Path, labels: list[str] | None
     for k, (res, label) in enumerate(zip(results, labels, strict=True)):
         stats = [res["summary"].get(f) for f in families] + [res["overall"]]
         mean = [100 * s["mean"] if s else math.nan for s in stats]
-        std = [100 * s["std"] if s else 0.0 for s in stats]
+        # one seed repeat: no spread to draw (its stored std is 0, not a measured zero)
+        std = [100 * s["std"] if s and len(s.get("per_seed", {})) > 1 else math.nan for s in stats]
         ax.bar(x - 0.4 + width * (k + 0.5), mean, width, yerr=std, capsize=2, label=label)
     ax.set_xticks(x, [g.replace("block2", "b2").replace("relativelocation", "relloc")
                       .replace("absolutelocation", "absloc") for g in groups], fontsize=8)
@@ -78,7 +79,10 @@ def comparison_table(results: list[dict], labels: list[str]) -> str:
     rows = [head, "|---" * (len(labels) + 1) + "|"]
 
     def cell(s):
-        return "n/a" if s is None else f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f}"
+        if s is None:
+            return "n/a"
+        one = len(s.get("per_seed", {})) == 1
+        return f"{100 * s['mean']:.1f} " + ("(1 seed)" if one else f"± {100 * s['std']:.1f}")
 
     for f in families:
         rows.append(f"| {f} | " + " | ".join(cell(r["summary"].get(f)) for r in results) + " |")

@@ -208,7 +208,7 @@ def policy_config(policy: Any, spec: str) -> dict:
     out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in out.items()}
     out = {k: (v if isinstance(v, (int, float, str, bool, type(None), list, dict)) else repr(v)) for k, v in out.items()}
     res = {"spec": spec, "class": type(policy).__name__, **out}
-    for k in ("pick", "stick", "escape", "seed", "ensemble"):  # model.policy.VLAPolicy: how its actions are decoded
+    for k in ("pick", "stick", "escape", "seed", "ensemble", "weights"):  # model.policy.VLAPolicy: how it decodes, what
         if hasattr(policy, k):
             res[k] = getattr(policy, k)
     if spec not in SPECS:  # an exported checkpoint names its params' hash; so does each member

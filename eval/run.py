@@ -14,7 +14,7 @@ Output directory:
     results.json    summary per family and overall, every episode, policy, version, command
     table.md        the markdown table printed at the end
     success.png     bar chart of success per family
-    videos/         --video K: K episode MP4s (H.264), grid.mp4 and grid.gif
+    videos/         --video K: K episode MP4s (H.264), grid.gif, and grid.mp4 when K > 1
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import json
 import os
 import queue as queue_mod
 import shlex
+import signal
 import sys
 import time
 import traceback
@@ -54,7 +55,7 @@ from langtable.cli import out_path
 from langtable.progress import progress_bar
 
 SCHEMA = "langtable.eval/1"
-CONFIG_KEYS = ("policy", "split", "env", "policy_kw", "oracle_labels")  # must match on --resume
+CONFIG_KEYS = ("policy", "split", "env", "policy_kw", "oracle_labels", "weights")  # must match on --resume
 # what a run.json written before a key existed meant by its absence
 CONFIG_DEFAULTS = {"oracle_labels": False}
 VLA_KW_DEFAULTS = {"escape": 0.0}  # the same, in a VLA checkpoint's policy_kw
@@ -157,6 +158,9 @@ def _runner(job: _Job, policy, progress: bool = False, desc: str = "eval") -> Ba
 
 
 def _worker(job: _Job, specs: list[EpisodeSpec], queue) -> None:
+    # Ctrl-C reaches the whole process group: the parent stops the workers and says how to
+    # resume; a worker that also raised would print its own traceback
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         runner = _runner(job, make_policy(job.policy, **job.policy_kw))
         try:
@@ -367,11 +371,14 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     image_size = getattr(getattr(policy, "cfg", None), "image_size", None)
     if image_size is not None:  # a model sees observations at the size it was trained on
         env_cfg = replace(env_cfg, obs_size=tuple(int(v) for v in image_size))
+    # weights: the checkpoint's parameters' fingerprint (None for the oracle and random), so that
+    # a folder trained on or re-exported since is not resumed as the same policy
     config = {"policy": args.policy, "split": args.split, "env": asdict(env_cfg), "policy_kw": kw,
-              "oracle_labels": bool(args.oracle_labels)}
+              "oracle_labels": bool(args.oracle_labels), "weights": getattr(policy, "weights", None)}
     if args.resume and (out / "run.json").exists():
         old = json.loads((out / "run.json").read_text())
-        old = {**CONFIG_DEFAULTS, **old}
+        # a run.json from before the key recorded no weights: it resumes as before, unchecked
+        old = {**CONFIG_DEFAULTS, "weights": config["weights"], **old}
         if "escape" in kw:  # a VLA checkpoint (not a state-BC folder)
             old["policy_kw"] = {**VLA_KW_DEFAULTS, **old.get("policy_kw", {})}
         # a checkpoint is the same one however it was named (relative, absolute, "default")
@@ -380,8 +387,10 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
                 if json.dumps(old.get(k), sort_keys=True)
                 != json.dumps(_policy_key(config[k]) if k == "policy" else config[k], sort_keys=True)]
         if diff:
+            why = (" (the checkpoint's parameters changed since: trained on or re-exported; evaluate it "
+                   "into a new --out)") if "weights" in diff else ""
             raise UsageError(f"--resume: {out} was run with a different {', '.join(diff)}: "
-                             f"{ {k: old.get(k) for k in diff} } vs { {k: config[k] for k in diff} }")
+                             f"{ {k: old.get(k) for k in diff} } vs { {k: config[k] for k in diff} }{why}")
 
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "run.json", config)
@@ -396,6 +405,11 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         log(f"resume: {sum(k in wanted for k in done)} finished episodes kept, {len(todo)} to run")
 
     filmed = {s.key: s for s in video_specs(families, args.episodes, args.video, args.first_seed)}
+    unfilmed = [k for k, sp in filmed.items() if k in done and not video_path(out, sp).exists()]
+    if unfilmed:  # finished by an earlier run without them: a resume runs only what is left
+        log(f"--video {args.video}: {len(unfilmed)} of the {len(filmed)} episodes to film finished in an "
+            "earlier run of this folder without a video and are not filmed now (run into a new --out "
+            "to film them all)")
     job = _Job(args.policy, kw, env_cfg, args.num_envs, str(out), tuple(filmed), args.oracle_labels)
     episode_log = EpisodeLog(jsonl)
     t0 = time.perf_counter()
@@ -425,7 +439,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         "episodes_per_family": args.episodes,
         "seeds": args.seeds,
         "first_seed": args.first_seed,
-        "std": "sample std (ddof=1) over seed repeats of the success rate",
+        "std": "sample std (ddof=1) over seed repeats of the success rate (0 with one repeat: undefined)",
         "env_seed_rule": "first 4 bytes (little-endian) of sha256('langtable-eval/{family}/{seed}/{episode}')",
         "version": code_version(),
         "command": "langtable eval " + shlex.join(argv if argv is not None else sys.argv[1:]),
@@ -495,6 +509,12 @@ def main(argv: list[str] | None = None) -> int:
         evaluate(args, argv)
     except UsageError as e:
         parser.error(str(e))
+    except KeyboardInterrupt:
+        jsonl = args.out / "episodes.jsonl"
+        done = jsonl.read_bytes().count(b"\n") if jsonl.exists() else 0
+        print(f"\nlangtable eval: interrupted; the {done} finished episodes in {jsonl} are kept: rerun "
+              "the same command with --resume to run the rest", file=sys.stderr)
+        return 130
     return 0
 
 

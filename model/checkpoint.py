@@ -140,6 +140,8 @@ def load(path: str | Path, step: int | None = None):
         step = ck.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"checkpoint {path}: ckpt/ holds no completed step")
+        if step not in ck.mgr.all_steps():
+            raise CheckpointError(f"checkpoint {path}: no step {step}; its steps are {sorted(ck.mgr.all_steps())}")
         params = ck.restore_params(step, like)
         ck.close()
     else:
@@ -188,6 +190,18 @@ def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str =
     return out
 
 
+def fingerprint(params) -> str:
+    """The parameters' identity: sha256 (first 16 hex digits) over every leaf's path, dtype,
+    shape and bytes, in tree order. What an evaluation or a relabelling records of the weights
+    it ran, so that a resume after the folder changed (trained on, re-exported) is refused."""
+    h = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
 def _mean(trees: list) -> dict:
     return jax.tree_util.tree_map(lambda *xs: np.mean(np.stack(xs), 0, dtype=np.float32), *trees)
 
@@ -219,7 +233,10 @@ def check_alike(cfg: VLAConfig, tok: Tokenizer, other_cfg: VLAConfig, other_tok:
                 than: str | Path) -> None:
     """CheckpointError "<who> has another model config / tokenizer than <than>" unless alike."""
     if other_cfg != cfg:
-        raise CheckpointError(f"{who} has another model config than {than}")
+        ours, theirs = cfg.to_dict(), other_cfg.to_dict()
+        diff = {k: (theirs[k], ours[k]) for k in ours if theirs.get(k) != ours[k]}
+        raise CheckpointError(f"{who} has another model config than {than} (fields that differ, "
+                              f"{who}'s vs {than}'s: {diff})")
     if other_tok.pieces != tok.pieces:
         raise CheckpointError(f"{who} has another tokenizer than {than}")
 

@@ -66,6 +66,7 @@ class VLAPolicy:
             raise PolicyOptionError("true_plan needs a checkpoint trained with a plan or with cells "
                                     "(VLAConfig.plan, VLAConfig.cells)")
         self.cfg, self.tok = cfg, tok
+        self.weights = ckpt_lib.fingerprint(params)  # what an eval or a relabelling records of them
         # A diagnostic: the decoder is handed the scene's true plan (from the env state) and
         # writes only the action, so success measures the action given perfect perception.
         # With cells, the true cells are written into the prompt instead of its `locate` answers.

@@ -225,6 +225,9 @@ class StateBCPolicy:
 
     def __init__(self, path: str | Path):
         self.params, self.meta = load(path)
+        from model.checkpoint import fingerprint
+
+        self.weights = fingerprint(self.params)  # what an eval or a relabelling records of them
         self.config = {"kind": "state_bc", **self.meta.get("config", {})}
         self.kind = self.config.get("features", "full")  # saves before the option: full
 

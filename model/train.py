@@ -713,6 +713,7 @@ def main(argv: list[str] | None = None) -> int:
                          "as one (DAgger: the oracle data plus relabelled rollouts)")
     ap.add_argument("--config", default="small", help="model preset: tiny, small, base")
     ap.add_argument("--out", required=True, type=out_dir, help="run folder (rerun to resume)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar (logs and metrics.jsonl only)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a model config field, e.g. chunk=4 or effector_in_prompt=true")
     ap.add_argument("--steps", type=int, default=TrainConfig.steps,
@@ -818,7 +819,7 @@ def main(argv: list[str] | None = None) -> int:
           f"params, {train_mflop(cfg, 24, len(tok)):.1f} train MFLOP/example, "
           f"{len(jax.devices())} device(s)", file=sys.stderr)
     try:
-        res = train(cfg, tcfg, args.out, make_loader, tok=tok, init_from=args.init_from,
+        res = train(cfg, tcfg, args.out, make_loader, tok=tok, init_from=args.init_from, progress=not args.no_progress,
                     provenance={"data": data, "machine": machine(),
                                 "command": ["langtable", "train", *(sys.argv[1:] if argv is None else argv)]})
     except NonFiniteLoss as e:

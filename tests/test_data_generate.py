@@ -208,7 +208,7 @@ def test_label_with_a_state_teacher_stores_its_labels(tmp_path, monkeypatch):
         assert len(set(ep.action[:, 0].tolist())) > 1  # the labels follow the state
     m = store.load_manifest(tmp_path / "d")
     assert m["args"]["label_with"] == "teacher" and "--label-with teacher" in store.generate_command(m["args"], "d")
-    with pytest.raises(ValueError, match="label_with needs relabel_with"):
+    with pytest.raises(ValueError, match="--label-with needs --relabel-with"):
         gen.GenConfig(episodes=1, tasks=("block2block",), label_with="teacher")
     monkeypatch.setattr(Teacher, "state_only", False)  # reads the states, acts from pixels (a cells VLA)
     with pytest.raises(ValueError, match="a teacher must read the scene state alone"):
@@ -240,9 +240,9 @@ def test_relabel_runs_waves_for_a_policy_that_cannot_reset_one_slot(tmp_path, mo
 
 def test_bad_relabel_beta_is_refused(tmp_path, capsys):
     assert gen.main(["--out", str(tmp_path / "d"), "--episodes", "2", "--relabel-beta", "0.5"]) == 2
-    assert "relabel_beta needs relabel_with" in capsys.readouterr().err
+    assert "--relabel-beta needs --relabel-with" in capsys.readouterr().err
     assert gen.main(["--out", str(tmp_path / "d"), "--episodes", "2", "--relabel-with", "random", "--relabel-beta", "1.5"]) == 2
-    assert "relabel_beta must be in [0, 1]" in capsys.readouterr().err
+    assert "--relabel-beta must be in [0, 1]" in capsys.readouterr().err
 
 
 def test_inspect_writes_its_outputs(reference, tmp_path):
@@ -417,7 +417,7 @@ def test_relabel_escape_is_resolved_recorded_and_refused_where_it_cannot_apply(t
     assert "--relabel-escape 1.0" in store.generate_command(args, "d")
     assert "relabel_escape" not in gen.GenConfig(**base).to_args()  # older manifests' args stay
     assert "--relabel-escape 0.0" in store.generate_command(gen.GenConfig(**base).to_args(), "d")
-    with pytest.raises(ValueError, match="relabel_escape \\(--relabel-escape\\) needs relabel_with"):
+    with pytest.raises(ValueError, match="--relabel-escape needs --relabel-with"):
         gen.GenConfig(episodes=2, tasks=("block2block",), relabel_escape=1.0)
 
 
@@ -434,3 +434,22 @@ def test_bad_out_or_shards_are_refused_before_anything_is_written(tmp_path, caps
         assert "--shards" in capsys.readouterr().err
         assert not out.exists()  # no manifest left to block the folder
     assert gen.main(["--out", str(out), "--episodes", "2", "--workers", "1", "--quiet"]) == 0
+
+
+def test_a_relabelling_resumed_after_its_checkpoint_changed_is_refused(tmp_path):
+    """The relabelling policy's weights are recorded beside the args: a resume at the same path
+    with other weights (re-exported, trained on) would label the other shards with another
+    policy, and is refused."""
+    root = Path(__file__).resolve().parents[1] / "model" / "checkpoints"
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(root / "default", ckpt)
+    cfg = gen.GenConfig(episodes=4, tasks=("block2block",), blocks="block4", seed=3, max_steps=3,
+                        shard_size=2, keep_failed=True, relabel_with=str(ckpt))
+    gen.generate(tmp_path / "ds", cfg, workers=1, shards="0:1", progress=False)
+    weights = store.load_manifest(tmp_path / "ds")["weights"]
+    assert set(weights) == {"relabel_with"}
+    shutil.rmtree(ckpt)
+    shutil.copytree(root / "stage12", ckpt)
+    with pytest.raises(store.ManifestError, match="made with other weights at the same path"):
+        gen.generate(tmp_path / "ds", cfg, workers=1, progress=False)
+    assert len(store.load_manifest(tmp_path / "ds")["shards"]) == 1

@@ -413,3 +413,24 @@ def test_first_seed_runs_only_the_later_seed_repeats(tmp_path):
     assert late["overall"]["per_seed"] == {k: v for k, v in every["overall"]["per_seed"].items() if k != "0"}
     with pytest.raises(SystemExit):
         run.main([*common, "--first-seed", "-1", "--out", str(tmp_path / "never")])
+
+
+def test_a_resume_after_the_checkpoint_changed_is_refused(tmp_path, capsys):
+    """run.json records the weights' fingerprint: a folder whose checkpoint was re-exported (or
+    trained on) since is not resumed as the same policy, so no results mix two sets of weights."""
+    import shutil
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(SHIPPED, ckpt)
+    argv = ["--policy", str(ckpt), "--tasks", "block2block", "--episodes", "1", "--seeds", "1",
+            "--max-steps", "3", "--workers", "1", "--no-progress", "--out", str(tmp_path / "ev")]
+    assert run.main(argv) == 0
+    first = json.loads((tmp_path / "ev" / "run.json").read_text())["weights"]
+    assert first and json.loads((tmp_path / "ev" / "results.json").read_text())["policy"]["weights"] == first
+    argv[argv.index("--episodes") + 1] = "2"
+    assert run.main([*argv, "--resume"]) == 0  # the same weights: resumed
+    shutil.rmtree(ckpt)
+    shutil.copytree(STAGE12, ckpt)  # the same path, other weights
+    with pytest.raises(SystemExit):
+        run.main([*argv, "--resume"])
+    assert "the checkpoint's parameters changed since" in capsys.readouterr().err

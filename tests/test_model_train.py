@@ -649,6 +649,10 @@ def test_soup_of_runs_and_exports(run, tmp_path, tok):
             ckpt_lib.soup([out, tmp_path / bad])
         assert ckpt_lib.main([str(out), str(tmp_path / f"s_{bad}"), "--soup", str(tmp_path / bad)]) == 1
         assert not (tmp_path / f"s_{bad}").exists()
+    with pytest.raises(ckpt_lib.CheckpointError, match=r"'chunk': \(2, 1\)"):  # which field differs
+        ckpt_lib.soup([out, tmp_path / "other_cfg"])
+    with pytest.raises(ckpt_lib.CheckpointError, match=r"no step 3; its steps are \[4, 8\]"):
+        ckpt_lib.load(out, 3)
     with pytest.raises(ckpt_lib.CheckpointError, match="two or more distinct"):
         ckpt_lib.soup([out, out])
     # the decoding travels with the weights: --escape writes it, a re-export keeps it, and a
