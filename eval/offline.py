@@ -2,8 +2,9 @@
 
     langtable offline POLICY --data DIR [--episodes 40] [--tasks all] [--out FILE.json]
 
-For every step t of the first `--episodes` validation episodes (data.loader.is_val) of the
-dataset, the policy's constrained greedy answer to the action prompt is compared with the
+For every step t of the first `--episodes` solved validation episodes (data.loader.is_val) of
+the dataset (failed ones are skipped and counted, `skipped_failed`: on relabelled DAgger data
+the figures are those of the rollouts that succeeded), the policy's constrained greedy answer to the action prompt is compared with the
 oracle's labels, as L1 in bins per axis:
 
 - `as_trained`: the input the policy sees in closed loop (frames (t-1, t), or (t, t) when its
@@ -72,7 +73,7 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
     man = store.load_manifest(data)
     err = {k: [] for k in ("as_trained", "vs_previous_label", "without_history", "repeat_previous_label",
                            "answer_zero", *(("true_plan", "true_plan_blank_frames") if cfg.plan else ()))}
-    used = 0
+    used = skipped = 0
     for k in sorted(int(k) for k in man["shards"]):
         if used >= episodes:
             break
@@ -80,7 +81,10 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
         for e, meta in enumerate(sh.episodes_meta):
             if used >= episodes:
                 break
-            if not is_val(meta["index"]) or meta["family"] not in families or not meta["success"]:
+            if not is_val(meta["index"]) or meta["family"] not in families:
+                continue
+            if not meta["success"]:
+                skipped += 1
                 continue
             ep = sh.episode(e)
             n = ep.length
@@ -112,9 +116,11 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
                     np.abs(_answers(dec, np.zeros_like(shown), texts, cfg, plans) - lab))
             used += 1
     if used == 0:
-        raise ValueError(f"{data}: no solved validation episodes of {list(families)}")
+        raise ValueError(f"{data}: no solved validation episodes of {list(families)} ({skipped} failed ones "
+                         "skipped; 1 in 20 episode indices go to val: generate more episodes)")
     res = {k: float(np.concatenate(v).mean()) for k, v in err.items()}
-    res.update(episodes=used, steps=int(sum(len(v) for v in err["as_trained"])), history=cfg.history)
+    res.update(episodes=used, skipped_failed=skipped, steps=int(sum(len(v) for v in err["as_trained"])),
+               history=cfg.history)
     res["copycat"] = bool(cfg.history and res["vs_previous_label"] < res["as_trained"])
     return res
 
@@ -128,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pick", default="argmax", choices=PICKS, help="how each action integer is decoded")
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
     a = p.parse_args(argv)
+    if a.out is not None and Path(a.out).is_dir():
+        p.error(f"--out {a.out} is a folder: give the JSON file to write (e.g. {Path(a.out) / 'offline.json'})")
     from model.policy import load_policy
 
     try:

@@ -29,16 +29,16 @@ import numpy as np
 from langtable import codec
 
 SPECS = ("oracle", "random")  # plus a checkpoint path
-SHIPPED = "default"  # the spec that names the shipped policy (model.policy.DEFAULT_CHECKPOINT) from any folder
+SHIPPED = "default"  # the spec that names the shipped policy (model.checkpoint.resolve) from any folder
 
 
 def resolve_spec(spec: str) -> str:
     """"default" -> the shipped policy's folder (an absolute path); any other spec unchanged."""
     if spec != SHIPPED:
         return spec
-    from model.policy import DEFAULT_CHECKPOINT  # lazily: jax
+    from model.checkpoint import resolve  # lazily: jax
 
-    return str(DEFAULT_CHECKPOINT)
+    return str(resolve(spec))
 
 
 @runtime_checkable

@@ -30,6 +30,15 @@ from langtable.cli import out_dir
 from model.tokenizer import Tokenizer
 from model.vla import VLAConfig, param_shapes
 
+# Where the shipped policy lives (an export folder); "default" names it from any folder.
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
+SHIPPED = "default"
+
+
+def resolve(path: str | Path) -> Path:
+    """A checkpoint path, with "default" as the shipped policy's folder (DEFAULT_CHECKPOINT)."""
+    return DEFAULT_CHECKPOINT if str(path) == SHIPPED else Path(path)
+
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing or unreadable; the message names the path and the problem."""
@@ -125,8 +134,9 @@ def load(path: str | Path, step: int | None = None):
     """A run folder (latest Orbax step, or `step`) or an export folder -> (params, cfg, tok).
 
     Params come back as float32 numpy/jax arrays whatever precision they were stored in.
+    "default" is the shipped policy (`resolve`).
     """
-    path = Path(path)
+    path = resolve(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path}: no such file or directory")
     if not path.is_dir():

@@ -44,8 +44,7 @@ CELLS_PROMPT_LEN = 48  # and its action prompts, which carry three cells (up to 
 # what it did there, so it is caught in a loop (a 2-cycle A -> B -> A, or standing still).
 ESCAPE_RADIUS = 0.002  # m; one codec bin is 5 mm, so a moving arm never counts as back
 ESCAPE_WINDOW = 8
-# Where the shipped policy lives (an export folder, model.checkpoint.export); issue 6 fills it.
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
+DEFAULT_CHECKPOINT = ckpt_lib.DEFAULT_CHECKPOINT  # the shipped policy (an export folder); "default" names it
 
 
 def _scene_names(state: dict) -> list[str]:
@@ -282,6 +281,8 @@ def load_policy(path: str | Path, step: int | None = None, execute: int | None =
     each action is decoded from the mean of all the members' distributions. escape: the
     loop-escape temperature (VLAPolicy; 0: greedy everywhere); None: the checkpoint's own
     (`decode_defaults`). seed: escape's sampling seed, with each episode's."""
+    path = ckpt_lib.resolve(path)  # "default": the shipped policy
+    ensemble = tuple(ckpt_lib.resolve(m) for m in ensemble)
     if ensemble and step is not None:
         raise ValueError("an ensemble loads each member at its latest step: give no step")
     params, cfg, tok = (ckpt_lib.ensemble([path, *ensemble]) if ensemble else ckpt_lib.load(path, step))

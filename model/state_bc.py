@@ -93,11 +93,13 @@ def dataset_features(root: str | Path, kind: str = "full") -> tuple[np.ndarray, 
     is_val (N,) bool). Poses, arm and target come from the stored per-frame arrays."""
     man = store.load_manifest(root)
     xs, ys, vs = [], [], []
+    skipped = 0
     for k in sorted(int(k) for k in man["shards"]):
         sh = store.read_shard(root, k, manifest=man)
         a = sh.arrays
         for e, m in enumerate(sh.episodes_meta):
-            if not m["success"]:
+            if not m["success"]:  # solved episodes only (a relabelled set's failed rollouts too)
+                skipped += 1
                 continue
             (fa, _), (sa, sb) = sh.frame_range(e), sh.step_range(e)
             task, names = Task.from_dict(m["task"]), m["names"]
@@ -109,6 +111,8 @@ def dataset_features(root: str | Path, kind: str = "full") -> tuple[np.ndarray, 
             vs.append(np.full(sb - sa, is_val(m["index"])))
     if not xs:
         raise ValueError(f"{root}: no solved episodes to learn from")
+    if skipped:
+        print(f"{root}: {skipped} failed episodes skipped (the baseline learns from solved ones)", file=sys.stderr)
     return np.stack(xs), np.concatenate(ys), np.concatenate(vs)
 
 
@@ -254,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hidden", default=",".join(map(str, StateBCConfig.hidden)),
                    help="hidden widths, comma-separated (a capacity probe)")
     a = p.parse_args(argv)
+    if a.steps < 1:
+        p.error(f"--steps {a.steps}: must be at least 1")
     try:
         hidden = tuple(int(h) for h in a.hidden.split(","))
         if not hidden or min(hidden) < 1:

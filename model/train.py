@@ -464,9 +464,11 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             base = flax.traverse_util.flatten_dict(init_params(cfg.replace(vocab_size=len(tok)), tcfg.seed))
             base.update(flax.traverse_util.flatten_dict(init_params_from))
             init_params_from = flax.traverse_util.unflatten_dict(base)
-        is_run = (Path(init_from) / "ckpt").is_dir()  # a run folder: its latest step was loaded
-        origin = {"path": str(init_from),
-                  "step": ckpt_lib.Checkpointer(init_from).latest_step() if is_run else None,
+        is_run = (ckpt_lib.resolve(init_from) / "ckpt").is_dir()  # a run folder: its latest step was loaded
+        # the weights themselves, not only a path that may hold others later (a re-export)
+        origin = {"path": str(ckpt_lib.resolve(init_from).resolve()),
+                  "step": ckpt_lib.Checkpointer(ckpt_lib.resolve(init_from)).latest_step() if is_run else None,
+                  "weights": ckpt_lib.fingerprint(init_params_from),
                   **({"fresh": fresh} if fresh else {})}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -175,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         step = args.step if args.step is not None or not is_run else ckpt_lib.Checkpointer(src).latest_step()
         conf = json.loads((src / "config.json").read_text())
         ckpt_lib.export(wide, wcfg, tok, out, "float32",
-                        extra={"train": conf.get("train"), "source": str(src),
+                        extra={**({"decode": conf["decode"]} if "decode" in conf else {}),  # its decoding too
+                               "train": conf.get("train"), "source": str(src),
                                "widened_from": {"path": str(src), "step": step, "factor": factor,
                                                 "layers": wcfg.layers, "noise": args.noise if factor != 1 else 0.0,
                                                 "seed": args.seed}})

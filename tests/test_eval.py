@@ -343,6 +343,13 @@ def test_default_names_the_shipped_policy_from_any_folder(tmp_path, monkeypatch)
     assert args.ensemble == [SHIPPED]
     assert run._policy_key("default") == run._policy_key(SHIPPED) == str(Path(SHIPPED).resolve())
     assert run._policy_key("oracle") == "oracle"
+    # the other tools take it too: they load through model.checkpoint / model.policy
+    from model import checkpoint as ckpt_lib
+    from model.policy import load_policy
+
+    assert ckpt_lib.resolve("default") == Path(SHIPPED) and ckpt_lib.resolve("runs/x") == Path("runs/x")
+    assert ckpt_lib.load("default")[1] == ckpt_lib.load(SHIPPED)[1]
+    assert load_policy("default").escape == 1.0  # its config.json's decoding came with it
 
 
 def test_a_state_bc_policy_takes_no_decoding(tmp_path):

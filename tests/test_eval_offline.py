@@ -63,6 +63,9 @@ def test_only_solved_validation_episodes_of_the_families(ds):
     res = offline.agreement(_policy(True), ds, 1000, ("separate",))
     assert res["episodes"] == len(want) > 0
     assert res["steps"] == sum(e.length for e in want)
+    # the failed ones are counted, not silently dropped (on DAgger data they hold labels too)
+    failed = [e for e in eps if is_val(e.index) and not e.success and e.family == "separate"]
+    assert res["skipped_failed"] == len(failed)
     with pytest.raises(ValueError, match="no solved validation episodes"):
         offline.agreement(_policy(True), ds, 5, ("block2absolutelocation",))
 
@@ -103,3 +106,9 @@ def test_a_bad_pick_is_named_before_any_checkpoint_is_read(tmp_path, capsys):
     with pytest.raises(SystemExit):
         offline.main([str(tmp_path / "no_such_checkpoint"), "--data", str(tmp_path), "--pick", "mode"])
     assert "invalid choice: 'mode'" in capsys.readouterr().err
+
+
+def test_an_out_folder_is_refused_before_any_work(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        offline.main([str(tmp_path / "no_such_checkpoint"), "--data", str(tmp_path), "--out", str(tmp_path)])
+    assert f"--out {tmp_path} is a folder" in capsys.readouterr().err

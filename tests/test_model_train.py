@@ -471,7 +471,9 @@ def test_init_from_starts_a_new_run_from_parameters(run, tmp_path, tok):
         np.testing.assert_array_equal(a, b)
     assert new["tok"].pieces == tok.pieces
     conf = json.loads((tmp_path / "dagger" / "config.json").read_text())
-    assert conf["init_from"] == {"path": str(src), "step": 8}  # where the parameters came from
+    # where the parameters came from, and which they were (a path may hold others later)
+    assert conf["init_from"] == {"path": str(Path(src).resolve()), "step": 8,
+                                 "weights": ckpt_lib.fingerprint(res["params"])}
     with pytest.raises(ValueError, match=r"do not fit.*'layers': \(1, 2\)"):
         train(preset("tiny", layers=2), TCFG, tmp_path / "other", _factory(), progress=False,
               init_from=src)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -79,9 +80,11 @@ def test_cli_writes_a_loadable_export_with_the_same_function(tmp_path):
     tok = Tokenizer.build()
     cfg = preset("tiny", vocab_size=V, width=16, heads=2)
     params = noisy_params(cfg)
-    ckpt_lib.export(params, cfg, tok, tmp_path / "src", "float32")
+    ckpt_lib.export(params, cfg, tok, tmp_path / "src", "float32", extra={"decode": {"escape": 1.0}})
     assert widen_lib.main([str(tmp_path / "src"), str(tmp_path / "wide"), "--noise", "0"]) == 0
     wide, wcfg, _ = ckpt_lib.load(tmp_path / "wide")
+    # the same function decodes the same way: the source's decoding travels with it
+    assert json.loads((tmp_path / "wide" / "config.json").read_text())["decode"] == {"escape": 1.0}
     assert (wcfg.width, wcfg.heads) == (32, 4)
     ref = _logits(params, cfg)
     np.testing.assert_allclose(_logits(wide, wcfg), ref, atol=2e-4 * np.abs(ref).max())
