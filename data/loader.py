@@ -331,6 +331,10 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator,
     return Plan(task, fa, fb, aux)
 
 
+class EmptySplitError(ValueError):
+    """A dataset holds no episodes of the split asked for (1 in VAL_EVERY indices are val)."""
+
+
 def check_weights(weights: dict[str, float]) -> np.ndarray:
     """A mixture {task: weight} -> the weights in prompts.TASKS order (len(TASKS),); raises
     ValueError naming an unknown task, or weights that are negative, not finite or all zero."""
@@ -451,7 +455,7 @@ class CotrainLoader:
         any_in = any(is_val(i) == (self.split == "val") for d, k in self.shards
                      for i in range(*store.shard_range(self.manifests[d]["args"], k)))
         if not any_in:
-            raise ValueError(f"{names}: no {self.split!r} episodes (1 in {VAL_EVERY} episode "
+            raise EmptySplitError(f"{names}: no {self.split!r} episodes (1 in {VAL_EVERY} episode "
                              "indices go to val): generate more episodes")
 
     def _order(self, epoch: int) -> list[tuple[int, int]]:

@@ -29,9 +29,14 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def _spread(v: dict) -> str:
-    """"± std", or "(1 seed)" where one seed repeat leaves the std undefined (stored as 0)."""
-    return "(1 seed)" if len(v.get("per_seed", {})) == 1 else f"± {_pct(v['std'])}"
+def one_seed(v: dict) -> bool:
+    """A summary entry from a single seed repeat: its std is undefined (stored as 0)."""
+    return len(v.get("per_seed", {})) == 1
+
+
+def mean_spread(v: dict) -> str:
+    """A summary entry as "mean ± std" in %, or "mean (1 seed)" where the std is undefined."""
+    return f"{_pct(v['mean'])} " + ("(1 seed)" if one_seed(v) else f"± {_pct(v['std'])}")
 
 
 def _mean_std(xs: list[float]) -> tuple[float, float]:
@@ -108,7 +113,7 @@ def markdown_table(summary: dict, title: str = "") -> str:
     for name, v in items:
         lo, hi = v["wilson95"]
         rows.append(
-            f"| {name} | {_pct(v['mean'])} {_spread(v)} | {_pct(v['rate'])} [{_pct(lo)}, {_pct(hi)}] "
+            f"| {name} | {mean_spread(v)} | {_pct(v['rate'])} [{_pct(lo)}, {_pct(hi)}] "
             f"| {v['episodes']} | {v['median_steps']:.0f} | {v.get('fallen_per_episode', float('nan')):.2f} |"
         )
     return (f"{title}\n\n" if title else "") + "\n".join(rows)

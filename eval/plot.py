@@ -13,6 +13,8 @@ import os
 import sys
 from pathlib import Path
 
+from eval.metrics import mean_spread, one_seed
+
 
 def load_results(path: str | Path) -> dict:
     """results.json of an eval directory (or the file itself); ValueError if it is not one."""
@@ -53,7 +55,7 @@ def plot_success(results: list[dict], path: str | Path, labels: list[str] | None
         stats = [res["summary"].get(f) for f in families] + [res["overall"]]
         mean = [100 * s["mean"] if s else math.nan for s in stats]
         # one seed repeat: no spread to draw (its stored std is 0, not a measured zero)
-        std = [100 * s["std"] if s and len(s.get("per_seed", {})) > 1 else math.nan for s in stats]
+        std = [100 * s["std"] if s and not one_seed(s) else math.nan for s in stats]
         ax.bar(x - 0.4 + width * (k + 0.5), mean, width, yerr=std, capsize=2, label=label)
     ax.set_xticks(x, [g.replace("block2", "b2").replace("relativelocation", "relloc")
                       .replace("absolutelocation", "absloc") for g in groups], fontsize=8)
@@ -79,10 +81,7 @@ def comparison_table(results: list[dict], labels: list[str]) -> str:
     rows = [head, "|---" * (len(labels) + 1) + "|"]
 
     def cell(s):
-        if s is None:
-            return "n/a"
-        one = len(s.get("per_seed", {})) == 1
-        return f"{100 * s['mean']:.1f} " + ("(1 seed)" if one else f"± {100 * s['std']:.1f}")
+        return "n/a" if s is None else mean_spread(s)
 
     for f in families:
         rows.append(f"| {f} | " + " | ".join(cell(r["summary"].get(f)) for r in results) + " |")

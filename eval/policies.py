@@ -189,7 +189,7 @@ def make_policy(spec: str, **kw) -> Policy:
         return OraclePolicy(**kw)
     if spec == "random":
         return RandomPolicy(**kw)
-    return load_checkpoint_policy(resolve_spec(spec), **kw)
+    return load_checkpoint_policy(spec, **kw)  # check_checkpoint resolves "default"
 
 
 def policy_config(policy: Any, spec: str) -> dict:

@@ -69,6 +69,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from data import prompts
+from data.loader import EmptySplitError, check_weights
 from langtable import codec
 from langtable.cli import out_dir
 from langtable.progress import progress_bar
@@ -120,7 +121,6 @@ def _resume_value(field: str, value):
     """A RESUME_FIXED field's value in the form a resume compares: a mixture as its weights in
     task order (so the order of --weights and explicit zeros do not count), the rest as JSON."""
     if field == "weights":
-        from data.loader import check_weights
         return check_weights(dict(value)).tolist()
     return _jsonable(value)
 
@@ -432,7 +432,6 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     Returns a summary dict (final step, last metrics)."""
     if not 0.0 <= tcfg.ema < 1.0:
         raise ValueError(f"ema={tcfg.ema}: the moving average's decay must be in [0, 1) (0: off)")
-    from data.loader import check_weights
     check_weights(dict(tcfg.weights))  # before the run folder is written
     if tcfg.keep_every % tcfg.ckpt_every:
         raise ValueError(f"keep_every={tcfg.keep_every} must be a multiple of ckpt_every={tcfg.ckpt_every}")
@@ -464,10 +463,11 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             base = flax.traverse_util.flatten_dict(init_params(cfg.replace(vocab_size=len(tok)), tcfg.seed))
             base.update(flax.traverse_util.flatten_dict(init_params_from))
             init_params_from = flax.traverse_util.unflatten_dict(base)
-        is_run = (ckpt_lib.resolve(init_from) / "ckpt").is_dir()  # a run folder: its latest step was loaded
+        src = ckpt_lib.resolve(init_from)  # "default": the shipped policy
+        is_run = (src / "ckpt").is_dir()  # a run folder: its latest step was loaded
         # the weights themselves, not only a path that may hold others later (a re-export)
-        origin = {"path": str(ckpt_lib.resolve(init_from).resolve()),
-                  "step": ckpt_lib.Checkpointer(ckpt_lib.resolve(init_from)).latest_step() if is_run else None,
+        origin = {"path": str(src.resolve()),
+                  "step": ckpt_lib.Checkpointer(src).latest_step() if is_run else None,
                   "weights": ckpt_lib.fingerprint(init_params_from),
                   **({"fresh": fresh} if fresh else {})}
     out = Path(out)
@@ -571,10 +571,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         try:
             val_batches = [b for _, b in zip(range(tcfg.eval_batches), make_loader("val", 12345),
                                              strict=False)]
-        except ValueError as e:
-            if "no 'val' episodes" not in str(e):
-                raise
-            raise ValueError(f"{e}, or train without held-out evaluation (--eval-batches 0)") from None
+        except EmptySplitError as e:
+            raise EmptySplitError(f"{e}, or train without held-out evaluation (--eval-batches 0)") from None
     if rewrite:  # a resume with more steps or other intervals, accepted by every check above
         ckpt_lib.write_json(conf_path, {**conf, "train": dataclasses.asdict(tcfg)})
 
@@ -654,8 +652,6 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
 
 def parse_weights(s: str) -> dict[str, float]:
     """--weights TASK=W,... -> {task: weight}, checked as the loader checks a mixture."""
-    from data.loader import check_weights
-
     out = {}
     for part in s.split(","):
         name, _, val = part.partition("=")
