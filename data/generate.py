@@ -424,7 +424,9 @@ def adopt_unlisted(root: Path, manifest: dict, ks: list[int]) -> dict[int, dict]
                                       "remove it or use another --out")
         summaries = [{"family": m["family"], "success": m["success"], "length": m["length"]}
                      for m in shard.episodes_meta]
-        found[k] = store.shard_entry(k, tuple(shard.meta["episodes"]), data, summaries)
+        # the code that wrote a file not listed is not known (another machine, or a run killed
+        # before listing it): say so rather than leave the key out or claim this checkout's
+        found[k] = {**store.shard_entry(k, tuple(shard.meta["episodes"]), data, summaries), "code": "adopted"}
     return found
 
 

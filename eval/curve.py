@@ -5,7 +5,8 @@
 Checkpoints are the run's Orbax steps in RUN/ckpt/<step> and any copies kept in
 RUN/snapshots/<step> (train keeps the last 3, and with --keep-every N every N-th step). Each
 one is exported (float16, as it would ship) to RUN/curve/step_<N>/policy and evaluated with
-`langtable eval` (same scenes for every step) into RUN/curve/step_<N>/eval. Training minutes come from the run's metrics.jsonl
+`langtable eval` (same scenes for every step, decoded with --escape: 0, greedy, by default; the
+shipped policy's exports decode with 1.0) into RUN/curve/step_<N>/eval. Training minutes come from the run's metrics.jsonl
 (steps x batch / logged examples per second). Writes RUN/curve/curve.json and curve.png.
 """
 
@@ -53,8 +54,9 @@ def _matches(results: Path, args: argparse.Namespace) -> bool:
     if not results.exists():
         return False
     r = json.loads(results.read_text())
-    return ((r["episodes_per_family"], r["seeds"], r.get("first_seed", 0), r["split"], r["families"])
-            == (args.episodes, args.seeds, 0, args.split, families_from(args.tasks)))
+    return ((r["episodes_per_family"], r["seeds"], r.get("first_seed", 0), r["split"], r["families"],
+             r["policy"].get("escape", 0.0))
+            == (args.episodes, args.seeds, 0, args.split, families_from(args.tasks), args.escape))
 
 
 def export_step(run: Path, step: int, folder: Path, out: Path) -> Path:
@@ -103,7 +105,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--blocks", default="block8")
     ap.add_argument("--tasks", default="all", help="'all' or a comma list of families")
     ap.add_argument("--num-envs", type=int, default=25)
+    ap.add_argument("--escape", type=float, default=0.0, metavar="T",
+                    help="loop-escape temperature of every step's decoding (0: greedy; the shipped "
+                         "policy's exports use 1.0, so a curve of a run meant to ship that way wants 1.0)")
     args = ap.parse_args(argv)
+    if not args.escape >= 0:
+        ap.error(f"--escape must be >= 0, got {args.escape}")
     from eval import run as eval_run
 
     try:
@@ -125,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
             eval_run.main(["--policy", str(policy), "--tasks", args.tasks, "--blocks", args.blocks,
                            "--episodes", str(args.episodes), "--seeds", str(args.seeds),
                            "--split", args.split, "--out", str(dest / "eval"),
-                           "--num-envs", str(args.num_envs), "--no-progress"])
+                           "--num-envs", str(args.num_envs), "--escape", str(args.escape), "--no-progress"])
         r = json.loads(results.read_text())
         points.append({"step": step, "minutes": round(_minutes_at(minutes, step), 2),
                        "mean": r["overall"]["mean"], "std": r["overall"]["std"],
@@ -133,8 +140,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"step {step}: {points[-1]['minutes']:.1f} min, success {100 * points[-1]['mean']:.1f}%")
     out = args.run / "curve"
     (out / "curve.json").write_text(json.dumps(points, indent=1))
+    decoding = f", escape {args.escape:g}" if args.escape else ""
     plot(points, out / "curve.png", f"{args.run.name}: {args.split}, {args.episodes} episodes x "
-         f"{args.seeds} seeds per family per checkpoint",
+         f"{args.seeds} seeds per family per checkpoint{decoding}",
          json.loads((args.run / "config.json").read_text()).get("devices"))
     print(f"wrote {out / 'curve.json'} and {out / 'curve.png'}")
     return 0

@@ -341,8 +341,10 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, OSError, RuntimeError, store.ManifestError, store.CorruptShardError) as e:
             p.error(str(e))
         if pool.num_frames == 0:
-            p.error(f"{args.data}: no validation episodes in its first {args.shards} shards (one in "
-                    f"{VAL_EVERY} episodes is one); give more --shards")
+            more = ("give more --shards" if len(keys) == args.shards and len(man["shards"]) > len(keys)
+                    else "generate more episodes")  # --shards already reads every shard there is
+            p.error(f"{args.data}: no validation episodes in the {len(keys)} shard(s) read (one in "
+                    f"{VAL_EVERY} episodes is one); {more}")
         scores = misplacement(policy.decoder, pool, policy.cfg.history, args.every)
         # an exact rate of 0 gives an infinite sigma, which JSON cannot hold: null
         clean = {r: {**v, "sigma_mm": [x if math.isfinite(x) else None for x in v["sigma_mm"]]}

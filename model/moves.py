@@ -40,9 +40,10 @@ def moves(init, runs: list, names: list[str] | None = None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model.moves", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m model.moves", description=__doc__.splitlines()[0],
+                                 usage="python -m model.moves [-h] INIT RUN RUN [RUN ...]")
     ap.add_argument("init", help="the runs' common init (run or export folder)")
-    ap.add_argument("runs", nargs="+", help="runs or exports fine-tuned from it (latest step)")
+    ap.add_argument("runs", nargs="+", help="two or more runs or exports fine-tuned from it (latest step)")
     args = ap.parse_args(argv)
     if len(args.runs) < 2:
         ap.error("give two or more runs to compare")

@@ -80,6 +80,9 @@ class RecipeConfig:
             raise ValueError("--runs: give at least one SEED:STEPS entry")
         if any(steps is None for _, steps in self.runs) and self.minutes <= 0:
             raise ValueError("a SEED:auto run needs --minutes > 0")
+        if self.minutes and all(steps is not None for _, steps in self.runs):
+            raise ValueError(f"--minutes {self.minutes} sizes SEED:auto runs only, and --runs names none: "
+                             "give e.g. --runs 1:auto,2:auto, or leave --minutes out")
         if len({r for r in self.runs}) != len(self.runs):
             raise ValueError(f"--runs {self.runs}: an entry is repeated")
         for name, v in (("episodes", self.episodes), ("weak_steps", self.weak_steps),

@@ -19,3 +19,21 @@ def test_training_minutes_and_checkpoint_steps(tmp_path):
     minutes = training_minutes(run)
     assert minutes[100] == 1.0  # 100 steps x 60 examples / 100 per s = 60 s
     assert minutes[200] == 3.0  # + 100 x 60 / 50 = 120 s
+
+
+def test_a_step_evaluated_with_another_escape_is_evaluated_again(tmp_path):
+    import argparse
+
+    from eval.curve import _matches
+    from eval.run import families_from
+
+    results = tmp_path / "results.json"
+    r = {"episodes_per_family": 10, "seeds": 1, "first_seed": 0, "split": "seen",
+         "families": families_from("all"), "policy": {"escape": 0.0}}
+    results.write_text(json.dumps(r))
+    args = argparse.Namespace(episodes=10, seeds=1, split="seen", tasks="all", escape=0.0)
+    assert _matches(results, args)
+    assert not _matches(results, argparse.Namespace(**{**vars(args), "escape": 1.0}))
+    r["policy"] = {}  # a results.json from before escape was recorded: greedy
+    results.write_text(json.dumps(r))
+    assert _matches(results, args)

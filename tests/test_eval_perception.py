@@ -218,7 +218,11 @@ def test_misplace_cli_names_a_missing_checkpoint_and_a_dataset_without_validatio
     export(init_params(cfg), cfg, tok, tmp_path / "tiny")
     with pytest.raises(SystemExit) as e:
         perception.main(["misplace", str(tmp_path / "tiny"), "--data", str(ds)])
-    assert e.value.code == 2 and "no validation episodes" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "no validation episodes in the 2 shard(s)" in err and "generate more" in err
+    with pytest.raises(SystemExit) as e:
+        perception.main(["misplace", str(tmp_path / "tiny"), "--data", str(ds), "--shards", "1"])
+    assert e.value.code == 2 and "give more --shards" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         perception.main(["modular", str(tmp_path / "tiny"), str(tmp_path / "tiny")])
     assert e.value.code == 2 and "not a state-BC policy" in capsys.readouterr().err

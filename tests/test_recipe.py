@@ -70,6 +70,7 @@ def test_growing_sets_the_model_and_starts_the_runs_from_the_grown_init():
 
 @pytest.mark.parametrize("kw, msg", [
     (dict(runs=((1, None),)), "needs --minutes"),
+    (dict(minutes=30), "sizes SEED:auto runs only"),  # silently ignored before
     (dict(runs=((1, 3000), (1, 3000))), "repeated"),
     (dict(runs=()), "at least one"),
     (dict(batch=0), "--batch must be >= 1"),
