@@ -52,7 +52,7 @@ from eval.rollout import (
 )
 from langtable import checks, provenance
 from langtable.cli import out_path
-from langtable.progress import progress_bar
+from langtable.progress import no_process_lock, progress_bar
 
 SCHEMA = "langtable.eval/1"
 CONFIG_KEYS = ("policy", "split", "env", "policy_kw", "oracle_labels", "weights")  # must match on --resume
@@ -161,6 +161,7 @@ def _worker(job: _Job, specs: list[EpisodeSpec], queue) -> None:
     # Ctrl-C reaches the whole process group: the parent stops the workers and says how to
     # resume; a worker that also raised would print its own traceback
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    no_process_lock()
     try:
         runner = _runner(job, make_policy(job.policy, **job.policy_kw))
         try:

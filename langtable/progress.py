@@ -28,3 +28,15 @@ def progress_bar(total: int, desc: str, enabled: bool = True, **kw):
     # tqdm's monitor thread forces a redraw after maxinterval (10 s) without one: lift it too
     return tqdm(total=total, desc=desc, disable=not enabled, mininterval=interval,
                 maxinterval=max(10.0, interval), **kw)
+
+
+def no_process_lock() -> None:
+    """In a worker process: give tqdm a thread lock instead of the multiprocessing one it makes
+    on its first bar. A worker terminated on Ctrl-C cannot release that semaphore, and Python's
+    resource tracker then warns of it as leaked at shutdown; a worker's bars write to its own
+    stderr, so a lock across processes buys nothing there."""
+    import threading
+
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
