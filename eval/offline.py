@@ -1,10 +1,11 @@
 """Offline action agreement of a checkpoint on held-out episodes, and the copycat test.
 
-    langtable offline POLICY --data DIR [--episodes 40] [--tasks all] [--out FILE.json]
+    langtable offline POLICY --data DIR [--episodes 40] [--tasks all] [--with-failed] [--out FILE.json]
 
 For every step t of the first `--episodes` solved validation episodes (data.loader.is_val) of
 the dataset (failed ones are skipped and counted, `skipped_failed`: on relabelled DAgger data
-the figures are those of the rollouts that succeeded), the policy's constrained greedy answer to the action prompt is compared with the
+the figures are then those of the rollouts that succeeded; `--with-failed` scores them too, as
+the loader trains on every relabelled step, success or not), the policy's constrained greedy answer to the action prompt is compared with the
 oracle's labels, as L1 in bins per axis:
 
 - `as_trained`: the input the policy sees in closed loop (frames (t-1, t), or (t, t) when its
@@ -67,8 +68,10 @@ def _answers(decoder, frames: np.ndarray, texts: list[str], cfg, forced: list[st
     return np.stack([codec.parse(prompts.action_part(s, cfg.plan), cfg.chunk).reshape(-1, 2)[0] for s in out])
 
 
-def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]) -> dict:
-    """The figures of the module docstring, over `episodes` held-out episodes of `families`."""
+def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...],
+              with_failed: bool = False) -> dict:
+    """The figures of the module docstring, over `episodes` held-out episodes of `families`
+    (solved ones only unless `with_failed`)."""
     cfg, dec = policy.cfg, policy.decoder
     man = store.load_manifest(data)
     err = {k: [] for k in ("as_trained", "vs_previous_label", "without_history", "repeat_previous_label",
@@ -83,7 +86,7 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
                 break
             if not is_val(meta["index"]) or meta["family"] not in families:
                 continue
-            if not meta["success"]:
+            if not meta["success"] and not with_failed:
                 skipped += 1
                 continue
             ep = sh.episode(e)
@@ -116,10 +119,11 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
                     np.abs(_answers(dec, np.zeros_like(shown), texts, cfg, plans) - lab))
             used += 1
     if used == 0:
-        raise ValueError(f"{data}: no solved validation episodes of {list(families)} ({skipped} failed ones "
+        which = "validation" if with_failed else "solved validation"
+        raise ValueError(f"{data}: no {which} episodes of {list(families)} ({skipped} failed ones "
                          "skipped; 1 in 20 episode indices go to val: generate more episodes)")
     res = {k: float(np.concatenate(v).mean()) for k, v in err.items()}
-    res.update(episodes=used, skipped_failed=skipped, steps=int(sum(len(v) for v in err["as_trained"])),
+    res.update(episodes=used, with_failed=with_failed, skipped_failed=skipped, steps=int(sum(len(v) for v in err["as_trained"])),
                history=cfg.history)
     res["copycat"] = bool(cfg.history and res["vs_previous_label"] < res["as_trained"])
     return res
@@ -132,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=40, help="held-out episodes to score")
     p.add_argument("--tasks", default="all", help="'all' or a comma list of families")
     p.add_argument("--pick", default="argmax", choices=PICKS, help="how each action integer is decoded")
+    p.add_argument("--with-failed", action="store_true",
+                   help="score failed episodes too (default: solved ones only; on relabelled DAgger data the "
+                        "failed rollouts' steps are training labels as well)")
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
     a = p.parse_args(argv)
     if a.out is not None and Path(a.out).is_dir():
@@ -140,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         fams = parse_families(a.tasks)
-        res = agreement(load_policy(a.policy, pick=a.pick, escape=0.0), a.data, a.episodes, fams)
+        res = agreement(load_policy(a.policy, pick=a.pick, escape=0.0), a.data, a.episodes, fams, a.with_failed)
     except (ValueError, OSError, RuntimeError) as e:  # bad tasks, checkpoint or shard
         p.error(str(e))
     res.update(policy=a.policy, data=a.data, tasks=list(fams), pick=a.pick)

@@ -68,6 +68,9 @@ def test_only_solved_validation_episodes_of_the_families(ds):
     assert res["skipped_failed"] == len(failed)
     with pytest.raises(ValueError, match="no solved validation episodes"):
         offline.agreement(_policy(True), ds, 5, ("block2absolutelocation",))
+    both = offline.agreement(_policy(True), ds, 1000, ("separate",), with_failed=True)
+    assert failed and both["episodes"] == len(want) + len(failed) and both["skipped_failed"] == 0
+    assert both["steps"] == sum(e.length for e in want + failed) and both["with_failed"]
 
 
 class PlanEchoDecoder:

@@ -390,14 +390,15 @@ def test_joint_pick_is_the_most_likely_action_pair(tok):
     got, seq = joint(frames, texts), greedy_(frames, texts)
     ids = np.asarray(tok.action_ids)
     model = VLA(cfg)
+    forward = jax.jit(lambda *a: model.apply({"params": params}, *a))  # one compile per prompt length
     for b in range(n):
         p = tok.encode(texts[b])
         toks = np.array([p + [BOS_ID, int(x)] for x in ids], np.int32)
         mask_ar = np.zeros_like(toks)
         mask_ar[:, len(p):] = 1
         pos = np.tile(np.arange(toks.shape[1], dtype=np.int32), (len(ids), 1))
-        logits = np.asarray(model.apply({"params": params}, np.repeat(frames[b:b + 1], len(ids), 0),
-                                        toks, pos, mask_ar, np.ones_like(toks, bool)))
+        logits = np.asarray(forward(np.repeat(frames[b:b + 1], len(ids), 0), toks, pos, mask_ar,
+                                    np.ones_like(toks, bool)))
         score = (jax.nn.log_softmax(logits[0, len(p), ids])[:, None]
                  + jax.nn.log_softmax(logits[:, len(p) + 1][:, ids], axis=-1))
         x, y = np.unravel_index(int(np.argmax(score)), score.shape)
