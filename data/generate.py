@@ -425,8 +425,10 @@ def adopt_unlisted(root: Path, manifest: dict, ks: list[int]) -> dict[int, dict]
         summaries = [{"family": m["family"], "success": m["success"], "length": m["length"]}
                      for m in shard.episodes_meta]
         # the code that wrote a file not listed is not known (another machine, or a run killed
-        # before listing it): say so rather than leave the key out or claim this checkout's
-        found[k] = {**store.shard_entry(k, tuple(shard.meta["episodes"]), data, summaries), "code": "adopted"}
+        # before listing it): say so, in code_version()'s shape, rather than claim this checkout's
+        unknown = {key: None for key in code_version()}
+        found[k] = {**store.shard_entry(k, tuple(shard.meta["episodes"]), data, summaries),
+                    "code": {**unknown, "adopted": True}}
     return found
 
 

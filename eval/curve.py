@@ -109,12 +109,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="loop-escape temperature of every step's decoding (0: greedy; the shipped "
                          "policy's exports use 1.0, so a curve of a run meant to ship that way wants 1.0)")
     args = ap.parse_args(argv)
-    if not args.escape >= 0:
-        ap.error(f"--escape must be >= 0, got {args.escape}")
     from eval import run as eval_run
+    from langtable import checks
 
-    try:
+    try:  # before any step's folder is removed for re-evaluation
         eval_run.families_from(args.tasks)
+        checks.nonneg("--escape", args.escape)
     except ValueError as e:
         ap.error(str(e))
 

@@ -341,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, OSError, RuntimeError, store.ManifestError, store.CorruptShardError) as e:
             p.error(str(e))
         if pool.num_frames == 0:
-            more = ("give more --shards" if len(keys) == args.shards and len(man["shards"]) > len(keys)
+            more = ("give more --shards" if len(man["shards"]) > len(keys)
                     else "generate more episodes")  # --shards already reads every shard there is
             p.error(f"{args.data}: no validation episodes in the {len(keys)} shard(s) read (one in "
                     f"{VAL_EVERY} episodes is one); {more}")

@@ -226,9 +226,10 @@ def run_jobs(job: _Job, todo: list[EpisodeSpec], workers: int, policy, stats: Ro
     finally:
         stats.wall_s = time.perf_counter() - t0  # the rollouts' time, not the workers' exit
         bar.close()
-        # a worker that sent "done" is still exiting: let it (within 30 s for all), or the
-        # semaphores it made (its queue's, tqdm's lock) are reported leaked at shutdown; on an
-        # error, or when the caller stops early, kill the workers at once
+        # a worker that sent "done" is still exiting: let it (within 30 s for all), or its
+        # queue's semaphores are reported leaked at shutdown (tqdm's lock is a thread lock in
+        # the workers: no_process_lock); on an error, or when the caller stops early, kill the
+        # workers at once
         deadline = time.monotonic() + (30.0 if running == 0 else 0.0)
         for p in procs:
             p.join(timeout=max(0.0, deadline - time.monotonic()))

@@ -31,10 +31,11 @@ def progress_bar(total: int, desc: str, enabled: bool = True, **kw):
 
 
 def no_process_lock() -> None:
-    """In a worker process: give tqdm a thread lock instead of the multiprocessing one it makes
-    on its first bar. A worker terminated on Ctrl-C cannot release that semaphore, and Python's
-    resource tracker then warns of it as leaked at shutdown; a worker's bars write to its own
-    stderr, so a lock across processes buys nothing there."""
+    """In a spawned worker process: give tqdm a thread lock instead of the multiprocessing one
+    it makes on its first bar (even a disabled one). A worker terminated on Ctrl-C cannot
+    release that semaphore, and Python's resource tracker then warns of it as leaked at
+    shutdown. A lock made in a spawned child is shared with no other process, so it guarded
+    nothing across processes anyway; the parent's bars keep tqdm's default lock."""
     import threading
 
     from tqdm import tqdm

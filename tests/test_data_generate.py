@@ -106,7 +106,8 @@ def test_union_of_slices_is_the_same_dataset(tmp_path, reference):
     gen.generate(a, CFG, workers=1, progress=False)  # adopts the copied shards, generates nothing
     assert _shas(a) == _shas(reference)
     codes = {k: e["code"] for k, e in store.load_manifest(a)["shards"].items()}
-    assert codes["1"] == codes["3"] == "adopted" and codes["0"] != "adopted"  # made here: its commit
+    assert codes["1"]["adopted"] and codes["3"]["git_commit"] is None  # copied in: its code unknown
+    assert "adopted" not in codes["0"] and set(codes["0"]) <= set(codes["1"])  # made here: its commit
 
 
 def test_other_args_are_refused(reference, capsys):

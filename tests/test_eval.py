@@ -444,25 +444,36 @@ def test_a_resume_after_the_checkpoint_changed_is_refused(tmp_path, capsys):
 
 
 def test_ctrl_c_with_workers_keeps_episodes_and_leaves_nothing_behind(tmp_path):
-    """Ctrl-C in a 2-worker eval: exit 130, the finished episodes kept, a resume hint, and no
-    worker traceback or 'leaked semaphore' warning (a terminated worker's tqdm lock was one)."""
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) in a 2-worker eval:
+    exit 130, the finished episodes kept, a resume hint, no traceback from any process and no
+    'leaked semaphore' warning (a terminated worker's tqdm lock was one)."""
+    import os
     import signal
     import subprocess
     import time
 
     out = tmp_path / "ev"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "eval.run", "--policy", "oracle", "--tasks", "all", "--episodes", "200",
-         "--seeds", "1", "--workers", "2", "--num-envs", "2", "--out", str(out)],
-        cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a shell's & would ignore it
+    argv = ["--policy", "oracle", "--tasks", "all", "--episodes", "200", "--seeds", "1",
+            "--workers", "2", "--num-envs", "2", "--out", str(out)]
+    # Python leaves SIGINT ignored if it started ignored (a shell's `&` does that): restore
+    # the KeyboardInterrupt handler explicitly, then run the CLI's main
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            f"from eval.run import main; sys.exit(main({argv!r}))")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     jsonl = out / "episodes.jsonl"
-    deadline = time.monotonic() + 300
-    while not (jsonl.exists() and jsonl.read_bytes().count(b"\n")) and proc.poll() is None:
-        assert time.monotonic() < deadline, "no episode finished"
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    try:
+        deadline = time.monotonic() + 300
+        while not (jsonl.exists() and jsonl.read_bytes().count(b"\n")) and proc.poll() is None:
+            assert time.monotonic() < deadline, "no episode finished"
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:  # whatever failed above, leave no eval (nor its daemon workers) running
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
     assert proc.returncode == 130, err
     kept = jsonl.read_bytes().count(b"\n")
     assert 1 <= kept < 1000 and f"the {kept} finished episodes" in err and "--resume" in err
