@@ -119,8 +119,8 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
                     np.abs(_answers(dec, np.zeros_like(shown), texts, cfg, plans) - lab))
             used += 1
     if used == 0:
-        which = "validation" if with_failed else f"solved validation ({skipped} failed ones skipped)"
-        raise ValueError(f"{data}: no {which} episodes of {list(families)} "
+        which = "validation episodes" if with_failed else f"solved validation episodes ({skipped} failed ones skipped)"
+        raise ValueError(f"{data}: no {which} of {list(families)} "
                          "(1 in 20 episode indices go to val: generate more episodes)")
     res = {k: float(np.concatenate(v).mean()) for k, v in err.items()}
     res.update(episodes=used, with_failed=with_failed, skipped_failed=skipped, steps=int(sum(len(v) for v in err["as_trained"])),
