@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
-from flax import serialization
+from flax import serialization, traverse_util
 
 from langtable import checks
 from langtable.cli import out_dir
@@ -159,6 +159,19 @@ def load(path: str | Path, step: int | None = None):
     return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params), cfg, tok
 
 
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+# the files an export's manifest.json pins besides params.msgpack (exports made before session
+# 34 pin the parameters only, and load as before)
+PINNED = ("config.json", "tokenizer.json")
+
+
+def _param_keys(tree) -> set[str]:
+    return set(traverse_util.flatten_dict(tree, sep="/")) if isinstance(tree, dict) else set()
+
+
 def _read_export(path: Path, like):
     blob_path = path / "params.msgpack"
     blob = blob_path.read_bytes()
@@ -166,11 +179,22 @@ def _read_export(path: Path, like):
         manifest = json.loads((path / "manifest.json").read_text())
     except (OSError, ValueError) as e:
         raise CheckpointError(f"checkpoint {path}: missing or corrupt manifest.json ({e})") from e
+    if not isinstance(manifest, dict):
+        raise CheckpointError(f"checkpoint {path}: corrupt manifest.json (not a JSON object)")
     if hashlib.sha256(blob).hexdigest() != manifest.get("sha256"):
         raise CheckpointError(f"checkpoint {blob_path}: sha256 mismatch (corrupt or truncated file)")
+    for name in PINNED:  # an edited config could drop a layer, or history change what it sees
+        want = manifest.get(f"{name.split('.')[0]}_sha256")
+        if want is not None and _sha256(path / name) != want:
+            raise CheckpointError(f"checkpoint {path}: {name} differs from the one exported with these "
+                                  "parameters (sha256 in manifest.json): restore it, or export again")
     try:
         tree = serialization.msgpack_restore(blob)
         target = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, np.float32), like)
+        got, want = _param_keys(tree), _param_keys(serialization.to_state_dict(target))
+        if got != want:  # from_state_dict would drop the file's extra leaves without a word
+            raise ValueError(f"the file's parameters are not the config's: only in the file "
+                             f"{sorted(got - want)[:4]}, only in the config {sorted(want - got)[:4]}")
         params = serialization.from_state_dict(target, tree)
     except Exception as e:
         raise CheckpointError(f"checkpoint {blob_path}: unreadable parameters ({e})") from e
@@ -196,7 +220,8 @@ def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str =
     write_json(out / "config.json", {"model": cfg.to_dict(), **(extra or {})})
     tok.save(out / "tokenizer.json")
     write_json(out / "manifest.json", {"sha256": hashlib.sha256(blob).hexdigest(), "dtype": dtype,
-                                       "bytes": len(blob)})
+                                       "bytes": len(blob),
+                                       **{f"{n.split('.')[0]}_sha256": _sha256(out / n) for n in PINNED}})
     return out
 
 

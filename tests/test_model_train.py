@@ -218,6 +218,29 @@ def test_checkpoint_load_export_and_errors(run, tmp_path):
         load_policy(tmp_path / "empty")
 
 
+def test_an_export_refuses_an_edited_config_or_tokenizer(tmp_path, tok):
+    """manifest.json pins config.json and tokenizer.json: an edit that would drop a layer or
+    remap an action token is refused; without the pin (an older export) the parameters must
+    still be exactly the config's, not a subset of the file's."""
+    cfg = preset("tiny", vocab_size=len(tok), layers=2)
+    exp = ckpt_lib.export(init_params(cfg), cfg, tok, tmp_path / "exp")
+    conf = json.loads((exp / "config.json").read_text())
+    (exp / "config.json").write_text(json.dumps({**conf, "model": {**conf["model"], "layers": 1}}))
+    with pytest.raises(ckpt_lib.CheckpointError, match="config.json differs from the one exported"):
+        ckpt_lib.load(exp)
+    manifest = json.loads((exp / "manifest.json").read_text())
+    del manifest["config_sha256"]
+    (exp / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ckpt_lib.CheckpointError, match="only in the file"):
+        ckpt_lib.load(exp)  # flax would have dropped the second block silently
+    (exp / "config.json").write_text(json.dumps(conf))
+    assert ckpt_lib.load(exp)[1] == cfg
+    pieces = json.loads((exp / "tokenizer.json").read_text())
+    (exp / "tokenizer.json").write_text(json.dumps(pieces, indent=2))  # same tokens, other bytes
+    with pytest.raises(ckpt_lib.CheckpointError, match="tokenizer.json differs"):
+        ckpt_lib.load(exp)
+
+
 _SHARD_SCRIPT = r"""
 import json, sys
 import jax, numpy as np

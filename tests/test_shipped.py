@@ -49,6 +49,12 @@ def test_the_shipped_policy_carries_its_decoding_and_a_bad_one_is_refused(tmp_pa
     bad = tmp_path / "bad"
     shutil.copytree(DEFAULT_CHECKPOINT, bad)
     conf = json.loads((bad / "config.json").read_text())
+    (bad / "config.json").write_text(json.dumps({**conf, "decode": {"escape": 0.5}}))
+    with pytest.raises(CheckpointError, match="config.json differs from the one exported"):
+        load_policy(bad)  # the export pins its config: an edit is refused, not run
+    manifest = json.loads((bad / "manifest.json").read_text())
+    del manifest["config_sha256"]  # as an export from before the pin: the section is checked
+    (bad / "manifest.json").write_text(json.dumps(manifest))
     for section, message in (({"escape": -1}, "decode.escape must be finite and >= 0"),
                              ({"escape": "1"}, "decode.escape must be finite and >= 0"),
                              ({"temperature": 1.0}, "keys from \\['escape'\\]"),
