@@ -17,6 +17,24 @@ import numpy as np
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 
+# the fields of an episode record (eval.rollout) that the statistics and the paired test read,
+# and their types: a hand-edited or foreign record is refused rather than counted
+_RECORD_TYPES = {"family": str, "seed": int, "episode": int, "success": bool, "steps": int}
+
+
+def check_episode(rec, where: str) -> dict:
+    """An episode record (dict), or ValueError naming `where` and the bad field."""
+    if not isinstance(rec, dict):
+        raise ValueError(f"{where}: an episode record must be a JSON object, got {type(rec).__name__}")
+    for key, kind in _RECORD_TYPES.items():
+        v = rec.get(key)
+        # bool is an int in Python: a seed of true, or a success of 1, is not a record's
+        if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
+            raise ValueError(f"{where}: episode field {key!r} must be {kind.__name__}, got {v!r}")
+    if rec["steps"] < 0 or rec["seed"] < 0 or rec["episode"] < 0:
+        raise ValueError(f"{where}: negative seed, episode or steps in {({k: rec[k] for k in _RECORD_TYPES})}")
+    return rec
+
 
 def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     """Wilson score interval (lo, hi) of a binomial rate; (0, 1) for n = 0."""

@@ -13,7 +13,7 @@ import os
 import sys
 from pathlib import Path
 
-from eval.metrics import mean_spread, one_seed
+from eval.metrics import check_episode, mean_spread, one_seed
 
 
 def load_results(path: str | Path) -> dict:
@@ -29,6 +29,12 @@ def load_results(path: str | Path) -> dict:
         raise ValueError(f"{p} is not valid JSON: {e}") from e
     if not isinstance(res, dict) or not str(res.get("schema", "")).startswith("langtable.eval/"):
         raise ValueError(f"{p} is not a `langtable eval` results file")
+    for key, kind in (("policy", dict), ("families", list), ("episodes", list), ("env", dict),
+                      ("summary", dict), ("overall", dict), ("split", str)):
+        if not isinstance(res.get(key), kind):
+            raise ValueError(f"{p}: field {key!r} is missing or not a {kind.__name__} (an edited or partial results file)")
+    for i, e in enumerate(res["episodes"]):
+        check_episode(e, f"{p}: episodes[{i}]")
     return res
 
 

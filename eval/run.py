@@ -98,9 +98,10 @@ def read_episodes(path: Path) -> list[dict]:
         if not line.strip():
             continue
         try:
-            out.append(json.loads(line))
+            rec = json.loads(line)
         except ValueError as e:
             raise ValueError(f"{path}: line {k + 1} is not valid JSON ({e})") from e
+        out.append(metrics.check_episode(rec, f"{path}: line {k + 1}"))
     return out
 
 
@@ -377,8 +378,16 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     # a folder trained on or re-exported since is not resumed as the same policy
     config = {"policy": args.policy, "split": args.split, "env": asdict(env_cfg), "policy_kw": kw,
               "oracle_labels": bool(args.oracle_labels), "weights": getattr(policy, "weights", None)}
+    if args.resume and not (out / "run.json").exists() and jsonl.exists() and jsonl.stat().st_size:
+        raise UsageError(f"--resume: {out} holds episodes but no run.json, so which policy and settings "
+                         "ran them cannot be checked: evaluate into a new --out")
     if args.resume and (out / "run.json").exists():
-        old = json.loads((out / "run.json").read_text())
+        try:
+            old = json.loads((out / "run.json").read_text())
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as e:
+            raise UsageError(f"--resume: {out / 'run.json'} is corrupt ({e}): evaluate into a new --out") from e
         # a run.json from before the key recorded no weights: it resumes as before, unchecked
         old = {**CONFIG_DEFAULTS, "weights": config["weights"], **old}
         if "escape" in kw:  # a VLA checkpoint (not a state-BC folder)
@@ -400,7 +409,11 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     specs = episode_specs(families, args.seeds, args.episodes, args.first_seed)
     wanted = {s.key for s in specs}
     done = {}
-    for e in read_episodes(jsonl):
+    try:
+        kept = read_episodes(jsonl)
+    except ValueError as e:
+        raise UsageError(f"--resume: {e}") from e
+    for e in kept:
         done[(e["family"], e["seed"], e["episode"])] = e
     todo = [s for s in specs if s.key not in done]
     if done:

@@ -478,3 +478,35 @@ def test_ctrl_c_with_workers_keeps_episodes_and_leaves_nothing_behind(tmp_path):
     kept = jsonl.read_bytes().count(b"\n")
     assert 1 <= kept < 1000 and f"the {kept} finished episodes" in err and "--resume" in err
     assert "Traceback" not in err and "leaked" not in err, err
+
+
+def test_resume_refuses_what_it_cannot_check(tmp_path, capsys):
+    """--resume of a folder whose run.json is gone or corrupt, or whose records are edited
+    (a success of "no" counted as one before), is refused with the reason; so is compare."""
+    base = ["--policy", "random", "--tasks", "block2block", "--blocks", "block4", "--episodes", "2",
+            "--seeds", "1", "--max-steps", "5", "--num-envs", "2", "--no-progress"]
+    out = tmp_path / "ev"
+    assert run.main([*base, "--out", str(out)]) == 0
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    (out / "run.json").rename(tmp_path / "run.json")
+    with pytest.raises(SystemExit):
+        run.main([*base, "--out", str(out), "--resume"])
+    assert "no run.json" in capsys.readouterr().err
+    (out / "run.json").write_text("{")
+    with pytest.raises(SystemExit):
+        run.main([*base, "--out", str(out), "--resume"])
+    assert "run.json is corrupt" in capsys.readouterr().err
+    (tmp_path / "run.json").rename(out / "run.json")
+    rec = json.loads(lines[0])
+    (out / "episodes.jsonl").write_text("\n".join([json.dumps({**rec, "success": "no"}), lines[1]]) + "\n")
+    with pytest.raises(SystemExit):
+        run.main([*base, "--out", str(out), "--resume"])
+    assert "line 1: episode field 'success' must be bool, got 'no'" in capsys.readouterr().err
+    from eval.compare import main as compare_main
+
+    res = json.loads((out / "results.json").read_text())
+    res["episodes"][0]["steps"] = -5
+    (tmp_path / "edited.json").write_text(json.dumps(res))
+    with pytest.raises(SystemExit):
+        compare_main([str(out), str(tmp_path / "edited.json")])
+    assert "episodes[0]: negative seed, episode or steps" in capsys.readouterr().err
