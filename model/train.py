@@ -365,7 +365,7 @@ def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str
 def train_rates(metrics_path: Path) -> dict[int, float]:
     """{logged step: examples/s} from metrics.jsonl's training rows (one row per task per logged
     step, all with the same rate)."""
-    rows = [json.loads(r) for r in Path(metrics_path).read_text().splitlines() if r.strip()]
+    rows = [json.loads(r) for r in _metric_rows(Path(metrics_path))]  # a live run's may be torn
     return {r["step"]: r["examples_per_s"] for r in rows if r.get("split") == "train" and r.get("examples_per_s")}
 
 
@@ -521,10 +521,10 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         rewrite = False
         tok = tok or Tokenizer.build()
         cfg = cfg.replace(vocab_size=len(tok))
-        tok.save(out / "tokenizer.json")
-        ckpt_lib.write_json(conf_path, {"model": cfg.to_dict(), "train": dataclasses.asdict(tcfg),
-                                        "init_from": origin, "devices": device_summary(),
-                                        "teacher": teacher and teacher.fingerprint, **(provenance or {})})
+        # written once the data has loaded (below): a run that fails on its data must not leave
+        # a config.json that a later run with other data would resume as its own provenance
+        conf = {"model": cfg.to_dict(), "train": dataclasses.asdict(tcfg), "init_from": origin,
+                "devices": device_summary(), "teacher": teacher and teacher.fingerprint, **(provenance or {})}
 
     mesh = make_mesh()
     rep = NamedSharding(mesh, PartitionSpec())
@@ -552,8 +552,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             loader.restore(meta["loader"])
         print(f"resuming {out} from step {start}", file=sys.stderr)
         if (out / "metrics.jsonl").exists():  # drop rows a killed run logged past its checkpoint
-            rows = (out / "metrics.jsonl").read_text().splitlines()
-            keep = [r for r in rows if r.strip() and json.loads(r)["step"] <= start]
+            keep = [r for r in _metric_rows(out / "metrics.jsonl") if json.loads(r)["step"] <= start]
             tmp = out / "metrics.jsonl.tmp"
             tmp.write_text("".join(r + "\n" for r in keep))
             tmp.replace(out / "metrics.jsonl")
@@ -573,7 +572,10 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                                              strict=False)]
         except EmptySplitError as e:
             raise EmptySplitError(f"{e}, or train without held-out evaluation (--eval-batches 0)") from None
-    if rewrite:  # a resume with more steps or other intervals, accepted by every check above
+    if not conf_path.exists():  # a new run whose data loaded: tokenizer first, config.json marks it
+        tok.save(out / "tokenizer.json")
+        ckpt_lib.write_json(conf_path, conf)
+    elif rewrite:  # a resume with more steps or other intervals, accepted by every check above
         ckpt_lib.write_json(conf_path, {**conf, "train": dataclasses.asdict(tcfg)})
 
     def run_eval(step: int) -> dict:
@@ -648,6 +650,26 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         bar.close()
         ck.close()
     return {"step": step, "val": last_val, "params": params if avg is None else avg, "cfg": cfg, "tok": tok}
+
+
+def _metric_rows(path: Path) -> list[str]:
+    """metrics.jsonl's complete rows; a last row cut short by a kill (no newline, or not JSON)
+    is dropped, a bad row before it is a ValueError naming the file and line."""
+    rows = path.read_text().split("\n")
+    out = []
+    for i, r in enumerate(rows):
+        if not r.strip():
+            continue
+        try:
+            row = json.loads(r)
+            if not isinstance(row, dict) or not isinstance(row.get("step"), int):
+                raise ValueError("no integer step")
+        except ValueError as e:
+            if i == len(rows) - 1:  # after the last newline: the torn last append
+                break
+            raise ValueError(f"{path}: line {i + 1} is not a metrics row ({e})") from None
+        out.append(r)
+    return out
 
 
 def parse_weights(s: str) -> dict[str, float]:

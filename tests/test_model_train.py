@@ -167,9 +167,13 @@ def test_killed_run_resumes_at_same_step_and_data(run, tmp_path, tok):
         train(preset("tiny"), dataclasses.replace(TCFG, eval_batches=0), out,
               _factory(kill_after=6), tok=tok, progress=False)
     assert ckpt_lib.Checkpointer(out).latest_step() == 4
+    with (out / "metrics.jsonl").open("a") as f:
+        f.write('{"step": 7, "task": "act')  # a kill mid-append leaves a torn last row
     resumed = train(preset("tiny"), dataclasses.replace(TCFG, eval_batches=0), out,
                     _factory(), tok=tok, progress=False)
     assert resumed["step"] == 8
+    rows = [json.loads(r) for r in (out / "metrics.jsonl").read_text().splitlines()]  # all parse
+    assert max(r["step"] for r in rows) == 8
     for a, b in zip(_leaves(straight["params"]), _leaves(resumed["params"]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     meta = ckpt_lib.Checkpointer(out).restore(8, straight["params"], _opt_like(straight))[2]
@@ -938,6 +942,8 @@ def test_train_cli_reports_a_dataset_without_validation_episodes_cleanly(tmp_pat
     assert code == 2 and "langtable train: error:" in err and "no 'val' episodes" in err
     assert "or train without held-out evaluation (--eval-batches 0)" in err
     assert "Traceback" not in err
+    # nothing that a later run would take for this one's provenance
+    assert not (tmp_path / "run" / "config.json").exists()
     # the way round it names works, in the same folder
     assert main([*base, "--eval-batches", "0"]) == 0
 
