@@ -70,6 +70,8 @@ def parse(text: str, k: int = 1) -> np.ndarray:
         raise ValueError(f"malformed action {text!r}: expected {2 * k} integers separated by single spaces")
     if not all(_INT.fullmatch(p) for p in parts):
         raise ValueError(f"malformed action {text!r}: every value must be an integer")
+    if any(len(p.lstrip("+-")) > 3 for p in parts):  # before int64, which would overflow
+        raise ValueError(f"malformed action {text!r}: values must lie in [-{N}, {N}]")
     vals = np.array([int(p) for p in parts], dtype=np.int64)
     if np.any(np.abs(vals) > N):
         raise ValueError(f"malformed action {text!r}: values must lie in [-{N}, {N}]")

@@ -146,10 +146,11 @@ def _check_action(action) -> np.ndarray:
     a = np.asarray(action)
     if a.shape != (2,):
         raise ValueError(f"action must have shape (2,) (dx, dy in metres), got shape {a.shape}")
-    if np.issubdtype(getattr(action, "dtype", np.float64), np.integer):
+    if np.issubdtype(a.dtype, np.integer):  # an array's, or a list's of Python ints
         # codec.parse / codec.to_bins return integer bins; read as metres they would be 5 cm steps
-        raise ValueError(f"action {a.tolist()} is an integer array ({a.dtype}), which looks like action "
-                         "bins: env.step takes float metres (langtable.codec.from_bins or decode converts)")
+        raise ValueError(f"action {a.tolist()} is integers ({a.dtype}), which look like action bins: "
+                         "env.step takes float metres, e.g. [0.01, 0.0] (langtable.codec.from_bins or "
+                         "decode converts bins and text)")
     if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
         raise ValueError(f"action must be numeric, got dtype {a.dtype}")
     a = a.astype(np.float64)

@@ -476,7 +476,10 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     if conf_path.exists():  # resuming: the run's own config and tokenizer win, and must agree
         cfg_saved, tok, conf = ckpt_lib.read_run_files(out)
         if cfg_saved.replace(vocab_size=0) != cfg.replace(vocab_size=0):
-            raise ValueError(f"{out} holds a run with a different model config; use a new --out")
+            ours, theirs = cfg.to_dict(), cfg_saved.to_dict()
+            diff = {k: (theirs[k], ours[k]) for k in ours if k != "vocab_size" and theirs[k] != ours[k]}
+            raise ValueError(f"{out} holds a run with a different model config (saved vs now: {diff}); "
+                             "use a new --out")
         cfg = cfg_saved
         saved = conf.get("train", {})
         saved_ema = saved.get("ema", 0.0)
@@ -679,6 +682,8 @@ def parse_weights(s: str) -> dict[str, float]:
         name, _, val = part.partition("=")
         if name not in prompts.TASKS or not val:
             raise ValueError(f"bad --weights entry {part!r}: expected TASK=W with TASK in {prompts.TASKS}")
+        if name in out:
+            raise ValueError(f"--weights {s}: {name} is given twice")
         try:
             out[name] = float(val)
         except ValueError:
@@ -699,6 +704,8 @@ def parse_overrides(items: list[str]) -> dict:
         key, _, val = item.partition("=")
         if key not in fields or not val:
             raise ValueError(f"bad --set {item!r}: expected FIELD=VALUE, FIELD one of {sorted(fields)}")
+        if key == "vocab_size":
+            raise ValueError(f"bad --set {item!r}: vocab_size is the tokenizer's, not a setting")
         default = getattr(VLAConfig(), key)
         try:
             if isinstance(default, bool):
@@ -819,11 +826,15 @@ def main(argv: list[str] | None = None) -> int:
     data = [d.strip() for d in args.data.split(",")]
     if not all(data):
         ap.error(f"--data {args.data!r}: an empty dataset path (give DIR or DIR,DIR,...)")
+    prints = {}
     for d in data:  # before the run folder is made: a typo must not leave a half-made run
         try:
             m = store.load_manifest(d)
         except (FileNotFoundError, store.ManifestError) as e:
             ap.error(f"--data: {e}")
+        if m["fingerprint"] in prints:  # the same episodes twice would weigh them double, unsaid
+            ap.error(f"--data: {d} and {prints[m['fingerprint']]} are the same dataset (one fingerprint)")
+        prints[m["fingerprint"]] = d
         if not 0 <= args.shift <= max_shift(m["args"]["obs_size"]):
             ap.error(f"--shift {args.shift}: must be from 0 to {max_shift(m['args']['obs_size'])} pixels for "
                      f"{d}'s {m['args']['obs_size']} frames")

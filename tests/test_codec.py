@@ -29,7 +29,8 @@ def test_rounding_is_half_away_from_zero_and_symmetric():
     assert codec.to_bins(np.array([1.0, -1.0])).tolist() == [10, -10]
 
 
-@pytest.mark.parametrize("bad", ["3", "a b", "11 0", "1  2 3", "1  2", " 1 2", "1 2 ", "+1 2", "01 2", "-0 1", "1.0 2", "", "3 4\n", "3\n 4", "3 4\t"])
+@pytest.mark.parametrize("bad", ["3", "a b", "11 0", "1  2 3", "1  2", " 1 2", "1 2 ", "+1 2", "01 2", "-0 1", "1.0 2", "", "3 4\n", "3\n 4", "3 4\t",
+                                 "99999999999999999999999 0"])  # an OverflowError before
 def test_malformed_strings_raise_quoting_the_string(bad):
     with pytest.raises(ValueError) as e:
         codec.parse(bad)

@@ -189,7 +189,8 @@ def test_actions_are_added_to_the_target_clipped_and_float64_exact():
 @pytest.mark.parametrize("bad,match", [
     ([np.nan, 0.0], "NaN or inf"), ([0.0, np.inf], "NaN or inf"), ([0.0, 0.0, 0.0], "shape"),
     ([[0.0, 0.0]], "shape"), (0.01, "shape"), (["a", "b"], "numeric"),
-    ("3 2", "is text.*codec.decode"), (codec.parse("3 2"), "integer array.*bins"),
+    ("3 2", "is text.*codec.decode"), (codec.parse("3 2"), "integers.*bins"),
+    ([3, -2], "integers.*bins"), (codec.parse("3 2").tolist(), "integers.*bins"),  # a list moved 5 cm
 ])
 def test_bad_actions_raise_value_error_naming_the_problem(bad, match):
     env = LanguageTableEnv()

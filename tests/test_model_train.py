@@ -886,6 +886,8 @@ def test_parse_weights_names_the_bad_entry():
         parse_weights("nosuch=1")
     with pytest.raises(ValueError, match="--weights action=-1: task weights must be finite"):
         parse_weights("action=-1")
+    with pytest.raises(ValueError, match="action is given twice"):  # the last one silently won
+        parse_weights("action=1,action=2")
 
 
 def test_moves_and_extrapolated_soup(run, tmp_path, tok, capsys):
@@ -944,6 +946,10 @@ def test_train_cli_reports_a_dataset_without_validation_episodes_cleanly(tmp_pat
     assert "Traceback" not in err
     # nothing that a later run would take for this one's provenance
     assert not (tmp_path / "run" / "config.json").exists()
+    twice = [*base, "--data", f"{tmp_path / 'ds'},{tmp_path / 'ds'}/"]
+    with pytest.raises(SystemExit):  # the same episodes twice would weigh them double
+        main(twice)
+    assert "are the same dataset" in capsys.readouterr().err
     # the way round it names works, in the same folder
     assert main([*base, "--eval-batches", "0"]) == 0
 
@@ -961,9 +967,18 @@ def test_set_overrides_round_trip_and_name_bad_values():
     for item, message in [("history=flase", "history takes true or false"),
                           ("layers=six", "layers takes an integer"),
                           ("conv_channels=16,x", "conv_channels takes integers joined by commas"),
-                          ("depth=3", "FIELD one of"), ("layers=", "expected FIELD=VALUE")]:
+                          ("depth=3", "FIELD one of"), ("layers=", "expected FIELD=VALUE"),
+                          ("vocab_size=5", "the tokenizer's")]:
         with pytest.raises(ValueError, match=message):
             parse_overrides([item])
+    # sizes the model cannot have are the config's error, not a ZeroDivisionError or a run
+    for bad, message in [({"layers": -1}, "layers must be an integer >= 1"),
+                         ({"patch": 0}, "patch must be an integer >= 1"),
+                         ({"heads": 0}, "heads must be an integer >= 1"),
+                         ({"conv_channels": (-1,)}, "conv_channels must be positive"),
+                         ({"image_size": (96, 128, 3)}, "image_size must be")]:
+        with pytest.raises(ValueError, match=message):
+            PRESETS["tiny"].replace(**bad)
 
 
 def test_cells_policy_writes_its_own_locate_answers_into_the_action_prompt(tok):
