@@ -34,14 +34,11 @@ def scan(root: Path, manifest: dict) -> dict:
     """Per-episode family, length, success and all action bins, from every listed shard."""
     fams, lens, solved, actions = [], [], [], []
     for k in sorted(int(k) for k in manifest["shards"]):
-        try:  # the small arrays only; the loader verifies checksums when it reads frames
-            with np.load(store.shard_path(root, k), allow_pickle=False) as z:
-                meta = store.array_json(z["meta"])
-                actions.append(z["action"])
-        except Exception as e:  # zip/npy/JSON errors of a damaged or missing file
-            raise store.CorruptShardError(f"shard {store.shard_path(root, k)} cannot be read ({type(e).__name__}: "
-                                          f"{e}); {store.regenerate_hint(root, k, manifest)}") from e
-        for m in meta["episodes_meta"]:
+        # checked against its entry and the manifest before anything is summarised or written:
+        # a bit flip, or another dataset's shard copied in, is an error, not a count
+        shard = store.read_shard(root, k, manifest["shards"][str(k)], manifest)
+        actions.append(shard.arrays["action"])
+        for m in shard.meta["episodes_meta"]:
             fams.append(m["family"])
             lens.append(m["length"])
             solved.append(m["success"])
@@ -180,7 +177,8 @@ def compare_labels(a_root: str | Path, b_root: str | Path) -> dict:
     diff, exact, steps = np.zeros(2), 0, 0
     rev = {"a": [0, 0], "b": [0, 0]}
     for k in shared:
-        sa, sb = store.read_shard(a_root, k, manifest=ma), store.read_shard(b_root, k, manifest=mb)
+        sa = store.read_shard(a_root, k, ma["shards"][str(k)], manifest=ma)
+        sb = store.read_shard(b_root, k, mb["shards"][str(k)], manifest=mb)
         if [m["index"] for m in sa.episodes_meta] != [m["index"] for m in sb.episodes_meta]:
             raise ValueError(f"shard {k}: the two datasets hold different episodes")
         for name in STATE_ARRAYS:
@@ -215,9 +213,12 @@ def inspect(root: str | Path, out: str | Path, n_sheet: int = 12, n_video: int =
     (out / "summary.json").write_text(json.dumps(result, indent=1) + "\n")
     plot_lengths(s, out / "lengths.png")
     plot_actions(s["action"], out / "actions.png")
-    eps = sample_episodes(root, manifest, max(n_sheet, n_video))
-    contact_sheet(eps[:n_sheet], out / "contact_sheet.png")
-    write_video(eps[:n_video], out / "oracle.webm")
+    if max(n_sheet, n_video) > 0:  # 0 of either: that one is not made
+        eps = sample_episodes(root, manifest, max(n_sheet, n_video))
+        if n_sheet:
+            contact_sheet(eps[:n_sheet], out / "contact_sheet.png")
+        if n_video:
+            write_video(eps[:n_video], out / "oracle.webm")
     return result
 
 
@@ -230,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compare", default=None, metavar="DIR_B",
                    help="check that DIR_B holds DIR's states and compare their labels (no plots)")
     a = p.parse_args(argv)
+    if a.sheet < 0 or a.video < 0:
+        p.error(f"--sheet and --video count episodes: >= 0 (0 makes none), got {a.sheet} and {a.video}")
     if a.compare:
         try:
             r = compare_labels(a.dir, a.compare)

@@ -400,6 +400,17 @@ def read_shard(root: str | Path, k: int, entry: dict | None = None, manifest: di
     if meta.get("schema") != SCHEMA_VERSION:
         raise ManifestError(f"shard {path} has schema version {meta.get('schema')}, this code reads "
                             f"version {SCHEMA_VERSION}; regenerate the dataset with this code")
+    if manifest is not None:  # a shard of another dataset (or another slot) copied in
+        want = {"fingerprint": manifest["fingerprint"], "shard": k,
+                "episodes": list(shard_range(manifest["args"], k)),
+                "frame_shape": [*manifest["args"]["obs_size"], 3]}
+        got = {key: meta.get(key) for key in want}
+        if got["frame_shape"] is None:  # a shard whose episodes were all dropped holds no frames
+            got["frame_shape"] = want["frame_shape"]
+        if got != want:
+            bad = {key: (got[key], want[key]) for key in want if got[key] != want[key]}
+            raise CorruptShardError(f"shard {path} is not this dataset's shard {k} (its meta vs the "
+                                    f"manifest's: {bad}); {hint}")
     return Shard(path=path, meta=meta, arrays=arrays)
 
 
@@ -431,6 +442,32 @@ def check_schema(manifest: dict, path: str | Path) -> None:
             f"manifest {path} has format {manifest.get('format')!r} schema version "
             f"{manifest.get('schema')!r}; this code reads {FORMAT!r} schema version {SCHEMA_VERSION}. "
             "Regenerate the dataset with this code (or use the code version named in the manifest).")
+    # the fields readers index, with their types: an edited manifest is refused here, by name,
+    # rather than met as a KeyError in one tool or trusted as counts in another
+    args = manifest.get("args")
+    if not isinstance(args, dict):
+        raise ManifestError(f"manifest {path}: 'args' is missing or not an object")
+    for key, low in (("episodes", 1), ("shard_size", 1), ("seed", 0), ("max_steps", 1)):
+        v = args.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ManifestError(f"manifest {path}: args.{key} must be an integer >= {low}, got {v!r}")
+    size = args.get("obs_size")
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        raise ManifestError(f"manifest {path}: args.obs_size must be [height, width] pixels, got {size!r}")
+    if manifest.get("fingerprint") != fingerprint(args):
+        raise ManifestError(f"manifest {path}: its fingerprint does not match its args (an edited manifest)")
+    shards = manifest.get("shards")
+    if not isinstance(shards, dict):
+        raise ManifestError(f"manifest {path}: 'shards' is missing or not an object")
+    n = num_shards(args)
+    for k, e in shards.items():
+        if not (k.isdigit() and int(k) < n and str(int(k)) == k):
+            raise ManifestError(f"manifest {path}: shard key {k!r} is not one of this dataset's 0..{n - 1}")
+        if not (isinstance(e, dict) and isinstance(e.get("sha256"), str)
+                and all(isinstance(e.get(f), int) and not isinstance(e.get(f), bool) and e[f] >= 0
+                        for f in ("bytes", "stored", "successes", "steps", "frames"))):
+            raise ManifestError(f"manifest {path}: shard {k}'s entry lacks or mistypes sha256, bytes, "
+                                "stored, successes, steps or frames")
 
 
 def fingerprint(args: dict) -> str:

@@ -80,7 +80,7 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
     for k in sorted(int(k) for k in man["shards"]):
         if used >= episodes:
             break
-        sh = store.read_shard(data, k, manifest=man)
+        sh = store.read_shard(data, k, man["shards"][str(k)], manifest=man)
         for e, meta in enumerate(sh.episodes_meta):
             if used >= episodes:
                 break

@@ -337,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
             if tuple(man["args"]["obs_size"]) != hw:
                 raise ValueError(f"{args.data} holds {tuple(man['args']['obs_size'])} frames; the model sees {hw}")
             keys = sorted(int(k) for k in man["shards"])[:args.shards]
-            pool = build_pool([store.read_shard(args.data, k, manifest=man) for k in keys], "val", hw)
+            pool = build_pool([store.read_shard(args.data, k, man["shards"][str(k)], manifest=man) for k in keys], "val", hw)
         except (ValueError, OSError, RuntimeError, store.ManifestError, store.CorruptShardError) as e:
             p.error(str(e))
         if pool.num_frames == 0:

@@ -95,7 +95,7 @@ def dataset_features(root: str | Path, kind: str = "full") -> tuple[np.ndarray, 
     xs, ys, vs = [], [], []
     skipped = 0
     for k in sorted(int(k) for k in man["shards"]):
-        sh = store.read_shard(root, k, manifest=man)
+        sh = store.read_shard(root, k, man["shards"][str(k)], manifest=man)
         a = sh.arrays
         for e, m in enumerate(sh.episodes_meta):
             if not m["success"]:  # solved episodes only (a relabelled set's failed rollouts too)

@@ -3,6 +3,8 @@ args mismatch, failed episodes, DAgger relabelling, inspect."""
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import shutil
 import signal
@@ -256,6 +258,50 @@ def test_inspect_writes_its_outputs(reference, tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["episodes"] == 8 and set(s["per_family"]) <= {"block2block", "separate"}
+    assert inspect.main([str(reference), "--out", str(tmp_path / "plots"), "--sheet", "1", "--video", "0"]) == 0
+    assert not (tmp_path / "plots" / "oracle.webm").exists()  # --video 0 (an IndexError before)
+
+
+def test_a_foreign_or_flipped_shard_is_refused_before_anything_is_written(reference, tmp_path, capsys):
+    """inspect summarised shards without their checksums (a foreign shard's episodes were counted);
+    a manifest edited by hand is refused by name; the loader refuses another dataset's shard."""
+    from data import inspect
+
+    other = tmp_path / "other"
+    gen.generate(other, dataclasses.replace(CFG, seed=CFG.seed + 1), workers=1, shards="1:2", progress=False)
+    mixed = tmp_path / "mixed"
+    shutil.copytree(reference, mixed)
+    shutil.copy(other / store.SHARD_DIR / "shard-00001.npz", mixed / store.SHARD_DIR / "shard-00001.npz")
+    assert inspect.main([str(mixed), "--out", str(tmp_path / "insp")]) == 2
+    assert "shard-00001.npz" in capsys.readouterr().err and not (tmp_path / "insp" / "summary.json").exists()
+    man = json.loads((reference / store.MANIFEST).read_text())
+    entry = man["shards"]["1"]
+    shutil.copytree(reference, tmp_path / "relisted")
+    # the foreign shard listed with its own size and checksum: the shard's meta gives it away
+    data = (other / store.SHARD_DIR / "shard-00001.npz").read_bytes()
+    man["shards"]["1"] = {**entry, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+    (tmp_path / "relisted" / store.SHARD_DIR / "shard-00001.npz").write_bytes(data)
+    (tmp_path / "relisted" / store.MANIFEST).write_text(json.dumps(man))
+    with pytest.raises(store.CorruptShardError, match="not this dataset's shard 1.*fingerprint"):
+        store.read_shard(tmp_path / "relisted", 1, man["shards"]["1"], man)
+    for edit, message in [(lambda m: m["shards"].update({"-1": entry}), "shard key '-1'"),
+                          (lambda m: m["shards"]["0"].update(stored="999"), "mistypes"),
+                          (lambda m: m.update(fingerprint="deadbeef"), "fingerprint does not match"),
+                          (lambda m: m.pop("args"), "'args' is missing"),
+                          (lambda m: m.update(shards=None), "'shards' is missing")]:
+        m = json.loads((reference / store.MANIFEST).read_text())
+        edit(m)
+        (tmp_path / "relisted" / store.MANIFEST).write_text(json.dumps(m))
+        with pytest.raises(store.ManifestError, match=message):
+            store.load_manifest(tmp_path / "relisted")
+
+
+def test_a_negative_seed_is_refused_before_anything_is_written(tmp_path, capsys):
+    argv = ["--out", str(tmp_path / "d"), "--workers", "1", *CLI]
+    argv[argv.index("7")] = "-1"  # --seed -1
+    assert gen.main(argv) == 2
+    assert "--seed must be an integer >= 0, got -1" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()  # it wrote a manifest locked to seed -1 before
 
 
 def test_bad_relabel_policy_fails_fast(tmp_path, capsys):
