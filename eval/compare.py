@@ -173,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--labels", default=None, help="two comma-separated names for A and B")
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = p.parse_args(argv)
+    if args.json is not None and args.json.is_dir():  # before the work, not after the table
+        p.error(f"--json {args.json} is a folder: give the JSON file to write")
     try:
         seeds = _parse_seeds(args.seeds) if args.seeds else None
         res_a, res_b = load_results(args.a), load_results(args.b)

@@ -103,6 +103,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--labels", default=None, help="comma-separated bar labels, one per DIR")
     p.add_argument("--title", default="Language-Table success per family")
     args = p.parse_args(argv)
+    if args.out.suffix.lower() != ".png" or args.out.is_dir():
+        p.error(f"--out {args.out}: give the .png file to write")
+    if args.out.parent.exists() and not args.out.parent.is_dir():
+        p.error(f"--out {args.out}: {args.out.parent} is a file, not a folder")
     try:
         results = [load_results(d) for d in args.dirs]
     except ValueError as e:

@@ -134,6 +134,9 @@ def check_checkpoint(path: str | Path) -> Path:
     if not p.exists():
         raise ValueError(f"checkpoint not found: {str(path)!r} (expected 'oracle', 'random', 'default' for the "
                          f"shipped policy, or a checkpoint path; a relative one is read from {Path.cwd()})")
+    if not p.is_dir():
+        raise ValueError(f"checkpoint {str(path)!r} is a file, not a folder: give the run or export "
+                         "folder that holds config.json")
     return p
 
 

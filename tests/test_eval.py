@@ -137,6 +137,7 @@ def test_resume_refuses_to_mix_labelled_and_unlabelled_episodes(tmp_path, capsys
 
 @pytest.mark.parametrize("bad, message", [
     (["--policy", "no/such/checkpoint"], "checkpoint not found"),
+    (["--policy", __file__], "is a file, not a folder"),
     (["--tasks", "block2moon"], "unknown task"),
     (["--split", "unseen_colours"], "unknown split"),
     (["--episodes", "0"], "--episodes must be >= 1"),
@@ -246,6 +247,15 @@ def test_plot_groups_several_results(tmp_path, capsys):
     with pytest.raises(SystemExit):
         plot.main([str(tmp_path / "missing")])
     assert "no eval results" in capsys.readouterr().err
+    for out in (tmp_path, tmp_path / "chart.txt"):  # matplotlib's own error came after the loading
+        with pytest.raises(SystemExit):
+            plot.main([str(a), "--out", str(out)])
+        assert "give the .png file to write" in capsys.readouterr().err
+    from eval.compare import main as compare_main
+
+    with pytest.raises(SystemExit):  # before the comparison, not an IsADirectoryError after it
+        compare_main([str(a), str(b), "--json", str(tmp_path)])
+    assert "is a folder" in capsys.readouterr().err
 
 
 @pytest.mark.slow  # 10-20 s: JAX compiles the decoder
