@@ -292,18 +292,29 @@ class LanguageTableEnv(gym.Env):
     def _restore(self, state: dict) -> None:
         if not isinstance(state, dict):
             raise ValueError(f"state must be a dict from get_state(), got {type(state).__name__}")
-        if state.get("version") != STATE_VERSION:
+        if type(state.get("version")) is not int or state["version"] != STATE_VERSION:  # True == 1
             raise ValueError(f"unsupported state version {state.get('version')!r}: expected {STATE_VERSION}")
         required = ("objects", "fallen", "effector", "effector_vel", "effector_target", "task", "step")
         if missing := [k for k in required if k not in state]:
             raise ValueError(f"state is missing {missing}")
         objs = state["objects"]
         keys = ("x", "y", "angle", "vx", "vy", "w")
+        if not isinstance(objs, list) or not all(isinstance(o, dict) for o in objs):
+            raise ValueError("state objects must be a list of objects (dicts), as get_state() writes them")
         for o in objs:
-            if o.get("name") not in objects.ALL_OBJECTS:
+            if not isinstance(o.get("name"), str) or o["name"] not in objects.ALL_OBJECTS:
                 raise ValueError(f"state names an unknown object {o.get('name')!r}")
             if any(k not in o for k in keys):
                 raise ValueError(f"state object {o['name']!r} needs keys {keys}")
+            if bad := [k for k in keys if isinstance(o[k], bool) or not isinstance(o[k], numbers.Real)]:
+                raise ValueError(f"state object {o['name']!r}: {bad} must be numbers, got {[o[k] for k in bad]}")
+        if not isinstance(state["fallen"], list) or not all(isinstance(n, str) for n in state["fallen"]):
+            raise ValueError(f"state fallen must be a list of object names, got {state['fallen']!r}")
+        for k in ("effector", "effector_vel", "effector_target"):
+            v = state[k]
+            if not (isinstance(v, (list, tuple)) and len(v) == 2
+                    and all(isinstance(x, numbers.Real) and not isinstance(x, bool) for x in v)):
+                raise ValueError(f"state {k} must be two numbers (metres), got {v!r}")
         nums = np.array([[float(o[k]) for k in keys] for o in objs], dtype=np.float64).reshape(-1, 6)
         vecs = [np.array(state[k], dtype=np.float64) for k in ("effector", "effector_vel", "effector_target")]
         if not np.all(np.isfinite(nums)) or any(v.shape != (2,) or not np.all(np.isfinite(v)) for v in vecs):
@@ -325,7 +336,17 @@ class LanguageTableEnv(gym.Env):
         if bad := [n for n in fallen if n not in objects.ALL_OBJECTS or n in names]:
             raise ValueError(f"state lists {bad} as fallen: a fallen object must be a known one that is "
                              "not on the table")
+        if len(set(fallen)) != len(fallen):
+            raise ValueError(f"state lists an object as fallen twice: {fallen}")
         task = tasks.Task.from_dict(state["task"])
+        if not isinstance(task.block, str):
+            raise ValueError(f"state's task has no block to move ({task.block!r}): it could never succeed")
+        if not self.observation_space["instruction"].contains(task.instruction):
+            raise ValueError(f"state's task instruction {task.instruction!r} is not one the env can observe "
+                             f"(a str of 1 to {INSTRUCTION_MAX_LEN} characters of its charset)")
+        if self.config.task != "all" and task.family != self.config.task:
+            raise ValueError(f"state's task is a {task.family} task, but this env runs {self.config.task} "
+                             "(make the env with task='all' or that family)")
         # a task about an object the scene never had could never succeed, nor fail by a fall
         for role, n in (("block", task.block), ("target", task.target)):
             if n is not None and n not in names and n not in fallen:

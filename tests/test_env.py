@@ -235,6 +235,21 @@ def test_bad_state_raises():
             env.reset(options={"state": {**s, "task": {**s["task"], "block": name}}})
     with pytest.raises(ValueError, match="as fallen: a fallen object must be a known one"):
         env.reset(options={"state": {**s, "fallen": [on_table[0]]}})
+    # states get_state never writes (each restored without a word before)
+    o0 = s["objects"][0]
+    for bad, message in [({"version": True}, "version"),
+                          ({"objects": {"a": 1}}, "list of objects"),
+                          ({"objects": [{**o0, "x": "0.3"}]}, "must be numbers"),
+                          ({"fallen": None}, "list of object names"),
+                          ({"effector": None}, "effector must be two numbers"),
+                          ({"task": {**s["task"], "block": None}}, "no block to move"),
+                          ({"task": {**s["task"], "instruction": 42}}, "not one the env can observe"),
+                          ({"task": {**s["task"], "instruction": "x" * 600}}, "not one the env can observe")]:
+        with pytest.raises(ValueError, match=message):
+            env.reset(options={"state": {**s, **bad}})
+    one = LanguageTableEnv(task="separate" if s["task"]["family"] != "separate" else "block2block")
+    with pytest.raises(ValueError, match="but this env runs"):
+        one.reset(options={"state": s})
     env.reset(options={"state": s})  # the state itself restores
     block = s["task"]["block"]  # and so does one whose named block has fallen (an episode that failed)
     gone = {**s, "objects": [o for o in s["objects"] if o["name"] != block], "fallen": [block]}
