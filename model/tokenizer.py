@@ -163,8 +163,10 @@ class Tokenizer:
     @classmethod
     def from_json(cls, s: str) -> Tokenizer:
         d = json.loads(s)
-        if d.get("kind") != "langtable-word-tokenizer" or "pieces" not in d:
+        if not isinstance(d, dict) or d.get("kind") != "langtable-word-tokenizer" or "pieces" not in d:
             raise ValueError("not a langtable tokenizer JSON (missing kind/pieces)")
+        if not isinstance(d["pieces"], list) or not all(isinstance(p, str) for p in d["pieces"]):
+            raise ValueError("tokenizer pieces must be a list of strings")
         return cls(d["pieces"])
 
     def save(self, path: str | Path) -> None:
