@@ -52,6 +52,11 @@ def test_tokenizer_round_trips(tok):
         assert tok.decode(tok.encode(t)) == t
         assert UNK_ID not in tok.encode(t)
     assert tok.decode(tok.encode("3 4", bos=True, eos=True) + [PAD_ID, 7]) == "3 4"
+    assert Tokenizer.from_json(tok.to_json()).pieces == tok.pieces
+    for bad in ("[]", '{"kind": "langtable-word-tokenizer", "pieces": null}',
+                '{"kind": "langtable-word-tokenizer", "pieces": [1, 2]}'):
+        with pytest.raises(ValueError):  # an edited file: a ValueError, not a TypeError
+            Tokenizer.from_json(bad)
 
 
 def test_every_answer_integer_is_one_token(tok):
