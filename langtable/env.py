@@ -81,13 +81,18 @@ class EnvConfig:
             raise ValueError(f"unknown task {self.task!r}: expected 'all' or one of {tasks.FAMILIES}")
         if self.blocks not in objects.MODES:
             raise ValueError(f"unknown block mode {self.blocks!r}: expected one of {objects.MODES}")
+        if not (isinstance(self.obs_size, (tuple, list)) and all(isinstance(v, numbers.Integral)
+                                                                 and not isinstance(v, bool) for v in self.obs_size)):
+            raise ValueError(f"obs_size must be (H, W) integer pixels, got {self.obs_size!r}")
         size = tuple(int(v) for v in self.obs_size)
         if len(size) != 2 or not (16 <= size[0] <= render.MAX_SIZE[0] and 16 <= size[1] <= render.MAX_SIZE[1]):
             raise ValueError(f"obs_size must be (H, W) with 16 <= H <= {render.MAX_SIZE[0]} and "
                              f"16 <= W <= {render.MAX_SIZE[1]}, got {self.obs_size!r}")
         object.__setattr__(self, "obs_size", size)
-        if int(self.max_steps) < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps!r}")
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, numbers.Integral) or self.max_steps < 1:
+            raise ValueError(f"max_steps must be an integer >= 1, got {self.max_steps!r}")
+        if not isinstance(self.odd_objects, bool):  # "false" is truthy
+            raise ValueError(f"odd_objects must be True or False, got {self.odd_objects!r}")
         for name in ("instruction_split", "block_split"):
             if getattr(self, name) not in ("train", "test"):
                 raise ValueError(f"{name} must be 'train' or 'test', got {getattr(self, name)!r}")
@@ -171,8 +176,8 @@ class LanguageTableEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"unsupported render_mode {render_mode!r}: expected one of "
                              f"{self.metadata['render_modes']} or None")
-        self.config = EnvConfig(task, blocks, tuple(obs_size), int(max_steps), bool(odd_objects),
-                                instruction_split, block_split)
+        # as given: EnvConfig names a bad type (int() made 2.9 steps 2, bool() made "false" True)
+        self.config = EnvConfig(task, blocks, obs_size, max_steps, odd_objects, instruction_split, block_split)
         self.config.require_poseable()
         self.render_mode = render_mode
         # get_state's "config", built once (asdict is slow); get_state swaps its obs_size tuple for a list
@@ -197,6 +202,8 @@ class LanguageTableEnv(gym.Env):
     # ------------------------------------------------------------------ episode
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"reset options must be a dict such as {{'state': env.get_state()}}, got {options!r}")
         if options and (unknown := sorted(set(options) - {"state"})):
             raise ValueError(f"unknown reset option(s) {unknown}: the only option is 'state' (from get_state())")
         if options and options.get("state") is not None:

@@ -202,6 +202,9 @@ def test_bad_actions_raise_value_error_naming_the_problem(bad, match):
 @pytest.mark.parametrize("kwargs,match", [
     ({"task": "stack"}, "task"), ({"blocks": "block3"}, "block mode"), ({"obs_size": (200, 320)}, "obs_size"),
     ({"instruction_split": "val"}, "instruction_split"), ({"render_mode": "human"}, "render_mode"),
+    ({"obs_size": 96}, "obs_size must be \\(H, W\\) integer"), ({"obs_size": (96.9, 128.9)}, "integer pixels"),
+    ({"max_steps": 2.9}, "max_steps must be an integer"), ({"max_steps": "abc"}, "max_steps"),
+    ({"odd_objects": "false"}, "odd_objects must be True or False"),  # truthy: odd objects, unasked
 ])
 def test_bad_config_raises(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -228,6 +231,8 @@ def test_bad_state_raises():
         env.reset(options={"state": {**s, "step": -3}})
     with pytest.raises(ValueError, match="unknown reset option.*'stat'"):
         env.reset(options={"stat": s})  # a typo must not silently give a random scene
+    with pytest.raises(ValueError, match="reset options must be a dict"):
+        env.reset(options=["state"])
     on_table = [o["name"] for o in s["objects"]]
     absent = next(n for n in objects.ALL_OBJECTS if n not in on_table)
     for name in ("nosuch", absent):  # a task about an object the scene does not hold
