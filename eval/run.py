@@ -322,8 +322,10 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
         if len(set(members)) != len(members):
             raise ValueError(f"--ensemble: every member must be another checkpoint, got {args.policy} "
                              f"and {' '.join(args.ensemble)}")
-    elif args.pick != "argmax" or args.stick or args.ensemble or args.escape is not None:
-        raise ValueError(f"--pick, --stick, --escape and --ensemble apply to checkpoint policies, not {args.policy!r}")
+    elif (args.pick != "argmax" or args.stick or args.ensemble or args.escape is not None
+          or args.execute is not None or args.true_plan):
+        raise ValueError(f"--pick, --stick, --escape, --ensemble, --execute and --true-plan apply to checkpoint "
+                         f"policies, not {args.policy!r}")
     for name in ("stick", "escape"):
         value = getattr(args, name)
         if value is not None:
