@@ -400,6 +400,9 @@ def read_shard(root: str | Path, k: int, entry: dict | None = None, manifest: di
     if meta.get("schema") != SCHEMA_VERSION:
         raise ManifestError(f"shard {path} has schema version {meta.get('schema')}, this code reads "
                             f"version {SCHEMA_VERSION}; regenerate the dataset with this code")
+    if entry is not None and entry.get("stored") != len(meta.get("episodes_meta", ())):
+        raise CorruptShardError(f"shard {path} holds {len(meta.get('episodes_meta', ()))} episodes, its manifest "
+                                f"entry says {entry.get('stored')} (an edited manifest); {hint}")
     if manifest is not None:  # a shard of another dataset (or another slot) copied in
         want = {"fingerprint": manifest["fingerprint"], "shard": k,
                 "episodes": list(shard_range(manifest["args"], k)),

@@ -284,6 +284,8 @@ def test_a_foreign_or_flipped_shard_is_refused_before_anything_is_written(refere
     (tmp_path / "relisted" / store.MANIFEST).write_text(json.dumps(man))
     with pytest.raises(store.CorruptShardError, match="not this dataset's shard 1.*fingerprint"):
         store.read_shard(tmp_path / "relisted", 1, man["shards"]["1"], man)
+    with pytest.raises(store.CorruptShardError, match="its manifest entry says 999"):  # counts trusted before
+        store.read_shard(reference, 0, {**man["shards"]["0"], "stored": 999})
     for edit, message in [(lambda m: m["shards"].update({"-1": entry}), "shard key '-1'"),
                           (lambda m: m["shards"]["0"].update(stored="999"), "mistypes"),
                           (lambda m: m.update(fingerprint="deadbeef"), "fingerprint does not match"),
