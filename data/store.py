@@ -455,7 +455,8 @@ def check_schema(manifest: dict, path: str | Path) -> None:
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
             raise ManifestError(f"manifest {path}: args.{key} must be an integer >= {low}, got {v!r}")
     size = args.get("obs_size")
-    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+    if not (isinstance(size, list) and len(size) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
         raise ManifestError(f"manifest {path}: args.obs_size must be [height, width] pixels, got {size!r}")
     if manifest.get("fingerprint") != fingerprint(args):
         raise ManifestError(f"manifest {path}: its fingerprint does not match its args (an edited manifest)")

@@ -81,18 +81,20 @@ class EnvConfig:
             raise ValueError(f"unknown task {self.task!r}: expected 'all' or one of {tasks.FAMILIES}")
         if self.blocks not in objects.MODES:
             raise ValueError(f"unknown block mode {self.blocks!r}: expected one of {objects.MODES}")
-        if not (isinstance(self.obs_size, (tuple, list)) and all(isinstance(v, numbers.Integral)
-                                                                 and not isinstance(v, bool) for v in self.obs_size)):
+        shape = np.asarray(self.obs_size)  # a tuple, a list or an array of integers (not bools)
+        if shape.ndim != 1 or not np.issubdtype(shape.dtype, np.integer):
             raise ValueError(f"obs_size must be (H, W) integer pixels, got {self.obs_size!r}")
-        size = tuple(int(v) for v in self.obs_size)
+        size = tuple(int(v) for v in shape)
         if len(size) != 2 or not (16 <= size[0] <= render.MAX_SIZE[0] and 16 <= size[1] <= render.MAX_SIZE[1]):
             raise ValueError(f"obs_size must be (H, W) with 16 <= H <= {render.MAX_SIZE[0]} and "
                              f"16 <= W <= {render.MAX_SIZE[1]}, got {self.obs_size!r}")
         object.__setattr__(self, "obs_size", size)
         if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, numbers.Integral) or self.max_steps < 1:
             raise ValueError(f"max_steps must be an integer >= 1, got {self.max_steps!r}")
-        if not isinstance(self.odd_objects, bool):  # "false" is truthy
+        object.__setattr__(self, "max_steps", int(self.max_steps))  # numpy's int64 is not JSON
+        if not isinstance(self.odd_objects, (bool, np.bool_)):  # "false" is truthy
             raise ValueError(f"odd_objects must be True or False, got {self.odd_objects!r}")
+        object.__setattr__(self, "odd_objects", bool(self.odd_objects))
         for name in ("instruction_split", "block_split"):
             if getattr(self, name) not in ("train", "test"):
                 raise ValueError(f"{name} must be 'train' or 'test', got {getattr(self, name)!r}")
@@ -306,7 +308,7 @@ class LanguageTableEnv(gym.Env):
             raise ValueError(f"state is missing {missing}")
         objs = state["objects"]
         keys = ("x", "y", "angle", "vx", "vy", "w")
-        if not isinstance(objs, list) or not all(isinstance(o, dict) for o in objs):
+        if not isinstance(objs, (list, tuple)) or not all(isinstance(o, dict) for o in objs):
             raise ValueError("state objects must be a list of objects (dicts), as get_state() writes them")
         for o in objs:
             if not isinstance(o.get("name"), str) or o["name"] not in objects.ALL_OBJECTS:
@@ -315,13 +317,12 @@ class LanguageTableEnv(gym.Env):
                 raise ValueError(f"state object {o['name']!r} needs keys {keys}")
             if bad := [k for k in keys if isinstance(o[k], bool) or not isinstance(o[k], numbers.Real)]:
                 raise ValueError(f"state object {o['name']!r}: {bad} must be numbers, got {[o[k] for k in bad]}")
-        if not isinstance(state["fallen"], list) or not all(isinstance(n, str) for n in state["fallen"]):
+        if not isinstance(state["fallen"], (list, tuple)) or not all(isinstance(n, str) for n in state["fallen"]):
             raise ValueError(f"state fallen must be a list of object names, got {state['fallen']!r}")
         for k in ("effector", "effector_vel", "effector_target"):
-            v = state[k]
-            if not (isinstance(v, (list, tuple)) and len(v) == 2
-                    and all(isinstance(x, numbers.Real) and not isinstance(x, bool) for x in v)):
-                raise ValueError(f"state {k} must be two numbers (metres), got {v!r}")
+            v = np.asarray(state[k])  # a list, a tuple or an array of two numbers (not bools, not text)
+            if v.shape != (2,) or not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+                raise ValueError(f"state {k} must be two numbers (metres), got {state[k]!r}")
         nums = np.array([[float(o[k]) for k in keys] for o in objs], dtype=np.float64).reshape(-1, 6)
         vecs = [np.array(state[k], dtype=np.float64) for k in ("effector", "effector_vel", "effector_target")]
         if not np.all(np.isfinite(nums)) or any(v.shape != (2,) or not np.all(np.isfinite(v)) for v in vecs):

@@ -159,8 +159,15 @@ def load(path: str | Path, step: int | None = None):
     return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params), cfg, tok
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def _json_sha256(path: Path) -> str:
+    """sha256 of a JSON file's content in canonical form (sorted keys, no whitespace): what it
+    says, not how it is laid out, so that a checkout that rewrites line endings (git's autocrlf
+    on Windows) still loads, while any edit of a value is caught."""
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path.parent}: unreadable {path.name} ({e})") from e
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 # the files an export's manifest.json pins besides params.msgpack (exports made before session
@@ -185,7 +192,7 @@ def _read_export(path: Path, like):
         raise CheckpointError(f"checkpoint {blob_path}: sha256 mismatch (corrupt or truncated file)")
     for name in PINNED:  # an edited config could drop a layer, or history change what it sees
         want = manifest.get(f"{name.split('.')[0]}_sha256")
-        if want is not None and _sha256(path / name) != want:
+        if want is not None and _json_sha256(path / name) != want:
             raise CheckpointError(f"checkpoint {path}: {name} differs from the one exported with these "
                                   "parameters (sha256 in manifest.json): restore it, or export again")
     try:
@@ -221,7 +228,7 @@ def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str =
     tok.save(out / "tokenizer.json")
     write_json(out / "manifest.json", {"sha256": hashlib.sha256(blob).hexdigest(), "dtype": dtype,
                                        "bytes": len(blob),
-                                       **{f"{n.split('.')[0]}_sha256": _sha256(out / n) for n in PINNED}})
+                                       **{f"{n.split('.')[0]}_sha256": _json_sha256(out / n) for n in PINNED}})
     return out
 
 

@@ -381,7 +381,7 @@ def plot_curves(metrics_path: Path, out_png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    rows = [json.loads(r) for r in _metric_rows(metrics_path)]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     series: dict[tuple, list] = defaultdict(list)
     for r in rows:
@@ -554,11 +554,12 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         if meta.get("loader") is not None and hasattr(loader, "restore"):
             loader.restore(meta["loader"])
         print(f"resuming {out} from step {start}", file=sys.stderr)
-        if (out / "metrics.jsonl").exists():  # drop rows a killed run logged past its checkpoint
-            keep = [r for r in _metric_rows(out / "metrics.jsonl") if json.loads(r)["step"] <= start]
-            tmp = out / "metrics.jsonl.tmp"
-            tmp.write_text("".join(r + "\n" for r in keep))
-            tmp.replace(out / "metrics.jsonl")
+    if (out / "metrics.jsonl").exists():  # drop rows a killed run logged past its checkpoint (all of
+        # them when it died before its first), and a torn last one
+        keep = [r for r in _metric_rows(out / "metrics.jsonl") if json.loads(r)["step"] <= start]
+        tmp = out / "metrics.jsonl.tmp"
+        tmp.write_text("".join(r + "\n" for r in keep))
+        tmp.replace(out / "metrics.jsonl")
     metrics_path = out / "metrics.jsonl"
 
     def log(rows: list[dict]) -> None:
@@ -826,15 +827,17 @@ def main(argv: list[str] | None = None) -> int:
     data = [d.strip() for d in args.data.split(",")]
     if not all(data):
         ap.error(f"--data {args.data!r}: an empty dataset path (give DIR or DIR,DIR,...)")
-    prints = {}
+    seen = {}
     for d in data:  # before the run folder is made: a typo must not leave a half-made run
         try:
             m = store.load_manifest(d)
         except (FileNotFoundError, store.ManifestError) as e:
             ap.error(f"--data: {e}")
-        if m["fingerprint"] in prints:  # the same episodes twice would weigh them double, unsaid
-            ap.error(f"--data: {d} and {prints[m['fingerprint']]} are the same dataset (one fingerprint)")
-        prints[m["fingerprint"]] = d
+        # one folder twice would weigh its episodes double, unsaid (two folders with the same args
+        # may hold other shards, or another policy's relabelling: those are allowed)
+        if (where := Path(d).resolve()) in seen:
+            ap.error(f"--data: {d} and {seen[where]} are the same dataset folder")
+        seen[where] = d
         if not 0 <= args.shift <= max_shift(m["args"]["obs_size"]):
             ap.error(f"--shift {args.shift}: must be from 0 to {max_shift(m['args']['obs_size'])} pixels for "
                      f"{d}'s {m['args']['obs_size']} frames")

@@ -112,6 +112,10 @@ class VLAConfig:
         if self.img_layers < 0 or any(not isinstance(v, Integral) or v < 1 for v in (*self.image_size, *self.conv_channels)):
             raise ValueError(f"image_size and conv_channels must be positive integers and img_layers >= 0, "
                              f"got {self.image_size}, {self.conv_channels}, {self.img_layers}")
+        for name in (*positive, "vocab_size", "img_layers"):  # numpy integers are not JSON: store ints
+            object.__setattr__(self, name, int(getattr(self, name)))
+        for name in ("image_size", "conv_channels"):
+            object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         h, w = self.image_size
         if self.posemb not in ("learn", "sincos"):
             raise ValueError(f"posemb must be 'learn' or 'sincos', got {self.posemb!r}")

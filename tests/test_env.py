@@ -211,6 +211,19 @@ def test_bad_config_raises(kwargs, match):
         LanguageTableEnv(**kwargs)
 
 
+def test_numpy_settings_are_taken_and_stored_as_json_types():
+    """A sweep's numpy values are settings like any other, and the state stays JSON."""
+    import json
+    from dataclasses import asdict
+
+    env = LanguageTableEnv(max_steps=np.int64(50), odd_objects=np.bool_(False), obs_size=np.array([96, 128]))
+    env.reset(seed=0)
+    s = env.get_state()
+    json.dumps(s), json.dumps(asdict(env.config))
+    assert env.config.max_steps == 50 and env.config.obs_size == (96, 128) and env.config.odd_objects is False
+    env.reset(options={"state": {**s, "effector": np.asarray(s["effector"]), "fallen": tuple(s["fallen"])}})
+
+
 def test_bad_state_raises():
     env = LanguageTableEnv()
     with pytest.raises(RuntimeError, match="reset"):

@@ -239,8 +239,14 @@ def test_an_export_refuses_an_edited_config_or_tokenizer(tmp_path, tok):
         ckpt_lib.load(exp)  # flax would have dropped the second block silently
     (exp / "config.json").write_text(json.dumps(conf))
     assert ckpt_lib.load(exp)[1] == cfg
-    pieces = json.loads((exp / "tokenizer.json").read_text())
-    (exp / "tokenizer.json").write_text(json.dumps(pieces, indent=2))  # same tokens, other bytes
+    tok_json = json.loads((exp / "tokenizer.json").read_text())
+    # the same content laid out otherwise (a CRLF checkout, an indent) is the same file
+    (exp / "tokenizer.json").write_text(json.dumps(tok_json, indent=2).replace("\n", "\r\n"))
+    assert ckpt_lib.load(exp)[2].pieces == tok.pieces
+    p = tok_json["pieces"]
+    i, j = p.index("\u2581-9"), p.index("\u2581-8")
+    p[i], p[j] = p[j], p[i]  # "-9" would decode as "-8"
+    (exp / "tokenizer.json").write_text(json.dumps(tok_json))
     with pytest.raises(ckpt_lib.CheckpointError, match="tokenizer.json differs"):
         ckpt_lib.load(exp)
 
@@ -950,6 +956,9 @@ def test_train_cli_reports_a_dataset_without_validation_episodes_cleanly(tmp_pat
     with pytest.raises(SystemExit):  # the same episodes twice would weigh them double
         main(twice)
     assert "are the same dataset" in capsys.readouterr().err
+    shutil.copytree(tmp_path / "ds", tmp_path / "ds2")  # same args, another folder: another slice, say
+    assert main([*base, "--data", f"{tmp_path / 'ds'},{tmp_path / 'ds2'}", "--eval-batches", "0",
+                 "--out", str(tmp_path / "run2")]) == 0
     # the way round it names works, in the same folder
     assert main([*base, "--eval-batches", "0"]) == 0
 
