@@ -80,9 +80,8 @@ class GenConfig:
     relabel_escape: float = 0.0
 
     def __post_init__(self):
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            # numpy's SeedSequence refuses it later, after the manifest would have locked it in
-            raise ValueError(f"--seed must be an integer >= 0, got {self.seed!r}")
+        # numpy's SeedSequence refuses a negative one later, after the manifest would have locked it in
+        checks.integer("--seed", self.seed, 0)
         checks.nonneg("noise (--noise)", self.noise, "a finite std in metres >= 0")
         for family in self.tasks:  # a setting the env refuses fails here, before any file is written
             EnvConfig(**self.env_kwargs(family))

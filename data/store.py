@@ -54,6 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
+from langtable import checks
 from langtable.tasks import FAMILIES
 
 SCHEMA_VERSION = 2  # 2: meta as UTF-8 bytes (1 stored it as a UTF-32 numpy str)
@@ -451,9 +452,10 @@ def check_schema(manifest: dict, path: str | Path) -> None:
     if not isinstance(args, dict):
         raise ManifestError(f"manifest {path}: 'args' is missing or not an object")
     for key, low in (("episodes", 1), ("shard_size", 1), ("seed", 0), ("max_steps", 1)):
-        v = args.get(key)
-        if isinstance(v, bool) or not isinstance(v, int) or v < low:
-            raise ManifestError(f"manifest {path}: args.{key} must be an integer >= {low}, got {v!r}")
+        try:
+            checks.integer(f"manifest {path}: args.{key}", args.get(key), low)
+        except ValueError as e:
+            raise ManifestError(str(e)) from None
     size = args.get("obs_size")
     if not (isinstance(size, list) and len(size) == 2
             and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):

@@ -1,4 +1,5 @@
-"""The finite-and-non-negative argument check the entry points share, so each names its own flag one way."""
+"""The argument checks the entry points share (finite and non-negative; an integer with a floor),
+so each names its own flag or field one way."""
 
 from __future__ import annotations
 
@@ -15,3 +16,11 @@ def nonneg(name: str, value: float, what: str = "finite and >= 0") -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value >= 0):
         raise ValueError(f"{name} must be {what}, got {value!r}")
     return float(value)
+
+
+def integer(name: str, value, low: int) -> int:
+    """`value` as an int; ValueError "`name` must be an integer >= `low`, got `value`" for a bool
+    (True is an int in Python), a float, a string or a smaller integer. numpy integers pass."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)

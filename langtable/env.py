@@ -51,7 +51,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from langtable import board, codec, objects, physics, render, tasks
+from langtable import board, checks, codec, objects, physics, render, tasks
 
 STATE_VERSION = 1
 MAX_LAYOUTS = 200  # layouts tried before reset gives up on posing the task
@@ -89,9 +89,8 @@ class EnvConfig:
             raise ValueError(f"obs_size must be (H, W) with 16 <= H <= {render.MAX_SIZE[0]} and "
                              f"16 <= W <= {render.MAX_SIZE[1]}, got {self.obs_size!r}")
         object.__setattr__(self, "obs_size", size)
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, numbers.Integral) or self.max_steps < 1:
-            raise ValueError(f"max_steps must be an integer >= 1, got {self.max_steps!r}")
-        object.__setattr__(self, "max_steps", int(self.max_steps))  # numpy's int64 is not JSON
+        # stored as an int: numpy's int64 is not JSON
+        object.__setattr__(self, "max_steps", checks.integer("max_steps", self.max_steps, 1))
         if not isinstance(self.odd_objects, (bool, np.bool_)):  # "false" is truthy
             raise ValueError(f"odd_objects must be True or False, got {self.odd_objects!r}")
         object.__setattr__(self, "odd_objects", bool(self.odd_objects))
@@ -338,8 +337,7 @@ class LanguageTableEnv(gym.Env):
             if np.any(xy < lo - margin) or np.any(xy > hi + margin):
                 raise ValueError(f"state puts the {what} at {xy.tolist()} m, off the board "
                                  f"{lo.tolist()}..{hi.tolist()}" + (f" (+-{margin} m)" if margin else ""))
-        if isinstance(state["step"], bool) or not isinstance(state["step"], numbers.Integral) or state["step"] < 0:
-            raise ValueError(f"state step must be an integer >= 0, got {state['step']!r}")
+        checks.integer("state step", state["step"], 0)
         fallen = list(state["fallen"])
         if bad := [n for n in fallen if n not in objects.ALL_OBJECTS or n in names]:
             raise ValueError(f"state lists {bad} as fallen: a fallen object must be a known one that is "

@@ -40,6 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from langtable import checks
+
 
 @dataclass(frozen=True)
 class VLAConfig:
@@ -99,16 +101,13 @@ class VLAConfig:
     matmul_dtype: str = "float32"
 
     def __post_init__(self):
-        if isinstance(self.vocab_size, bool) or not isinstance(self.vocab_size, Integral) or self.vocab_size < 0:
-            raise ValueError(f"vocab_size must be an integer >= 0 (0: set from the tokenizer), got {self.vocab_size!r}")
+        checks.integer("vocab_size (0: set from the tokenizer)", self.vocab_size, 0)
         if len(self.image_size) != 2:
             raise ValueError(f"image_size must be (height, width) pixels, got {self.image_size}")
         positive = ("frames", "patch", "img_width", "img_heads", "token_merge", "width", "layers", "heads",
                     "mlp_ratio", "max_text_len", "chunk", "execute")
         for name in positive:  # 0 or less divides by zero, or builds a model with no blocks
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, Integral) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+            checks.integer(name, getattr(self, name), 1)
         if self.img_layers < 0 or any(not isinstance(v, Integral) or v < 1 for v in (*self.image_size, *self.conv_channels)):
             raise ValueError(f"image_size and conv_channels must be positive integers and img_layers >= 0, "
                              f"got {self.image_size}, {self.conv_channels}, {self.img_layers}")
