@@ -13,7 +13,8 @@ import os
 import sys
 from pathlib import Path
 
-from eval.metrics import check_episode, mean_spread, one_seed
+from eval.metrics import check_episode, mean_spread, one_seed, summarize
+from eval.rollout import SPLITS
 
 
 def load_results(path: str | Path) -> dict:
@@ -35,7 +36,33 @@ def load_results(path: str | Path) -> dict:
             raise ValueError(f"{p}: field {key!r} is missing or not a {kind.__name__} (an edited or partial results file)")
     for i, e in enumerate(res["episodes"]):
         check_episode(e, f"{p}: episodes[{i}]")
-    return res
+    # the bars are drawn from the episodes, not from the stored figures: a summary that
+    # disagrees with the episodes it summarises is an edited file, not a result
+    seeds = sorted({e["seed"] for e in res["episodes"]})
+    fresh = summarize(res["episodes"], res["families"], seeds)
+    stored = {**res["summary"], "overall": res["overall"]}
+    for name, v in {**fresh["families"], "overall": fresh["overall"]}.items():
+        s = stored.get(name)
+        counts = (s.get("successes"), s.get("episodes")) if isinstance(s, dict) else None
+        if counts != (v["successes"], v["episodes"]):
+            raise ValueError(f"{p}: the stored summary of {name!r} ({counts}) does not match its episodes "
+                             f"({v['successes']} successes of {v['episodes']}): an edited results file")
+    return {**res, "summary": fresh["families"], "overall": fresh["overall"]}
+
+
+def env_mismatch(results: list[dict]) -> list[str]:
+    """The env settings, other than the family and those a split sets, on which results
+    differ ("max_steps 200 vs 100", ...): bars side by side should be the same benchmark."""
+    def env(res):
+        own = set(SPLITS.get(res["split"], {})) | {"task"}
+        return {k: v for k, v in res["env"].items() if k not in own}
+
+    first, out = env(results[0]), []
+    for res in results[1:]:
+        other = env(res)
+        out += [f"{k} {first.get(k)!r} vs {other.get(k)!r}" for k in sorted(first.keys() | other.keys())
+                if first.get(k) != other.get(k)]
+    return list(dict.fromkeys(out))
 
 
 def default_label(res: dict) -> str:
@@ -102,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="PNG to write (default: success.png in the current directory)")
     p.add_argument("--labels", default=None, help="comma-separated bar labels, one per DIR")
     p.add_argument("--title", default="Language-Table success per family")
+    p.add_argument("--mixed-env", action="store_true",
+                   help="plot results whose env settings (block mode, max_steps, image size) differ; "
+                        "refused by default (the split's own settings may always differ)")
     args = p.parse_args(argv)
     if args.out.suffix.lower() != ".png" or args.out.is_dir():
         p.error(f"--out {args.out}: give the .png file to write")
@@ -111,6 +141,10 @@ def main(argv: list[str] | None = None) -> int:
         results = [load_results(d) for d in args.dirs]
     except ValueError as e:
         p.error(str(e))
+    mismatch = env_mismatch(results)
+    if mismatch and not args.mixed_env:
+        p.error("the results ran different env settings, so their bars are not the same benchmark: "
+                + ", ".join(mismatch) + " (--mixed-env plots them anyway)")
     labels = [s.strip() for s in args.labels.split(",")] if args.labels else [default_label(r) for r in results]
     if len(labels) != len(results):
         p.error(f"--labels gives {len(labels)} labels for {len(results)} results")

@@ -260,6 +260,32 @@ def test_plot_groups_several_results(tmp_path, capsys):
     assert "is a folder" in capsys.readouterr().err
 
 
+def test_plot_draws_from_the_episodes_and_refuses_other_benchmarks(tmp_path, capsys):
+    from eval import plot
+
+    a, res = _eval(tmp_path, name="a")
+    png = str(tmp_path / "p.png")
+    edited = dict(res, overall={**res["overall"], "successes": res["overall"]["successes"] + 1})
+    (tmp_path / "edited.json").write_text(json.dumps(edited))
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path / "edited.json"), "--out", png])
+    assert "does not match its episodes" in capsys.readouterr().err
+    # figures the counts agree with but the episodes do not: the table shows the episodes' rates
+    faked = dict(res, overall={**res["overall"], "mean": 0.123456})
+    (tmp_path / "faked.json").write_text(json.dumps(faked))
+    assert plot.load_results(tmp_path / "faked.json")["overall"]["mean"] == res["overall"]["mean"]
+    shorter, _ = _eval(tmp_path, name="short", policy="random")
+    run_json = json.loads((shorter / "results.json").read_text())
+    run_json["env"]["max_steps"] = 10  # as if run with --max-steps 10
+    (tmp_path / "short.json").write_text(json.dumps(run_json))
+    with pytest.raises(SystemExit):
+        plot.main([str(a), str(tmp_path / "short.json"), "--out", png])
+    assert "max_steps 20 vs 10" in capsys.readouterr().err
+    assert plot.main([str(a), str(tmp_path / "short.json"), "--out", png, "--mixed-env"]) == 0
+    other_split, _ = _eval(tmp_path, "--split", "unseen_instructions", name="u")
+    assert plot.main([str(a), str(other_split), "--out", png]) == 0  # a split's own settings may differ
+
+
 @pytest.mark.slow  # 10-20 s: JAX compiles the decoder
 def test_checkpoint_policy_end_to_end(tmp_path):
     """A tiny randomly initialised exported model through `langtable eval --policy PATH`."""
