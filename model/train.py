@@ -538,10 +538,20 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                             else init_params(cfg, tcfg.seed), rep)
     opt_state = jax.device_put(jax.jit(opt.init)(params), rep)  # eager init compiles per leaf
     avg = jax.device_put(jax.tree_util.tree_map(jnp.copy, params), rep) if tcfg.ema else None
-    ck = ckpt_lib.Checkpointer(out, keep_period=tcfg.keep_every or None)
     loader = make_loader("train", tcfg.seed)
     if getattr(loader, "shift", 0) != tcfg.shift:  # a run must not claim an augmentation it does not do
         raise ValueError(f"shift={tcfg.shift}, but the train loader shifts by {getattr(loader, 'shift', 0)}")
+    # The held-out batches are drawn once (a fixed seed), so every evaluation scores the same
+    # examples and a missing validation split fails now rather than mid-run.
+    val_batches = []
+    if tcfg.eval_batches:
+        try:
+            val_batches = [b for _, b in zip(range(tcfg.eval_batches), make_loader("val", 12345),
+                                             strict=False)]
+        except EmptySplitError as e:
+            raise EmptySplitError(f"{e}, or train without held-out evaluation (--eval-batches 0)") from None
+    # the checkpoint folder only once the data has loaded: a run that fails on it leaves none
+    ck = ckpt_lib.Checkpointer(out, keep_period=tcfg.keep_every or None)
     start = ck.latest_step() or 0
     if start:
         if tcfg.ema:  # "params" holds the average, "opt" the optimizer and the raw parameters
@@ -567,15 +577,6 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             for r in rows:
                 f.write(json.dumps(r) + "\n")
 
-    # The held-out batches are drawn once (a fixed seed), so every evaluation scores the same
-    # examples and a missing validation split fails now rather than mid-run.
-    val_batches = []
-    if tcfg.eval_batches:
-        try:
-            val_batches = [b for _, b in zip(range(tcfg.eval_batches), make_loader("val", 12345),
-                                             strict=False)]
-        except EmptySplitError as e:
-            raise EmptySplitError(f"{e}, or train without held-out evaluation (--eval-batches 0)") from None
     if not conf_path.exists():  # a new run whose data loaded: tokenizer first, config.json marks it
         tok.save(out / "tokenizer.json")
         ckpt_lib.write_json(conf_path, conf)

@@ -952,6 +952,7 @@ def test_train_cli_reports_a_dataset_without_validation_episodes_cleanly(tmp_pat
     assert "Traceback" not in err
     # nothing that a later run would take for this one's provenance
     assert not (tmp_path / "run" / "config.json").exists()
+    assert not (tmp_path / "run" / "ckpt").exists()  # nor an empty checkpoint folder
     twice = [*base, "--data", f"{tmp_path / 'ds'},{tmp_path / 'ds'}/"]
     with pytest.raises(SystemExit):  # the same episodes twice would weigh them double
         main(twice)
