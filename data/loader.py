@@ -10,8 +10,9 @@
 Every prompt and answer comes from data/prompts.py (its table documents them); per task:
 - action: frames (t-1, t) (t = 0 repeats frame 0; (t, t) with history=False); target codec.format_bins of the step-t label,
   or with chunk = k the labels of steps t..t+k-1, padded past the episode end with "0 0".
-  Only from episodes the oracle solved, or from any relabelled episode (its labels are oracle
-  actions whatever the executing policy did). With plan ("relative" or "absolute") the target
+  Only from episodes the oracle solved, or from any episode that stored what it executed: a
+  relabelled rollout, or a noisy oracle's (`--noise`; its labels are the oracle's actions at
+  the states visited, whatever was executed). With plan ("relative" or "absolute") the target
   starts with prompts.plan_answer at frame t: where the named block and the goal are.
   With cells, the prompt carries the arm's cell and the named objects' cells at frame t
   (prompts.named_objects), each made wrong as the `locate` answers are: with probability

@@ -72,7 +72,9 @@ class RandomPolicy:
         return {"kind": "random", "seed": self.seed}
 
     def reset(self, n: int, seeds: list[int] | None = None) -> None:
-        self._rngs = [np.random.default_rng(self.seed) for _ in range(n)]
+        # without seeds, slot i has a stream of its own (offset past eval's 32-bit episode seeds,
+        # as VLAPolicy's escape does), not n copies of one
+        self._rngs = [np.random.default_rng([self.seed, 2**32 + i]) for i in range(n)]
         if seeds is not None:
             self.reset_slots(list(range(n)), seeds)
 

@@ -44,7 +44,7 @@ def encode_prompts(tok: Tokenizer, texts: list[str], length: int | None = None):
     """
     ids = [tok.encode(t) for t in texts]
     longest = max(len(i) for i in ids)
-    p = longest if length is None else max(length, 8 * -(-longest // 8))  # longer: next multiple of 8
+    p = longest if length is None else length if longest <= length else 8 * -(-longest // 8)
     out = np.full((len(ids), p), PAD_ID, np.int32)
     for r, i in enumerate(ids):
         out[r, : len(i)] = i

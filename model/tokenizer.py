@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from data import prompts
-from langtable import codec, objects
+from langtable import codec, objects, tasks
 
 PAD, BOS, EOS, UNK = "<pad>", "<bos>", "<eos>", "<unk>"
 SPECIALS = (PAD, BOS, EOS, UNK)
@@ -32,15 +32,6 @@ SPACE = "▁"
 PUNCT = "?:.,!;"
 # Printable ASCII except space and the characters that are whitespace: the fallback alphabet.
 CHARS = tuple(c for c in string.printable if c not in string.whitespace)
-
-# Fallback words, used only while langtable.tasks cannot be imported; with it, the
-# vocabulary is exactly the words of the training-split instructions.
-BASE_WORDS = (
-    "push move slide put nudge bring place get take separate the a an to of from and "
-    "block blocks towards toward into onto near next by at in on side corner edge center centre "
-    "middle left right top bottom upper lower far close closer away each other apart between "
-    "board table it them is are two its"
-).split()
 
 
 def _words_of(text: str) -> list[str]:
@@ -71,10 +62,6 @@ def default_corpus() -> list[str]:
         prompts.NO,
     ]
     texts += [s.phrase + " block" for s in objects.BLOCKS.values()]
-    try:
-        from langtable import tasks
-    except ImportError:
-        return texts + [" ".join(BASE_WORDS)]
     for family in tasks.FAMILIES:
         for mode in ("block1", "block8"):
             texts += sorted(tasks.enumerate_instructions(family, mode, "train"))

@@ -635,7 +635,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                 dt = time.perf_counter() - t0
                 rows = [{"step": step, "split": "train", "task": t, "loss": s[0] / s[3],
                          "token_acc": s[1] / max(s[2], 1), "examples_per_s": seen / dt,
-                         "lr": float(schedule(step))}
+                         "lr": float(lr)}  # the rate the row's last step applied
                         for t, s in sorted(sums.items())]
                 log(rows)
                 bar.set_postfix(loss=f"{loss:.3f}", ex_s=f"{seen / dt:.0f}")

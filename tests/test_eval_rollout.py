@@ -128,6 +128,11 @@ def test_random_policy_per_episode_seeding():
     a, b = p(obs2, None), q(obs1, None)
     assert np.array_equal(a[1], b[0])
     assert np.all(np.abs(a) <= 0.05) and np.allclose(a / 0.005, np.round(a / 0.005))
+    p.reset(4)  # no seeds: each slot still draws its own stream, reproducibly
+    unseeded = np.stack([p({"instruction": ["x"] * 4}, None) for _ in range(6)], axis=1)  # (4, 6, 2)
+    assert len({u.tobytes() for u in unseeded}) == 4
+    q.reset(4)
+    assert np.array_equal(np.stack([q({"instruction": ["x"] * 4}, None) for _ in range(6)], axis=1), unseeded)
 
 
 def test_policy_bad_action_shape_is_an_error(fake_env):

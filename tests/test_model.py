@@ -129,6 +129,15 @@ def test_attend_is_masked_softmax_attention_and_its_gradient():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_encode_prompts_pads_to_the_length_asked_unless_a_prompt_is_longer(tok):
+    texts = ["Q: where is the arm? A:", "Q: did the robot push the red moon? A:"]
+    longest = max(len(tok.encode(t)) for t in texts)
+    assert encode_prompts(tok, texts)[0].shape == (2, longest)
+    assert encode_prompts(tok, texts, longest + 3)[0].shape == (2, longest + 3)  # not rounded up to 8
+    ids, lens, _ = encode_prompts(tok, texts, longest - 1)  # too short: the next multiple of 8
+    assert ids.shape == (2, 8 * -(-longest // 8)) and list(lens) == [len(tok.encode(t)) for t in texts]
+
+
 def test_encode_examples_layout(tok):
     cfg = preset("tiny", vocab_size=len(tok))
     ex = encode_examples(tok, cfg, ["Q: where is the arm? A:", "Q: did the robot x? A:"],

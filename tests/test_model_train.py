@@ -121,6 +121,9 @@ def test_drawing_the_curves_is_left_out_of_the_rate_and_throttled(tmp_path, tok,
     train(preset("tiny"), tcfg, tmp_path, _factory(), tok=tok, progress=False)
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     rates = {r["step"]: r["examples_per_s"] for r in rows if r["split"] == "train"}
+    # a row at step n logs the rate its last step (index n - 1) applied, not the next one's
+    schedule = train_mod.lr_schedule(tcfg)
+    assert {r["step"]: r["lr"] for r in rows} == {n: pytest.approx(float(schedule(n - 1))) for n in range(1, 7)}
     assert drawn == [1, 1]  # step 1 (the first log) and the last; PLOT_EVERY_S is 30 s
     # a draw would hold a one-step interval of 8 examples to below 8 / 0.3 = 27 examples/s
     assert rates[2] > 8 / 0.3
