@@ -45,8 +45,8 @@ import hashlib
 import io
 import json
 import os
+import secrets
 import shlex
-import tempfile
 import zipfile
 import zlib
 from dataclasses import dataclass, field
@@ -145,23 +145,20 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _read_umask() -> int:
-    """The process umask (reading it means setting it, so it is read once, at import)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-UMASK = _read_umask()
-
-
 def atomic_write(path: Path, data: bytes) -> None:
-    """Write bytes to a temporary name in the same directory, fsync, rename, fsync the directory."""
+    """Write bytes to a temporary name in the same directory, fsync, rename, fsync the directory.
+    The file's mode is 0666 less the umask, as open() gives (mkstemp's 0600 would hide a
+    dataset from the group)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
+    while True:  # the writer's pid in the name tells remove_stale_temps whether it is alive
+        tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            break
+        except FileExistsError:
+            continue
     try:
         with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), 0o666 & ~UMASK)  # mkstemp's 0600 would hide a dataset from the group
             f.write(data)
             f.flush()
             os.fsync(f.fileno())

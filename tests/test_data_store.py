@@ -178,9 +178,14 @@ def test_written_files_follow_the_umask_not_mkstemps_0600(tmp_path):
     import stat
 
     path = tmp_path / "f.json"
-    store.atomic_write(path, b"{}")
-    mask = store.UMASK
-    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+    for mask in (0o022, 0o077):
+        old = os.umask(mask)
+        try:
+            store.atomic_write(path, b"{}")  # the umask at the write, not one read at import
+        finally:
+            os.umask(old)
+        assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+    assert [p.name for p in tmp_path.iterdir()] == ["f.json"]  # no temp left
 
 
 def test_a_zombie_writers_temp_is_stale(tmp_path):
