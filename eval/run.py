@@ -32,6 +32,7 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from data.store import atomic_write
 from eval import failures, metrics
 from eval.policies import (
     SPECS,
@@ -77,9 +78,7 @@ def code_version() -> dict:
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
-    os.replace(tmp, path)
+    atomic_write(path, (json.dumps(obj, indent=1, sort_keys=False) + "\n").encode())
 
 
 def read_episodes(path: Path) -> list[dict]:

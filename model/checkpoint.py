@@ -25,6 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import serialization, traverse_util
 
+from data.store import atomic_write
 from langtable import checks
 from langtable.cli import out_dir
 from model.tokenizer import Tokenizer
@@ -45,9 +46,7 @@ class CheckpointError(RuntimeError):
 
 
 def write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
+    atomic_write(Path(path), json.dumps(obj, indent=1).encode())
 
 
 class Checkpointer:
@@ -221,9 +220,7 @@ def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str =
     out.mkdir(parents=True, exist_ok=True)
     host = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), params)
     blob = serialization.msgpack_serialize(serialization.to_state_dict(host))
-    tmp = out / "params.msgpack.tmp"
-    tmp.write_bytes(blob)
-    tmp.replace(out / "params.msgpack")
+    atomic_write(out / "params.msgpack", blob)
     write_json(out / "config.json", {"model": cfg.to_dict(), **(extra or {})})
     tok.save(out / "tokenizer.json")
     write_json(out / "manifest.json", {"sha256": hashlib.sha256(blob).hexdigest(), "dtype": dtype,

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from data import prompts
+from data.store import atomic_write
 from langtable import codec, objects, tasks
 
 PAD, BOS, EOS, UNK = "<pad>", "<bos>", "<eos>", "<unk>"
@@ -157,10 +158,7 @@ class Tokenizer:
         return cls(d["pieces"])
 
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(self.to_json())
-        tmp.replace(path)
+        atomic_write(Path(path), self.to_json().encode())
 
     @classmethod
     def load(cls, path: str | Path) -> Tokenizer:

@@ -70,6 +70,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from data import prompts
 from data.loader import EmptySplitError, check_weights
+from data.store import atomic_write
 from langtable import codec
 from langtable.cli import out_dir
 from langtable.progress import progress_bar
@@ -567,9 +568,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     if (out / "metrics.jsonl").exists():  # drop rows a killed run logged past its checkpoint (all of
         # them when it died before its first), and a torn last one
         keep = [r for r in _metric_rows(out / "metrics.jsonl") if json.loads(r)["step"] <= start]
-        tmp = out / "metrics.jsonl.tmp"
-        tmp.write_text("".join(r + "\n" for r in keep))
-        tmp.replace(out / "metrics.jsonl")
+        atomic_write(out / "metrics.jsonl", "".join(r + "\n" for r in keep).encode())
     metrics_path = out / "metrics.jsonl"
 
     def log(rows: list[dict]) -> None:

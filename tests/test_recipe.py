@@ -212,7 +212,7 @@ def test_a_rerun_with_other_flags_is_refused_and_a_killed_grow_is_cleared(tmp_pa
     monkeypatch.setattr(recipe, "execute", lambda steps, logs, parallel=1: ran.extend(s.name for s in steps))
     out = tmp_path / "r"
     (out / "exp/init").mkdir(parents=True)
-    (out / "exp/init/params.msgpack.tmp").write_text("half")  # a grow step killed mid-export
+    (out / "exp/init/.params.msgpack.99999.abcd.tmp").write_text("half")  # a grow step killed mid-export
     cfg = recipe.RecipeConfig(out=str(out), widen=2, runs=((1, 10),))
     recipe.run(cfg)
     assert not (out / "exp/init").exists() and "grow" in ran
