@@ -48,14 +48,13 @@ import numpy as np
 
 import langtable
 from data import store
-from langtable import checks, codec, provenance, tasks
+from langtable import checks, codec, provenance, render, tasks
 from langtable.cli import out_dir
-from langtable.env import EnvConfig, positions
+from langtable.env import MAX_STEPS, EnvConfig, positions
 from langtable.oracle import Oracle
 from langtable.progress import progress_bar
 
 DEFAULT_SHARD_SIZE = 100
-MAX_STEPS = 200
 RELABEL_SLOTS = 16  # relabel episodes stepped at once (one policy batch)
 
 
@@ -69,7 +68,7 @@ class GenConfig:
     seed: int = 0
     keep_failed: bool = False
     noise: float = 0.0  # oracle action noise std, metres
-    obs_size: tuple[int, int] = (96, 128)  # (H, W) pixels
+    obs_size: tuple[int, int] = render.DEFAULT_SIZE  # (H, W) pixels
     max_steps: int = MAX_STEPS
     relabel_with: str | None = None
     shard_size: int = DEFAULT_SHARD_SIZE

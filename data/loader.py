@@ -272,9 +272,11 @@ def draw_plan(pool: Pool, weights: np.ndarray, n: int, rng: np.random.Generator,
     pos_frames = np.flatnonzero(pool.success & later)
     neg_frames = np.flatnonzero(~pool.success & later)
     located = np.flatnonzero(~np.isnan(pool.obj_xy[:, :, 0]).all(axis=1))  # frames with an object
-    available = np.array([steps.size > 0, solved.size > 0, pool.num_frames > 0, multi.size > 0,
-                          pos_frames.size + neg_frames.size > 0, located.size > 0, located.size > 0,
-                          steps.size > 0, steps.size > 0])
+    has = {"action": steps.size > 0, "instruction": solved.size > 0, "position": pool.num_frames > 0,
+           "timesteps": multi.size > 0, "success": pos_frames.size + neg_frames.size > 0,
+           "locate": located.size > 0, "relative": located.size > 0, "goal": steps.size > 0,
+           "counterfactual": steps.size > 0}
+    available = np.array([has[t] for t in prompts.TASKS])  # by name: a new task must say here
     w = np.where(available, weights, 0.0)
     if n == 0 or w.sum() == 0:
         z = np.zeros(0, np.int64)

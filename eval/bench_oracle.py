@@ -20,6 +20,7 @@ import numpy as np
 from eval.metrics import wilson
 from eval.run import families_from
 from langtable import codec, provenance
+from langtable.env import MAX_STEPS
 
 
 def run_episodes(family: str, blocks: str, seeds: list[int], max_steps: int) -> list[tuple[bool, int]]:
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=200, help="episodes per family")
     ap.add_argument("--blocks", default="block8")
     ap.add_argument("--tasks", default="all", help="comma-separated families or 'all'")
-    ap.add_argument("--max-steps", type=int, default=200)
+    ap.add_argument("--max-steps", type=int, default=MAX_STEPS)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     try:

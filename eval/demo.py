@@ -17,6 +17,7 @@ from pathlib import Path
 
 from eval import run
 from langtable.cli import out_path
+from langtable.env import MAX_STEPS
 from model.policy import DEFAULT_CHECKPOINT
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=5, help="episodes per task family (default %(default)s: 25 in all, a small sample; the benchmark is langtable eval)")
     p.add_argument("--policy", default=None, help="checkpoint path, 'oracle' or 'random' (default: the shipped checkpoint)")
     p.add_argument("--split", default="seen", help=f"one of {tuple(run.SPLITS)}")
-    p.add_argument("--max-steps", type=int, default=200, help="steps before an episode is cut off (default %(default)s)")
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="steps before an episode is cut off (default %(default)s)")
     p.add_argument("--num-envs", type=int, default=10, help="envs stepped as one policy batch (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)

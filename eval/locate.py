@@ -31,6 +31,7 @@ from eval.offline import decode_batched
 from eval.rollout import SPLITS, env_seed, make_env, split_config
 from langtable.env import positions
 from langtable.objects import ALL_OBJECTS
+from langtable.render import DEFAULT_SIZE
 from langtable.tasks import parse_families
 
 ROLES = ("named", "target", "other")
@@ -45,7 +46,7 @@ def cell_error(answer: str, truth: tuple[int, int]) -> int | None:
 
 
 def locate_scores(decoder, families: tuple[str, ...], episodes: int, split: str = "seen",
-                  blocks: str = "block8", obs_size: tuple[int, int] = (96, 128)) -> dict[str, dict[str, dict]]:
+                  blocks: str = "block8", obs_size: tuple[int, int] = DEFAULT_SIZE) -> dict[str, dict[str, dict]]:
     """{family: {role: {"n", "median_cells", "located" (fraction within NEAR_CELLS),
     "unparsed"}}} over `episodes` reset scenes per family, rendered at obs_size (H, W) pixels
     (the policy's image size); decoder(frames, texts, forced) -> answers, as

@@ -53,6 +53,7 @@ from eval.rollout import (
 )
 from langtable import checks, provenance
 from langtable.cli import out_path
+from langtable.env import MAX_STEPS
 from langtable.progress import no_process_lock, progress_bar
 
 SCHEMA = "langtable.eval/1"
@@ -251,7 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--first-seed", type=int, default=0, metavar="S",
                    help="run seed repeats S .. S + seeds - 1 (held-out scenes: e.g. --first-seed 30 --seeds 15)")
     p.add_argument("--split", default="seen", help=f"one of {tuple(SPLITS)}")
-    p.add_argument("--max-steps", type=int, default=200, help="step limit per episode")
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="step limit per episode")
     p.add_argument("--out", required=True, type=out_path, help="output directory")
     p.add_argument("--video", type=int, default=0, metavar="K", help="film K episodes (+ grid video and GIF)")
     p.add_argument("--resume", action="store_true", help="keep the finished episodes in --out and run the rest")

@@ -54,6 +54,7 @@ from gymnasium import spaces
 from langtable import board, checks, codec, objects, physics, render, tasks
 
 STATE_VERSION = 1
+MAX_STEPS = 200  # the step limit of an episode, as in Language-Table
 MAX_LAYOUTS = 200  # layouts tried before reset gives up on posing the task
 MAX_PLACEMENT_TRIES = 200  # draws per object before the whole layout is redrawn
 ODD_NAMED_PROB = 0.8  # odd_objects=True: chance that the named object must be an odd object
@@ -71,7 +72,7 @@ class EnvConfig:
     task: str = "all"  # one of tasks.FAMILIES or "all" (a family drawn uniformly per episode)
     blocks: str = "block8"  # one of objects.MODES
     obs_size: tuple[int, int] = render.DEFAULT_SIZE  # (H, W) pixels
-    max_steps: int = 200
+    max_steps: int = MAX_STEPS
     odd_objects: bool = False
     instruction_split: str = "train"  # "train" or "test" phrasings
     block_split: str = "train"  # nchoosek: "train" or held-out "test" block subsets
@@ -171,7 +172,7 @@ class LanguageTableEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, task: str = "all", blocks: str = "block8",
-                 obs_size: tuple[int, int] = render.DEFAULT_SIZE, max_steps: int = 200,
+                 obs_size: tuple[int, int] = render.DEFAULT_SIZE, max_steps: int = MAX_STEPS,
                  odd_objects: bool = False, instruction_split: str = "train",
                  block_split: str = "train", render_mode: str | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:

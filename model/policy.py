@@ -275,7 +275,7 @@ def load_policy(path: str | Path, step: int | None = None, execute: int | None =
     (ValueError for a bad option).
     execute: actions of each decoded chunk to run before asking again (default: the
     checkpoint's; at most its chunk). true_plan: force the scene's true plan (a diagnostic).
-    pick: "argmax" or "median", how each action integer is decoded (model.decode). stick: the
+    pick: "argmax", "median" or "joint", how each action integer is decoded (model.decode). stick: the
     hysteresis bias, nats per bin away from the env's previous action (VLAPolicy). ensemble:
     more runs or exports (same config and tokenizer, each at its latest step; not with step):
     each action is decoded from the mean of all the members' distributions. escape: the

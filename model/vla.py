@@ -41,14 +41,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from langtable import checks
+from langtable.render import DEFAULT_SIZE
 
 
 @dataclass(frozen=True)
 class VLAConfig:
     """Network and prompt/target options. Image size in pixels (H, W)."""
 
-    vocab_size: int = 0  # set from the tokenizer (model.train.build)
-    image_size: tuple[int, int] = (96, 128)
+    vocab_size: int = 0  # the tokenizer's size (train and checkpoint.load set it)
+    image_size: tuple[int, int] = DEFAULT_SIZE  # the env's observation
     frames: int = 2
     posemb: str = "learn"  # image token positions: "learn" (a learned table) or "sincos" (fixed 2-D)
     fuse_frames: bool = False  # stack the frames' channels before the stem: one token set, not F
