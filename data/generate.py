@@ -50,9 +50,10 @@ import langtable
 from data import store
 from langtable import checks, codec, provenance, render, tasks
 from langtable.cli import out_dir
-from langtable.env import MAX_STEPS, EnvConfig, positions
+from langtable.env import MAX_STEPS, EnvConfig
 from langtable.oracle import Oracle
 from langtable.progress import progress_bar
+from langtable.tasks import positions
 
 DEFAULT_SHARD_SIZE = 100
 RELABEL_SLOTS = 16  # relabel episodes stepped at once (one policy batch)

@@ -410,7 +410,7 @@ def episode_approach_angles(results: dict) -> list[float | None]:
     scenes rebuilt by env_seed; ValueError when a record lacks a field or a rebuilt scene is
     not the one evaluated."""
     from eval.rollout import make_env, split_config, state_sha  # eval.rollout imports this module
-    from langtable.env import positions
+    from langtable.tasks import positions
 
     try:
         env_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in results["env"].items() if k != "task"}

@@ -29,10 +29,9 @@ import numpy as np
 from data import prompts
 from eval.offline import decode_batched
 from eval.rollout import SPLITS, env_seed, make_env, split_config
-from langtable.env import positions
 from langtable.objects import ALL_OBJECTS
 from langtable.render import DEFAULT_SIZE
-from langtable.tasks import parse_families
+from langtable.tasks import parse_families, positions
 
 ROLES = ("named", "target", "other")
 NEAR_CELLS = 4  # "located": within 4 cells (about 4 cm) in L1

@@ -52,6 +52,7 @@ import numpy as np
 from gymnasium import spaces
 
 from langtable import board, checks, codec, objects, physics, render, tasks
+from langtable.tasks import positions  # noqa: F401  (langtable.env.positions, the documented name)
 
 STATE_VERSION = 1
 MAX_STEPS = 200  # the step limit of an episode, as in Language-Table
@@ -114,11 +115,6 @@ class EnvConfig:
             raise ValueError(f"blocks='block1' puts one block on the table, but task={self.task!r} "
                              f"includes families that need two objects ({', '.join(sorted(two))}): "
                              f"use task {' or '.join(map(repr, one))} with block1, or another block mode")
-
-
-def positions(state: dict) -> dict[str, np.ndarray]:
-    """On-table object centres of a scene state: {name: float64 (2,) metres}."""
-    return {o["name"]: np.array([o["x"], o["y"]], dtype=np.float64) for o in state["objects"]}
 
 
 def sample_layout(names: tuple[str, ...], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

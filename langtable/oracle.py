@@ -29,9 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from langtable import board, codec
-from langtable.env import positions
 from langtable.objects import ALL_OBJECTS
-from langtable.tasks import Task, goal_point, is_success
+from langtable.tasks import Task, goal_point, is_success, positions
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,11 @@ TWO_OBJECT_FAMILIES = ("block2block", "block2blockrelativelocation", "separate")
 
 
 
+def positions(state: dict) -> dict[str, np.ndarray]:
+    """On-table object centres of a scene state (env.get_state()): {name: float64 (2,) metres}."""
+    return {o["name"]: np.array([o["x"], o["y"]], dtype=np.float64) for o in state["objects"]}
+
+
 def parse_families(text: str) -> tuple[str, ...]:
     """A --tasks argument, "all" or a comma list of family names -> families (in the order
     given, repeats dropped); ValueError naming any unknown one."""

@@ -27,9 +27,8 @@ import numpy as np
 
 from data import prompts
 from langtable import checks, codec
-from langtable.env import positions
 from langtable.objects import ALL_OBJECTS
-from langtable.tasks import Task
+from langtable.tasks import Task, positions
 from model import checkpoint as ckpt_lib
 from model.decode import Decoder
 from model.tokenizer import Tokenizer

@@ -42,8 +42,7 @@ from data import prompts, store
 from data.loader import Scene, is_val
 from langtable import board, codec
 from langtable.cli import out_dir
-from langtable.env import positions
-from langtable.tasks import Task, goal_point
+from langtable.tasks import Task, goal_point, positions
 
 NEIGHBOURS = 7
 FEATURE_KINDS = ("full", "plan_relative", "plan_absolute")
