@@ -152,17 +152,23 @@ def write_video(eps: list[store.Episode], path: Path, scale: int = 4, fps: int =
 STATE_ARRAYS = ("frames_z", "frame_offsets", "ep_offsets", "poses", "effector", "effector_target", "executed")
 
 
+def reversals(action: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Consecutive label pairs of episodes stored back to back: (reversed, same_episode), both
+    bool (n - 1,) for action (n, 2) bins and lengths (E,) steps per episode summing to n. A
+    reversal is a negative dot product (more than 90 degrees apart; a "0 0" label reverses
+    nothing); the pairs across an episode boundary are not same_episode."""
+    a = np.asarray(action, np.int64)
+    same_ep = np.ones(max(len(a) - 1, 0), bool)
+    ends = np.cumsum(lengths)[:-1]  # the pair (last step of one episode, first of the next)
+    same_ep[ends[(ends > 0) & (ends < len(a))] - 1] = False  # empty episodes end nowhere
+    return (a[:-1] * a[1:]).sum(1) < 0, same_ep
+
+
 def reversal_rate(action: np.ndarray, ep_offsets: np.ndarray) -> tuple[int, int]:
-    """(reversals, pairs) of consecutive labels within each episode of one shard; a reversal is a
-    negative dot product (more than 90 degrees apart; a "0 0" label reverses nothing)."""
-    a = action.astype(np.int64)
-    steps = ep_offsets - np.arange(ep_offsets.size)  # episode e's steps: [steps[e], steps[e+1])
-    n = a.shape[0]
-    same_ep = np.ones(max(n - 1, 0), bool)
-    inner = steps[1:-1]
-    same_ep[inner[(inner > 0) & (inner < n)] - 1] = False  # the pair across an episode boundary
-    dot = (a[:-1] * a[1:]).sum(1)
-    return int((dot[same_ep] < 0).sum()), int(same_ep.sum())
+    """(reversals, pairs) of consecutive labels within each episode of one shard (its frame
+    offsets ep_offsets (E + 1,): episode e has ep_offsets[e+1] - ep_offsets[e] - 1 steps)."""
+    rev, same_ep = reversals(action, np.diff(ep_offsets) - 1)
+    return int(rev[same_ep].sum()), int(same_ep.sum())
 
 
 def compare_labels(a_root: str | Path, b_root: str | Path) -> dict:

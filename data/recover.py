@@ -25,7 +25,7 @@ import numpy as np
 
 from data import store
 from data.generate import GenConfig, object_poses
-from data.inspect import scan
+from data.inspect import reversals, scan
 from langtable import codec
 from langtable.oracle import Oracle
 
@@ -65,12 +65,7 @@ def label_reversals(lengths: np.ndarray, success: np.ndarray, action: np.ndarray
     if int(np.sum(lengths)) != len(action) or len(lengths) != len(success):
         raise ValueError(f"label_reversals: {len(lengths)} lengths summing to {int(np.sum(lengths))}, "
                          f"{len(success)} success flags and {len(action)} actions do not match")
-    a = action.astype(np.float64)
-    same_ep = np.ones(max(len(a) - 1, 0), bool)
-    ends = np.cumsum(lengths)[:-1]  # the pair (last step of one episode, first of the next)
-    ends = ends[(ends > 0) & (ends < len(a))]  # empty episodes end nowhere
-    same_ep[ends - 1] = False
-    reversed_ = np.sum(a[:-1] * a[1:], axis=1) < 0
+    reversed_, same_ep = reversals(action, lengths)
     ok = np.repeat(success, lengths)[:-1]
     out: dict[str, float | None] = {}
     for kind, mask in (("failed", ~ok), ("succeeded", ok)):
