@@ -257,7 +257,7 @@ def noisy_cells(names: list[str], cells: dict[str, tuple[int, int]], fallback: t
             rc = cells[rest[int(rng.integers(len(rest)))]]
         else:
             step = rng.choice((-1, 1), size=2) * (rng.random(2) < CELL_JITTER)
-            rc = tuple(int(v) for v in np.clip(np.asarray(rc) + step, 0, prompts.POS_GRID - 1))
+            rc = prompts.clip_cell(np.asarray(rc) + step)
         out.append((int(rc[0]), int(rc[1])))
     return out
 

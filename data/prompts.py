@@ -89,6 +89,17 @@ def position_cell(xy: np.ndarray) -> tuple[int, int]:
     return int(r), int(c)
 
 
+def clip_cell(rc) -> tuple[int, int]:
+    """A (row, col) of integers, each clipped into [0, POS_GRID)."""
+    r, c = (min(max(int(v), 0), POS_GRID - 1) for v in rc)
+    return r, c
+
+
+def cell_centre(rc) -> np.ndarray:
+    """A position_cell (row, col) -> its centre, metres (2,); out-of-grid cells are clipped."""
+    return board.from_unit((np.array(clip_cell(rc), np.float64) + 0.5) / POS_GRID)
+
+
 def action_prompt(instruction: str, effector: np.ndarray | None = None,
                   cells: list[tuple[int, int]] | None = None) -> str:
     """The action task's prompt (RT-2's VQA form); `effector` (2,) metres adds the arm cell.

@@ -249,12 +249,6 @@ class MisplacedStatePolicy:
                                  for s, e in zip(states, eps, strict=True)])
 
 
-def cell_centre(rc: tuple[int, int]) -> np.ndarray:
-    """A position_cell (row, col) -> its centre, metres (2,); out-of-grid cells are clipped."""
-    r, c = (min(max(int(v), 0), prompts.POS_GRID - 1) for v in rc)
-    return board.from_unit((np.array([r, c], np.float64) + 0.5) / prompts.POS_GRID)
-
-
 class PerceivedStatePolicy:
     """A state-reading policy (needs_states) shown the scene as a VLA perceives it: every object
     at the centre of the cell the VLA's `locate` answer names (an unparsed answer leaves the
@@ -287,7 +281,7 @@ class PerceivedStatePolicy:
             rc = prompts.parse_cell(a)
             self.asked += 1
             self.unparsed += rc is None
-            xy = board.CENTER if rc is None else cell_centre(rc)
+            xy = board.CENTER if rc is None else prompts.cell_centre(rc)
             out[i]["objects"][j]["x"], out[i]["objects"][j]["y"] = float(xy[0]), float(xy[1])
         return out
 

@@ -226,7 +226,7 @@ class VLAPolicy:
                     continue
                 rc = prompts.parse_cell(answers[i * k + j])
                 self.unparsed += rc is None
-                got.append(arm if rc is None else tuple(min(max(v, 0), prompts.POS_GRID - 1) for v in rc))
+                got.append(arm if rc is None else prompts.clip_cell(rc))
             out.append(got)
         return out
 

@@ -140,8 +140,8 @@ def test_cell_centres_lie_in_their_cells():
     rng = np.random.default_rng(0)
     for xy in rng.uniform(board.BOUNDS[0], board.BOUNDS[1], (50, 2)):
         rc = prompts.position_cell(xy)
-        assert prompts.position_cell(perception.cell_centre(rc)) == rc
-    assert prompts.position_cell(perception.cell_centre((-3, 99))) == (0, prompts.POS_GRID - 1)  # clipped
+        assert prompts.position_cell(prompts.cell_centre(rc)) == rc
+    assert prompts.position_cell(prompts.cell_centre((-3, 99))) == (0, prompts.POS_GRID - 1)  # clipped
 
 
 class CellDecoder:
@@ -181,7 +181,7 @@ def test_modular_policy_acts_on_the_vlas_cells():
     got, true = rec.seen[0], s
     assert rec.seen[1] is None and pol.asked == len(s["objects"]) and pol.unparsed == 1
     for o, t in zip(got["objects"], true["objects"], strict=True):
-        want = board.CENTER if o["name"] == garble else perception.cell_centre(prompts.position_cell(
+        want = board.CENTER if o["name"] == garble else prompts.cell_centre(prompts.position_cell(
             np.array([t["x"], t["y"]])))
         assert np.allclose([o["x"], o["y"]], want)
     assert got["effector"] == true["effector"] and got["task"] == true["task"] and s == _state()
