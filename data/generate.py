@@ -11,8 +11,9 @@ when complete; the manifest is updated under a file lock after every shard.
 
 --relabel-with POLICY (DAgger): POLICY ("random" or a checkpoint path) drives the env and the
 oracle's action for each visited state is stored as the label. The policy is loaded through
-`eval.policies.make_policy`, imported lazily here: this is data/'s one upward import, used only on
-this CLI path (the library modules of data/ never import eval/ or model/). With
+`eval.policies.make_policy`, imported lazily here: with `model.train`'s one-thread XLA flags for
+the relabel workers, data/'s upward imports, used only on this path (no other module of data/
+imports eval/ or model/). With
 --relabel-beta B (DAgger's mixture policy), at each step the oracle's own label is executed
 instead of the policy's action with probability B (seeded per episode), so the rollouts stay
 nearer the oracle's states; the label stored is the oracle's either way.
