@@ -471,6 +471,21 @@ def check_schema(manifest: dict, path: str | Path) -> None:
                         for f in ("bytes", "stored", "successes", "steps", "frames"))):
             raise ManifestError(f"manifest {path}: shard {k}'s entry lacks or mistypes sha256, bytes, "
                                 "stored, successes, steps or frames")
+        fams = e.get("families")
+        if not (isinstance(fams, dict) and all(f in FAMILIES and isinstance(c, int) and not isinstance(c, bool)
+                                               and c >= 0 for f, c in fams.items())):
+            raise ManifestError(f"manifest {path}: shard {k}'s families must map family names to counts, got {fams!r}")
+        want = {"episodes": list(shard_range(args, int(k))), "file": f"{SHARD_DIR}/{shard_name(int(k))}"}
+        if (got := {f: e.get(f) for f in want}) != want:
+            raise ManifestError(f"manifest {path}: shard {k}'s entry says {got}, but shard {k} of these args "
+                                f"is {want} (an edited manifest)")
+    if manifest.get("num_shards") != n:
+        raise ManifestError(f"manifest {path}: num_shards is {manifest.get('num_shards')!r}, but its args "
+                            f"make {n} shards (an edited manifest)")
+    # counts are recomputed from the entries at every write: ones that differ were edited
+    if manifest.get("counts") != summarize(manifest):
+        raise ManifestError(f"manifest {path}: its counts do not match its shard entries (an edited "
+                            "manifest); the entries are what the shards were checked against")
 
 
 def fingerprint(args: dict) -> str:

@@ -290,7 +290,11 @@ def test_a_foreign_or_flipped_shard_is_refused_before_anything_is_written(refere
                           (lambda m: m["shards"]["0"].update(stored="999"), "mistypes"),
                           (lambda m: m.update(fingerprint="deadbeef"), "fingerprint does not match"),
                           (lambda m: m.pop("args"), "'args' is missing"),
-                          (lambda m: m.update(shards=None), "'shards' is missing")]:
+                          (lambda m: m.update(shards=None), "'shards' is missing"),
+                          (lambda m: m.update(num_shards="2"), "num_shards is '2'"),
+                          (lambda m: m["counts"].update(successes="x"), "counts do not match"),
+                          (lambda m: m["shards"]["0"].update(episodes=[0, 99]), "entry says"),
+                          (lambda m: m["shards"]["0"].update(families={"juggle": 1}), "families must map")]:
         m = json.loads((reference / store.MANIFEST).read_text())
         edit(m)
         (tmp_path / "relisted" / store.MANIFEST).write_text(json.dumps(m))

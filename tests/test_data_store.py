@@ -167,6 +167,7 @@ def test_incomplete_dataset_warns_with_the_command(tmp_path):
     make_dataset(tmp_path, episodes=30, shard_size=10)
     m = json.loads((tmp_path / store.MANIFEST).read_text())
     del m["shards"]["2"]
+    m["counts"] = store.summarize(m)  # as an interrupted generation leaves it
     (tmp_path / store.MANIFEST).write_text(json.dumps(m))
     with pytest.warns(UserWarning, match=r"only 2 of 3 shards.*langtable generate --out"):
         loader = CotrainLoader(tmp_path, {"action": 1.0}, 4, seed=0, prefetch=False)
