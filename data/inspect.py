@@ -30,20 +30,27 @@ from langtable.cli import out_dir
 from langtable.render import webm_writer
 
 
-def scan(root: Path, manifest: dict) -> dict:
-    """Per-episode family, length, success and all action bins, from every listed shard."""
+def scan(root: Path, manifest: dict, keep: int = 0) -> dict:
+    """Per-episode family, length, success and all action bins, from every listed shard; and
+    under "kept", the first `keep` episodes that sample_shards picks, frames decoded (so the
+    shards they come from are read once)."""
     fams, lens, solved, actions = [], [], [], []
+    picked, kept = sample_shards(manifest, keep), []
     for k in sorted(int(k) for k in manifest["shards"]):
         # checked against its entry and the manifest before anything is summarised or written:
         # a bit flip, or another dataset's shard copied in, is an error, not a count
         shard = store.read_shard(root, k, manifest["shards"][str(k)], manifest)
+        if k in picked:
+            for e in range(len(shard.episodes_meta) if len(picked) < keep else 1):
+                if len(kept) < keep:
+                    kept.append(shard.episode(e))
         actions.append(shard.arrays["action"])
         for m in shard.meta["episodes_meta"]:
             fams.append(m["family"])
             lens.append(m["length"])
             solved.append(m["success"])
     return {"family": np.array(fams), "length": np.array(lens, np.int64), "success": np.array(solved, bool),
-            "action": np.concatenate(actions) if actions else np.zeros((0, 2), np.int8)}
+            "action": np.concatenate(actions) if actions else np.zeros((0, 2), np.int8), "kept": kept}
 
 
 def summary(manifest: dict, s: dict) -> dict:
@@ -103,16 +110,13 @@ def plot_actions(action: np.ndarray, path: Path) -> None:
     plt.close(fig)
 
 
-def sample_episodes(root: Path, manifest: dict, n: int) -> list[store.Episode]:
-    """The first episode of up to n shards (spread over the dataset), frames decoded."""
+def sample_shards(manifest: dict, n: int) -> set[int]:
+    """The shards whose episodes the contact sheet and video show: n spread over the dataset
+    (their first episodes), or all of them when there are fewer (and then every episode)."""
+    if n <= 0:
+        return set()
     ks = sorted(int(k) for k in manifest["shards"])
-    out = []
-    for k in ks[:: max(1, len(ks) // max(n, 1))]:
-        shard = store.read_shard(root, k, manifest["shards"][str(k)], manifest)
-        for e in range(len(shard.episodes_meta)):
-            if len(out) < n and (e == 0 or len(ks) < n):
-                out.append(shard.episode(e))
-    return out[:n]
+    return set(ks[:: max(1, len(ks) // n)])
 
 
 def contact_sheet(eps: list[store.Episode], path: Path) -> None:
@@ -212,19 +216,18 @@ def inspect(root: str | Path, out: str | Path, n_sheet: int = 12, n_video: int =
     root, out = Path(root), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     manifest = store.load_manifest(root)
-    s = scan(root, manifest)
+    s = scan(root, manifest, keep=max(n_sheet, n_video))
     if s["length"].size == 0:
         raise ValueError(f"{root} stores no episodes yet")
     result = summary(manifest, s)
     (out / "summary.json").write_text(json.dumps(result, indent=1) + "\n")
     plot_lengths(s, out / "lengths.png")
     plot_actions(s["action"], out / "actions.png")
-    if max(n_sheet, n_video) > 0:  # 0 of either: that one is not made
-        eps = sample_episodes(root, manifest, max(n_sheet, n_video))
-        if n_sheet:
-            contact_sheet(eps[:n_sheet], out / "contact_sheet.png")
-        if n_video:
-            write_video(eps[:n_video], out / "oracle.webm")
+    eps = s["kept"]
+    if n_sheet:  # 0 of either: that one is not made
+        contact_sheet(eps[:n_sheet], out / "contact_sheet.png")
+    if n_video:
+        write_video(eps[:n_video], out / "oracle.webm")
     return result
 
 

@@ -250,10 +250,20 @@ def test_bad_relabel_beta_is_refused(tmp_path, capsys):
     assert "--relabel-beta must be in [0, 1]" in capsys.readouterr().err
 
 
-def test_inspect_writes_its_outputs(reference, tmp_path):
+def test_inspect_writes_its_outputs(reference, tmp_path, monkeypatch):
     from data import inspect
 
+    read, real = [], store.read_shard
+    monkeypatch.setattr(store, "read_shard", lambda root, k, *a, **kw: read.append(k) or real(root, k, *a, **kw))
     assert inspect.main([str(reference), "--out", str(tmp_path), "--sheet", "4", "--video", "2"]) == 0
+    assert sorted(read) == sorted(set(read))  # each shard read (and checksummed) once
+    manifest = store.load_manifest(reference)
+    kept = inspect.scan(reference, manifest, keep=3)["kept"]
+    picked = sorted(inspect.sample_shards(manifest, 3))
+    if len(manifest["shards"]) >= 3:  # one episode from each of the spread shards
+        firsts = [store.read_shard(reference, k, manifest["shards"][str(k)], manifest).episode(0) for k in picked[:3]]
+        assert [e.instruction for e in kept] == [e.instruction for e in firsts]
+    assert len(kept) == 3
     for name in ("summary.json", "lengths.png", "actions.png", "contact_sheet.png", "oracle.webm"):
         assert (tmp_path / name).stat().st_size > 0, name
     s = json.loads((tmp_path / "summary.json").read_text())
