@@ -423,6 +423,87 @@ def _shapes(tree) -> dict[str, tuple[int, ...]]:
     return {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
+def _load_init(init_from: str | Path, cfg: VLAConfig, seed: int) -> tuple[dict, Tokenizer, dict]:
+    """--init-from: (its parameters fitted to cfg, its tokenizer, the origin config.json records)."""
+    init_params_from, cfg_init, tok = ckpt_lib.load(init_from)
+    # Only the parameters must fit: options that leave them alone (history, chunk,
+    # effector_in_prompt, cells, plan) may change between a run and the one it starts, and
+    # parameters the source lacks (num_embed's projection) start from their init.
+    theirs_p = _shapes(init_params_from)
+    want = _shapes(param_shapes(cfg.replace(vocab_size=len(tok))))
+    fresh = sorted(set(want) - set(theirs_p))
+    if any(want.get(k) != v for k, v in theirs_p.items()) or not set(fresh) <= OPTION_PARAMS:
+        theirs, ours = cfg_init.to_dict(), cfg.to_dict()
+        diff = {k: (v, ours[k]) for k, v in theirs.items() if k != "vocab_size" and ours[k] != v}
+        raise ValueError(f"--init-from {init_from}: its parameters do not fit the requested model "
+                         f"(config fields that differ, theirs vs requested: {diff})")
+    if fresh:
+        base = flax.traverse_util.flatten_dict(init_params(cfg.replace(vocab_size=len(tok)), seed))
+        base.update(flax.traverse_util.flatten_dict(init_params_from))
+        init_params_from = flax.traverse_util.unflatten_dict(base)
+    src = ckpt_lib.resolve(init_from)  # "default": the shipped policy
+    is_run = (src / "ckpt").is_dir()  # a run folder: its latest step was loaded
+    # the weights themselves, not only a path that may hold others later (a re-export)
+    origin = {"path": str(src.resolve()),
+              "step": ckpt_lib.Checkpointer(src).latest_step() if is_run else None,
+              "weights": ckpt_lib.fingerprint(init_params_from),
+              **({"fresh": fresh} if fresh else {})}
+    return init_params_from, tok, origin
+
+
+def _check_resume(out: Path, cfg: VLAConfig, tcfg: TrainConfig, teacher) -> tuple:
+    """A resume of the run in `out`: -> (its model config, tokenizer, config.json, tcfg with its
+    kept period, whether config.json takes new steps or intervals). ValueError naming what
+    differs from the run's own settings (a run resumes only with them)."""
+    cfg_saved, tok, conf = ckpt_lib.read_run_files(out)
+    if cfg_saved.replace(vocab_size=0) != cfg.replace(vocab_size=0):
+        ours, theirs = cfg.to_dict(), cfg_saved.to_dict()
+        diff = {k: (theirs[k], ours[k]) for k in ours if k != "vocab_size" and theirs[k] != ours[k]}
+        raise ValueError(f"{out} holds a run with a different model config (saved vs now: {diff}); "
+                         "use a new --out")
+    cfg = cfg_saved
+    saved = conf.get("train", {})
+    saved_ema = saved.get("ema", 0.0)
+    if bool(saved_ema) != bool(tcfg.ema):  # the checkpoints' layout depends on EMA on or off
+        raise ValueError(f"{out} was trained with ema={saved_ema}, not {tcfg.ema}: an EMA run "
+                         "resumes only with --ema > 0, another run only without it; use a new --out")
+    # the teacher is its file's fingerprint, not its path (a moved folder resumes)
+    was = (conf.get("teacher"), saved.get("distill_weight", 1.0) if conf.get("teacher") else None)
+    now = (teacher and teacher.fingerprint, tcfg.distill_weight if teacher else None)
+    if was != now:
+        def say(t, w):
+            return f"teacher {t}, weight {w}" if t else "no teacher"
+        raise ValueError(f"{out} was trained with {say(*was)} (--distill {saved.get('distill', '')!r}), "
+                         f"not {say(*now)} (--distill {tcfg.distill!r}): a distillation run resumes only "
+                         "with the same teacher file and --distill-weight; use a new --out")
+    if saved.get("shift", 0) != tcfg.shift:
+        raise ValueError(f"{out} was trained with --shift {saved.get('shift', 0)}, not {tcfg.shift}: "
+                         "a run resumes only with its own augmentation; use a new --out")
+    # the rest of what shapes the trajectory must match too, or config.json would describe
+    # a run that did not happen (the loader refuses batch, seed and weights itself, later)
+    now_d = dataclasses.asdict(tcfg)
+    changed = {k: (saved[k], now_d[k]) for k in RESUME_FIXED
+               if k in saved and _resume_value(k, saved[k]) != _resume_value(k, now_d[k])}
+    if changed:
+        raise ValueError(f"{out} was trained with other settings (saved vs now: {changed}): a run resumes "
+                         "only with its own; change only --steps and the logging, evaluation and "
+                         "checkpoint intervals, or use a new --out")
+    # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots,
+    # and another period would: Orbax applies the new one to the snapshots already kept
+    kept = saved.get("keep_every", 0)
+    if kept and tcfg.keep_every not in (0, kept):
+        raise ValueError(f"{out} keeps the checkpoints at multiples of {kept} steps: a resume keeps "
+                         f"that period (--keep-every {kept}, or none given), not {tcfg.keep_every}; "
+                         "use a new --out")
+    tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or kept)
+    if tcfg.keep_every % tcfg.ckpt_every:
+        raise ValueError(f"keep_every={tcfg.keep_every} (this run's) must be a multiple of "
+                         f"ckpt_every={tcfg.ckpt_every}")
+    # config.json takes the new steps and intervals once the resume has been accepted (below)
+    rewrite = _jsonable(dataclasses.asdict(tcfg)) != _jsonable(saved)
+    return cfg, tok, conf, tcfg, rewrite
+
+
 def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
           tok: Tokenizer | None = None, progress: bool = True,
           init_from: str | Path | None = None, provenance: dict | None = None) -> dict:
@@ -448,79 +529,12 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         teacher = Teacher(tcfg.distill)
     init_params_from, origin = None, None
     if init_from is not None and not (Path(out) / "config.json").exists():
-        init_params_from, cfg_init, tok = ckpt_lib.load(init_from)
-        # Only the parameters must fit: options that leave them alone (history, chunk,
-        # effector_in_prompt, cells, plan) may change between a run and the one it starts, and
-        # parameters the source lacks (num_embed's projection) start from their init.
-        theirs_p = _shapes(init_params_from)
-        want = _shapes(param_shapes(cfg.replace(vocab_size=len(tok))))
-        fresh = sorted(set(want) - set(theirs_p))
-        if any(want.get(k) != v for k, v in theirs_p.items()) or not set(fresh) <= OPTION_PARAMS:
-            theirs, ours = cfg_init.to_dict(), cfg.to_dict()
-            diff = {k: (v, ours[k]) for k, v in theirs.items() if k != "vocab_size" and ours[k] != v}
-            raise ValueError(f"--init-from {init_from}: its parameters do not fit the requested model "
-                             f"(config fields that differ, theirs vs requested: {diff})")
-        if fresh:
-            base = flax.traverse_util.flatten_dict(init_params(cfg.replace(vocab_size=len(tok)), tcfg.seed))
-            base.update(flax.traverse_util.flatten_dict(init_params_from))
-            init_params_from = flax.traverse_util.unflatten_dict(base)
-        src = ckpt_lib.resolve(init_from)  # "default": the shipped policy
-        is_run = (src / "ckpt").is_dir()  # a run folder: its latest step was loaded
-        # the weights themselves, not only a path that may hold others later (a re-export)
-        origin = {"path": str(src.resolve()),
-                  "step": ckpt_lib.Checkpointer(src).latest_step() if is_run else None,
-                  "weights": ckpt_lib.fingerprint(init_params_from),
-                  **({"fresh": fresh} if fresh else {})}
+        init_params_from, tok, origin = _load_init(init_from, cfg, tcfg.seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     conf_path = out / "config.json"
     if conf_path.exists():  # resuming: the run's own config and tokenizer win, and must agree
-        cfg_saved, tok, conf = ckpt_lib.read_run_files(out)
-        if cfg_saved.replace(vocab_size=0) != cfg.replace(vocab_size=0):
-            ours, theirs = cfg.to_dict(), cfg_saved.to_dict()
-            diff = {k: (theirs[k], ours[k]) for k in ours if k != "vocab_size" and theirs[k] != ours[k]}
-            raise ValueError(f"{out} holds a run with a different model config (saved vs now: {diff}); "
-                             "use a new --out")
-        cfg = cfg_saved
-        saved = conf.get("train", {})
-        saved_ema = saved.get("ema", 0.0)
-        if bool(saved_ema) != bool(tcfg.ema):  # the checkpoints' layout depends on EMA on or off
-            raise ValueError(f"{out} was trained with ema={saved_ema}, not {tcfg.ema}: an EMA run "
-                             "resumes only with --ema > 0, another run only without it; use a new --out")
-        # the teacher is its file's fingerprint, not its path (a moved folder resumes)
-        was = (conf.get("teacher"), saved.get("distill_weight", 1.0) if conf.get("teacher") else None)
-        now = (teacher and teacher.fingerprint, tcfg.distill_weight if teacher else None)
-        if was != now:
-            def say(t, w):
-                return f"teacher {t}, weight {w}" if t else "no teacher"
-            raise ValueError(f"{out} was trained with {say(*was)} (--distill {saved.get('distill', '')!r}), "
-                             f"not {say(*now)} (--distill {tcfg.distill!r}): a distillation run resumes only "
-                             "with the same teacher file and --distill-weight; use a new --out")
-        if saved.get("shift", 0) != tcfg.shift:
-            raise ValueError(f"{out} was trained with --shift {saved.get('shift', 0)}, not {tcfg.shift}: "
-                             "a run resumes only with its own augmentation; use a new --out")
-        # the rest of what shapes the trajectory must match too, or config.json would describe
-        # a run that did not happen (the loader refuses batch, seed and weights itself, later)
-        now_d = dataclasses.asdict(tcfg)
-        changed = {k: (saved[k], now_d[k]) for k in RESUME_FIXED
-                   if k in saved and _resume_value(k, saved[k]) != _resume_value(k, now_d[k])}
-        if changed:
-            raise ValueError(f"{out} was trained with other settings (saved vs now: {changed}): a run resumes "
-                             "only with its own; change only --steps and the logging, evaluation and "
-                             "checkpoint intervals, or use a new --out")
-        # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots,
-        # and another period would: Orbax applies the new one to the snapshots already kept
-        kept = saved.get("keep_every", 0)
-        if kept and tcfg.keep_every not in (0, kept):
-            raise ValueError(f"{out} keeps the checkpoints at multiples of {kept} steps: a resume keeps "
-                             f"that period (--keep-every {kept}, or none given), not {tcfg.keep_every}; "
-                             "use a new --out")
-        tcfg = dataclasses.replace(tcfg, keep_every=tcfg.keep_every or kept)
-        if tcfg.keep_every % tcfg.ckpt_every:
-            raise ValueError(f"keep_every={tcfg.keep_every} (this run's) must be a multiple of "
-                             f"ckpt_every={tcfg.ckpt_every}")
-        # config.json takes the new steps and intervals once the resume has been accepted (below)
-        rewrite = _jsonable(dataclasses.asdict(tcfg)) != _jsonable(saved)
+        cfg, tok, conf, tcfg, rewrite = _check_resume(out, cfg, tcfg, teacher)
     else:
         rewrite = False
         tok = tok or Tokenizer.build()
