@@ -593,8 +593,17 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     if not conf_path.exists():  # a new run whose data loaded: tokenizer first, config.json marks it
         tok.save(out / "tokenizer.json")
         ckpt_lib.write_json(conf_path, conf)
-    elif rewrite:  # a resume with more steps or other intervals, accepted by every check above
-        ckpt_lib.write_json(conf_path, {**conf, "train": dataclasses.asdict(tcfg)})
+    else:
+        # a resume on other devices (another --cpu-devices, core count or accelerator) trains on,
+        # but its float bits differ from an uninterrupted run's: config.json says from which step
+        now = device_summary()
+        was = (conf.get("resumed_on") or [{"devices": conf.get("devices")}])[-1]["devices"]
+        if now != was:
+            print(f"warning: {out} trained on {was} up to step {start} and resumes on {now}: from here its "
+                  "float bits differ from a run made on one layout (config.json records it)", file=sys.stderr)
+            conf = {**conf, "resumed_on": [*conf.get("resumed_on", []), {"step": start, "devices": now}]}
+        if rewrite or now != was:  # more steps or other intervals, accepted by every check above
+            ckpt_lib.write_json(conf_path, {**conf, "train": dataclasses.asdict(tcfg)})
 
     def run_eval(step: int) -> dict:
         res = evaluate(params if avg is None else avg, cfg, tok, eval_step, val_batches, mesh)

@@ -870,6 +870,17 @@ def test_a_resume_repeats_the_trajectory_settings_and_config_json_follows_the_re
     train(preset("tiny"), same, out, _factory(), tok=tok, progress=False)
     saved = json.loads((out / "config.json").read_text())["train"]
     assert (saved["steps"], saved["log_every"], saved["lr"]) == (2, 2, tcfg.lr)
+    # a resume on another device layout trains on, says so, and config.json records from which step
+    conf = json.loads((out / "config.json").read_text())
+    ckpt_lib.write_json(out / "config.json", {**conf, "devices": "4 x cpu, 4 cores"})  # as if made elsewhere
+    train(preset("tiny"), dataclasses.replace(same, steps=3), out, _factory(), tok=tok, progress=False)
+    conf = json.loads((out / "config.json").read_text())
+    assert conf["devices"] == "4 x cpu, 4 cores"
+    from model import train as train_mod
+
+    assert conf["resumed_on"] == [{"step": 2, "devices": train_mod.device_summary()}]
+    train(preset("tiny"), dataclasses.replace(same, steps=4), out, _factory(), tok=tok, progress=False)
+    assert len(json.loads((out / "config.json").read_text())["resumed_on"]) == 1  # the same layout again
     # kept snapshots: a resume keeps the run's period (or none given), never another one
     kept = tmp_path / "kept"
     train(preset("tiny"), dataclasses.replace(tcfg, keep_every=2), kept, _factory(), tok=tok, progress=False)
