@@ -241,16 +241,23 @@ class Scene:
             lib.cpConstraintSetMaxBias(c, 0.0)
 
     def _reset_solver_memory(self) -> None:
-        """Forget pymunk's warm-start impulses, cached contacts and broad-phase history.
+        """Forget pymunk's warm-start impulses, cached contacts, broad-phase history and bias
+        velocities.
 
         After this the space is a function of the bodies' positions and velocities alone,
         identical to a freshly built one: shapes are re-inserted in creation order with fresh
         ids (dropping their contact arbiters and rebuilding the tree), and joints are
         re-initialised in place (their accumulated impulse is the only memory they hold).
+        Chipmunk integrates positions first in a step, with the bias velocities (its overlap
+        correction) that the previous step's solver left: a zero-length position update
+        (p + (v + v_bias) * 0 = p) clears them, or a state saved during a push would restore to
+        other bits (session 35: 41 of 268 oracle steps diverged one step after a restore).
         """
         if self._plan is None:
             self._plan = self._solver_reset_plan()
-        sp, shapes, joints = self._plan
+        sp, shapes, joints, bodies = self._plan
+        for b in bodies:
+            lib.cpBodyUpdatePosition(b, 0.0)
         remove_shape, add_shape = lib.cpSpaceRemoveShape, lib.cpSpaceAddShape
         remove_joint, add_joint = lib.cpSpaceRemoveConstraint, lib.cpSpaceAddConstraint
         set_force, set_bias = lib.cpConstraintSetMaxForce, lib.cpConstraintSetMaxBias
@@ -286,7 +293,8 @@ class Scene:
             drag = kind == "drag"
             joints.append((c, init, typed, joint.a._body, joint.b._body, max_force,
                            PUSHER_MAX_CORRECTION if drag else 0.0, PUSHER_ERROR_BIAS if drag else None))
-        return self.space._space, [sh._shape for sh in self.shapes], joints
+        return (self.space._space, [sh._shape for sh in self.shapes], joints,
+                [b._body for b in (*self.bodies, self.pusher)])
 
     def step(self, target: np.ndarray) -> list[str]:
         """Advance one control step toward `target` (2,) metres (already clipped to the board).

@@ -94,6 +94,30 @@ def test_state_round_trip_is_exact(odd):
     assert env.get_state() == twin.get_state()
 
 
+def test_a_state_saved_mid_push_restores_exactly():
+    """Restored at every step of oracle episodes, pushes included (contacts active at the
+    boundary): the next step is bit-identical. Chipmunk's bias velocities left over from the
+    last substep broke this before session 35 (41 of 268 steps)."""
+    from langtable.oracle import Oracle
+
+    diverged = steps = 0
+    for family, seed in (("block2block", 0), ("separate", 3)):
+        env = LanguageTableEnv(task=family, blocks="block8")
+        env.reset(seed=seed)
+        oracle, done = Oracle(), False
+        while not done and steps < 120:
+            state = json.loads(json.dumps(env.get_state()))
+            a = codec.from_bins(oracle.act(state))
+            twin = LanguageTableEnv(task=family, blocks="block8")
+            twin.reset(options={"state": state})
+            obs, *_, term, trunc, _ = env.step(a)
+            obs_t, *_ = twin.step(a)
+            diverged += env.get_state() != twin.get_state() or not same_obs(obs, obs_t)
+            steps += 1
+            done = term or trunc
+    assert steps > 30 and diverged == 0
+
+
 def test_fallen_objects_are_removed_reported_and_round_trip():
     env = LanguageTableEnv(task="block2absolutelocation", blocks="block4")
     env.reset(seed=0)
