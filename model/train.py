@@ -616,7 +616,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
             raise NonFiniteLoss(f"parameters became non-finite by step {step}; not saving. The last "
                                 f"good checkpoint is {'step ' + str(last) if last else 'none'} in {ck.dir}")
         state = loader.state() if hasattr(loader, "state") else None
-        meta = {"step": step, "loader": state}
+        # with the window's partial sums: a resume logs the same rows as an uninterrupted run
+        meta = {"step": step, "loader": state, "log_sums": {t: v.tolist() for t, v in sums.items()}}
         if avg is None:
             ck.save(step, params, opt_state, meta)
         else:
@@ -624,6 +625,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
 
     bar = progress_bar(tcfg.steps, "train", progress, initial=start, unit="step")
     sums: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(4))  # loss, correct, count, n
+    if start:
+        sums.update({t: np.asarray(v, np.float64) for t, v in (meta.get("log_sums") or {}).items()})
     t0, seen, last_val = time.perf_counter(), 0, {}
     last_plot = -math.inf
     it = iter(loader)
@@ -891,6 +894,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"langtable train: error: {e} ({type(e).__name__} at {Path(where.filename).name}:{where.lineno})",
               file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        try:
+            last = ckpt_lib.Checkpointer(args.out).latest_step() if (Path(args.out) / "ckpt").is_dir() else None
+        except Exception:  # noqa: BLE001 (whatever orbax raises, the message below still helps)
+            last = None
+        kept = f"its last checkpoint is step {last}" if last else "no checkpoint was saved yet"
+        print(f"\nlangtable train: interrupted; {kept} in {args.out}: rerun the same command to resume "
+              "from it (an unfinished save is discarded)", file=sys.stderr)
+        return 130
     print(json.dumps({"step": res["step"], "val": res["val"]}, indent=1))
     return 0
 

@@ -183,6 +183,25 @@ def test_killed_run_resumes_at_same_step_and_data(run, tmp_path, tok):
     assert meta["loader"]["n"] == 8  # the data stream continued where it stopped
 
 
+def test_a_resume_mid_window_logs_the_rows_of_an_uninterrupted_run(tmp_path, tok):
+    """A checkpoint between two log rows: the resumed run's first row averages the whole
+    window (the partial sums travel in the checkpoint), not only the steps after the resume."""
+    tcfg = dataclasses.replace(TCFG, steps=6, log_every=3, ckpt_every=2, eval_batches=0)
+    train(preset("tiny"), tcfg, tmp_path / "straight", _factory(), tok=tok, progress=False)
+    out = tmp_path / "killed"
+    with pytest.raises(KeyboardInterrupt):  # dies fetching batch 6: the last checkpoint is step 4
+        train(preset("tiny"), tcfg, out, _factory(kill_after=5), tok=tok, progress=False)
+    assert ckpt_lib.Checkpointer(out).latest_step() == 4
+    train(preset("tiny"), tcfg, out, _factory(), tok=tok, progress=False)
+
+    def rows(d):
+        return {(r["step"], r["task"]): r["loss"] for r in map(json.loads, (d / "metrics.jsonl").read_text().splitlines())}
+    straight, resumed = rows(tmp_path / "straight"), rows(out)
+    assert straight.keys() == resumed.keys() and {k[0] for k in straight} == {3, 6}
+    for k, v in straight.items():
+        assert resumed[k] == pytest.approx(v, rel=1e-5), k
+
+
 def _opt_like(res):
     from model.train import make_optimizer
 
@@ -948,6 +967,23 @@ def test_moves_and_extrapolated_soup(run, tmp_path, tok, capsys):
         with pytest.raises(SystemExit):
             ckpt_lib.main([str(out), str(tmp_path / "bad"), *bad])
     assert not (tmp_path / "bad").exists()
+
+
+def test_train_cli_says_how_to_resume_when_interrupted(tmp_path, capsys, monkeypatch):
+    from test_data_store import make_dataset
+
+    from model import train as train_mod
+
+    make_dataset(tmp_path / "ds", episodes=4, shard_size=4)
+
+    def interrupted(*a, **kw):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(train_mod, "train", interrupted)
+    code = train_mod.main(["--data", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--config", "tiny",
+                           "--cpu-devices", "1", "--steps", "2", "--batch", "4"])
+    err = capsys.readouterr().err
+    assert code == 130 and "interrupted; no checkpoint was saved yet" in err and "rerun the same command" in err
+    assert "Traceback" not in err
 
 
 def test_train_cli_reports_a_dataset_without_validation_episodes_cleanly(tmp_path, capsys):
