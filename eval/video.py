@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from eval.rollout import EpisodeRecorder, EpisodeResult
-from langtable.render import webm_writer
+from langtable.render import webm_writer, wrap_text
 
 FPS = 10  # the env's control rate: one frame per step plays in real time
 MAX_WIDTH = 480  # pixels; larger render frames are scaled down
@@ -140,18 +140,6 @@ def read_video(path: str | Path) -> list[np.ndarray]:
     return frames
 
 
-def _wrap(text: str, width_px: int, scale: float) -> list[str]:
-    words, lines, cur = text.split(), [], ""
-    for w in words:
-        cand = f"{cur} {w}".strip()
-        if cur and cv2.getTextSize(cand, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > width_px:
-            lines.append(cur)
-            cur = w
-        else:
-            cur = cand
-    return lines + [cur] if cur else lines
-
-
 def annotate(frame: np.ndarray, instruction: str, status: str, color=WHITE) -> np.ndarray:
     """The frame (scaled to at most MAX_WIDTH) above a dark banner with the instruction (if not
     "") and a status line (the step's action, or the outcome in `color`)."""
@@ -162,7 +150,7 @@ def annotate(frame: np.ndarray, instruction: str, status: str, color=WHITE) -> n
         h, w = frame.shape[:2]
     scale = max(0.35, min(0.6, w / 800))
     line_h = int(28 * scale) + 6
-    lines = _wrap(instruction, w - 12, scale)[:BANNER_LINES]
+    lines = wrap_text(instruction, w - 12, scale)[:BANNER_LINES]
     rows = BANNER_LINES if instruction else 0  # the height depends on nothing but `instruction` given
     banner = np.full((line_h * (rows + 1) + 6, w, 3), 24, dtype=np.uint8)
     for k, line in enumerate(lines):

@@ -134,19 +134,25 @@ class Renderer:
         return img
 
 
-def annotate(frame: np.ndarray, text: str, band: int | None = None) -> np.ndarray:
-    """`frame` (H, W, 3) with a banner below it holding `text` (word-wrapped), RGB uint8."""
-    h, w = frame.shape[:2]
-    font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, max(0.4, w / 900), 1
+def wrap_text(text: str, width_px: int, scale: float, thick: int = 1) -> list[str]:
+    """`text` cut at spaces into lines at most width_px pixels wide in OpenCV's Hershey simplex
+    font at `scale` (a longer single word keeps its own line); [] for blank text."""
     lines, cur = [], ""
     for word in text.split():
         trial = f"{cur} {word}".strip()
-        if cur and cv2.getTextSize(trial, font, scale, thick)[0][0] > w - 16:
+        if cur and cv2.getTextSize(trial, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)[0][0] > width_px:
             lines.append(cur)
             cur = word
         else:
             cur = trial
-    lines.append(cur)
+    return lines + [cur] if cur else lines
+
+
+def annotate(frame: np.ndarray, text: str, band: int | None = None) -> np.ndarray:
+    """`frame` (H, W, 3) with a banner below it holding `text` (word-wrapped), RGB uint8."""
+    h, w = frame.shape[:2]
+    font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, max(0.4, w / 900), 1
+    lines = wrap_text(text, w - 16, scale, thick)
     line_h = cv2.getTextSize("Ag", font, scale, thick)[0][1] + 10
     band = band or max(line_h * 2, line_h * len(lines)) + 8
     out = np.zeros((h + band, w, 3), dtype=np.uint8)
