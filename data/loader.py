@@ -395,14 +395,10 @@ class CotrainLoader:
             raise ValueError(f"datasets {[str(r) for r in self.roots]} have different frame sizes {sorted(sizes)}")
         self.weights, self.batch_size, self.seed, self.split = w, int(batch_size), int(seed), split
         self.chunk, self.effector_in_prompt, self.history = int(chunk), bool(effector_in_prompt), bool(history)
-        if plan not in prompts.PLANS:
-            raise ValueError(f"unknown plan {plan!r}: expected one of {prompts.PLANS}")
+        self.arm_in_prompt = prompts.prompt_options(plan, bool(cells), self.effector_in_prompt)
         self.plan = plan
         self.pool_shards, self.reuse, self.skip_corrupt = int(pool_shards), float(reuse), bool(skip_corrupt)
         self.scenes, self.cells = bool(scenes), bool(cells)
-        if self.cells and effector_in_prompt:
-            raise ValueError("cells already writes the arm's cell: give cells or effector_in_prompt, not both")
-        self.arm_in_prompt = self.effector_in_prompt or self.cells  # as model.vla.VLAConfig.arm_in_prompt
         self.hw = sizes.pop()
         if isinstance(shift, bool) or not isinstance(shift, (int, np.integer)) or not 0 <= shift <= max_shift(self.hw):
             raise ValueError(f"shift={shift!r}: must be a whole number of pixels from 0 to {max_shift(self.hw)} "

@@ -79,6 +79,16 @@ YES, NO = "yes", "no"
 REL_UNIT = 0.03  # metres per step of the relative task's offsets: +-10 steps span +-30 cm
 PLAN_INTS = 4  # integers the plan option writes before the action: the block, then the goal
 PLANS = ("", "relative", "absolute")  # the plan option's values; "" is off
+
+
+def prompt_options(plan: str, cells: bool, effector_in_prompt: bool) -> bool:
+    """Check the action prompt's options (the model config's and the loader's, which must agree)
+    -> whether the prompt carries the arm's grid cell (effector_in_prompt, or cells with it)."""
+    if plan not in PLANS:
+        raise ValueError(f"unknown plan {plan!r}: expected one of {PLANS}")
+    if cells and effector_in_prompt:
+        raise ValueError("cells already writes the arm's cell: give cells or effector_in_prompt, not both")
+    return bool(effector_in_prompt or cells)
 CELL_WORDS = ("block", "other")  # the cells option's names for the first and second named object
 
 

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from data import prompts
 from langtable import checks
 from langtable.render import DEFAULT_SIZE
 
@@ -130,19 +131,16 @@ class VLAConfig:
             raise ValueError(f"token grid {g} is not a multiple of token_merge {self.token_merge}")
         if self.width % self.heads or self.img_width % self.img_heads:
             raise ValueError("widths must be divisible by their head counts")
-        if self.plan not in ("", "relative", "absolute"):  # data.prompts.PLANS
-            raise ValueError(f"plan must be '', 'relative' or 'absolute', got {self.plan!r}")
+        prompts.prompt_options(self.plan, self.cells, self.effector_in_prompt)
         if self.matmul_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"matmul_dtype must be 'float32' or 'bfloat16', got {self.matmul_dtype!r}")
-        if self.cells and self.effector_in_prompt:
-            raise ValueError("cells already writes the arm's cell: give cells or effector_in_prompt, not both")
         if not 1 <= self.execute <= self.chunk:
             raise ValueError(f"execute must lie in [1, chunk={self.chunk}], got {self.execute}")
 
     @property
     def arm_in_prompt(self) -> bool:
         """The action prompt carries the arm's grid cell (effector_in_prompt, or cells with it)."""
-        return self.effector_in_prompt or self.cells
+        return prompts.prompt_options(self.plan, self.cells, self.effector_in_prompt)
 
     @property
     def bf16(self) -> bool:

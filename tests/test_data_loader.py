@@ -364,7 +364,7 @@ def test_action_part_drops_the_plan_and_names_a_short_answer():
         codec.parse(prompts.action_part("1 2 3 4 5  6", "relative"))
     with pytest.raises(ValueError, match="unknown plan 'polar'"):
         prompts.plan_answer(np.zeros(2), np.zeros(2), np.zeros(2), "polar")
-    with pytest.raises(ValueError, match="plan must be"):
+    with pytest.raises(ValueError, match="unknown plan 'yes'"):
         preset("tiny", plan="yes")
 
 
