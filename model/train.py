@@ -48,12 +48,15 @@ distributed engine; nothing here is written for it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 import traceback
 from collections import defaultdict
@@ -419,6 +422,23 @@ class NonFiniteLoss(RuntimeError):
 OPTION_PARAMS = {"['num_proj']"}
 
 
+@contextlib.contextmanager
+def _save_uninterrupted():
+    """Ctrl-C during a checkpoint save is held until the save is done (then raised): an
+    interrupt inside Orbax's save left a half-written step folder and its threads' errors."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = []
+    old = signal.signal(signal.SIGINT, lambda *a: held.append(1))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+    if held:
+        raise KeyboardInterrupt
+
+
 def _shapes(tree) -> dict[str, tuple[int, ...]]:
     return {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
@@ -618,10 +638,11 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         state = loader.state() if hasattr(loader, "state") else None
         # with the window's partial sums: a resume logs the same rows as an uninterrupted run
         meta = {"step": step, "loader": state, "log_sums": {t: v.tolist() for t, v in sums.items()}}
-        if avg is None:
-            ck.save(step, params, opt_state, meta)
-        else:
-            ck.save(step, avg, {"opt": opt_state, "raw": params}, {**meta, "ema": tcfg.ema})
+        with _save_uninterrupted():
+            if avg is None:
+                ck.save(step, params, opt_state, meta)
+            else:
+                ck.save(step, avg, {"opt": opt_state, "raw": params}, {**meta, "ema": tcfg.ema})
 
     bar = progress_bar(tcfg.steps, "train", progress, initial=start, unit="step")
     sums: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(4))  # loss, correct, count, n
@@ -676,9 +697,19 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                 plot_curves(metrics_path, out / "curves.png")
                 last_plot = time.perf_counter()
                 t0 += last_plot - t_plot  # drawing is not training: keep it out of the rate
-    finally:
+    except BaseException:
+        # failing anyway (Ctrl-C, a bad shard): stop the loader's decoding thread, and let a
+        # checkpoint manager interrupted mid-save not replace the run's own error with its own
         bar.close()
-        ck.close()
+        for close in (getattr(loader, "close", None), ck.close):
+            if close is not None:
+                with contextlib.suppress(Exception):
+                    close()
+        raise
+    bar.close()
+    ck.close()
+    if hasattr(loader, "close"):
+        loader.close()
     return {"step": step, "val": last_val, "params": params if avg is None else avg, "cfg": cfg, "tok": tok}
 
 

@@ -969,6 +969,23 @@ def test_moves_and_extrapolated_soup(run, tmp_path, tok, capsys):
     assert not (tmp_path / "bad").exists()
 
 
+def test_ctrl_c_during_a_checkpoint_save_is_held_until_it_is_done():
+    import os
+    import signal
+
+    from model.train import _save_uninterrupted
+
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with _save_uninterrupted():
+            os.kill(os.getpid(), signal.SIGINT)  # delivered here, held
+            done.append("the save finished")
+    assert done == ["the save finished"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    with _save_uninterrupted():  # no Ctrl-C: nothing raised
+        pass
+
+
 def test_train_cli_says_how_to_resume_when_interrupted(tmp_path, capsys, monkeypatch):
     from test_data_store import make_dataset
 
