@@ -41,7 +41,8 @@ def scan(root: Path, manifest: dict, keep: int = 0) -> dict:
         # a bit flip, or another dataset's shard copied in, is an error, not a count
         shard = store.read_shard(root, k, manifest["shards"][str(k)], manifest)
         if k in picked:
-            for e in range(len(shard.episodes_meta) if len(picked) < keep else 1):
+            n = len(shard.episodes_meta)  # 0 where every episode failed and none was kept
+            for e in range(n if len(picked) < keep else min(n, 1)):
                 if len(kept) < keep:
                     kept.append(shard.episode(e))
         actions.append(shard.arrays["action"])

@@ -264,6 +264,13 @@ def test_inspect_writes_its_outputs(reference, tmp_path, monkeypatch):
         firsts = [store.read_shard(reference, k, manifest["shards"][str(k)], manifest).episode(0) for k in picked[:3]]
         assert [e.instruction for e in kept] == [e.instruction for e in firsts]
     assert len(kept) == 3
+    # shards where every episode failed and none was kept store no episodes: skipped, not an IndexError
+    sparse = tmp_path / "sparse"
+    gen.generate(sparse, dataclasses.replace(CFG, episodes=6, shard_size=1, keep_failed=False, max_steps=12),
+                 workers=1, progress=False)
+    stored = [e["stored"] for e in store.load_manifest(sparse)["shards"].values()]
+    assert 0 in stored and sum(stored) > 0, stored
+    assert inspect.main([str(sparse), "--out", str(tmp_path / "sparse_plots"), "--sheet", "2", "--video", "0"]) == 0
     for name in ("summary.json", "lengths.png", "actions.png", "contact_sheet.png", "oracle.webm"):
         assert (tmp_path / name).stat().st_size > 0, name
     s = json.loads((tmp_path / "summary.json").read_text())
