@@ -47,6 +47,7 @@ import json
 import os
 import secrets
 import shlex
+import warnings
 import zipfile
 import zlib
 from dataclasses import dataclass, field
@@ -482,10 +483,13 @@ def check_schema(manifest: dict, path: str | Path) -> None:
     if manifest.get("num_shards") != n:
         raise ManifestError(f"manifest {path}: num_shards is {manifest.get('num_shards')!r}, but its args "
                             f"make {n} shards (an edited manifest)")
-    # counts are recomputed from the entries at every write: ones that differ were edited
-    if manifest.get("counts") != summarize(manifest):
-        raise ManifestError(f"manifest {path}: its counts do not match its shard entries (an edited "
-                            "manifest); the entries are what the shards were checked against")
+    # counts are derived (recomputed from the entries at every write), and read from here on:
+    # ones that differ were edited, or the entries were (a hand-made subset), so they are redone
+    counts = summarize(manifest)
+    if manifest.get("counts") != counts:
+        warnings.warn(f"manifest {path}: its counts do not match its shard entries (an edited manifest?); "
+                      "using the counts of the entries, against which every shard is checked", stacklevel=3)
+        manifest["counts"] = counts
 
 
 def fingerprint(args: dict) -> str:

@@ -309,7 +309,6 @@ def test_a_foreign_or_flipped_shard_is_refused_before_anything_is_written(refere
                           (lambda m: m.pop("args"), "'args' is missing"),
                           (lambda m: m.update(shards=None), "'shards' is missing"),
                           (lambda m: m.update(num_shards="2"), "num_shards is '2'"),
-                          (lambda m: m["counts"].update(successes="x"), "counts do not match"),
                           (lambda m: m["shards"]["0"].update(episodes=[0, 99]), "entry says"),
                           (lambda m: m["shards"]["0"].update(families={"juggle": 1}), "families must map")]:
         m = json.loads((reference / store.MANIFEST).read_text())
@@ -317,6 +316,12 @@ def test_a_foreign_or_flipped_shard_is_refused_before_anything_is_written(refere
         (tmp_path / "relisted" / store.MANIFEST).write_text(json.dumps(m))
         with pytest.raises(store.ManifestError, match=message):
             store.load_manifest(tmp_path / "relisted")
+    # counts are derived: edited ones (or a hand-made subset's) are redone from the entries, with a warning
+    m = json.loads((reference / store.MANIFEST).read_text())
+    m["counts"]["successes"] = "x"
+    (tmp_path / "relisted" / store.MANIFEST).write_text(json.dumps(m))
+    with pytest.warns(UserWarning, match="counts do not match its shard entries"):
+        assert store.load_manifest(tmp_path / "relisted")["counts"] == store.load_manifest(reference)["counts"]
 
 
 def test_a_negative_seed_is_refused_before_anything_is_written(tmp_path, capsys):
