@@ -32,7 +32,7 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from data.store import atomic_write
+from data.store import atomic_write, remove_stale_temps
 from eval import failures, metrics
 from eval.policies import (
     SPECS,
@@ -406,6 +406,7 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
                              f"{ {k: old.get(k) for k in diff} } vs { {k: config[k] for k in diff} }{why}")
 
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)  # what a killed write left (its pid in the name, gone)
     _write_json(out / "run.json", config)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     specs = episode_specs(families, args.seeds, args.episodes, args.first_seed)

@@ -25,7 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import serialization, traverse_util
 
-from data.store import atomic_write
+from data.store import atomic_write, remove_stale_temps
 from langtable import checks
 from langtable.cli import out_dir
 from model.tokenizer import Tokenizer
@@ -218,6 +218,7 @@ def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str =
         raise ValueError(f"export dtype must be float16 or float32, got {dtype!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)  # what a killed write left (its pid in the name, gone)
     host = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), params)
     blob = serialization.msgpack_serialize(serialization.to_state_dict(host))
     atomic_write(out / "params.msgpack", blob)

@@ -73,7 +73,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from data import prompts
 from data.loader import EmptySplitError, check_weights
-from data.store import atomic_write
+from data.store import atomic_write, remove_stale_temps
 from langtable import codec
 from langtable.cli import out_dir
 from langtable.progress import progress_bar
@@ -552,6 +552,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         init_params_from, tok, origin = _load_init(init_from, cfg, tcfg.seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)  # what a killed write left (its pid in the name, gone)
     conf_path = out / "config.json"
     if conf_path.exists():  # resuming: the run's own config and tokenizer win, and must agree
         cfg, tok, conf, tcfg, rewrite = _check_resume(out, cfg, tcfg, teacher)
@@ -618,11 +619,12 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
         # but its float bits differ from an uninterrupted run's: config.json says from which step
         now = device_summary()
         was = (conf.get("resumed_on") or [{"devices": conf.get("devices")}])[-1]["devices"]
-        if now != was:
+        moved = was is not None and now != was  # a config.json from before devices were recorded: unknown
+        if moved:
             print(f"warning: {out} trained on {was} up to step {start} and resumes on {now}: from here its "
                   "float bits differ from a run made on one layout (config.json records it)", file=sys.stderr)
             conf = {**conf, "resumed_on": [*conf.get("resumed_on", []), {"step": start, "devices": now}]}
-        if rewrite or now != was:  # more steps or other intervals, accepted by every check above
+        if rewrite or moved:  # more steps or other intervals, accepted by every check above
             ckpt_lib.write_json(conf_path, {**conf, "train": dataclasses.asdict(tcfg)})
 
     def run_eval(step: int) -> dict:

@@ -260,6 +260,20 @@ def test_plot_groups_several_results(tmp_path, capsys):
     assert "is a folder" in capsys.readouterr().err
 
 
+def test_a_killed_writers_temp_file_is_swept_by_the_next_run(tmp_path):
+    import subprocess
+    import sys
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    out = tmp_path / "out"
+    out.mkdir()
+    stale = out / f".results.json.{dead.pid}.abcd1234.tmp"  # data.store.atomic_write's temp name
+    stale.write_text("half")
+    _eval(tmp_path, name="out", policy="random")
+    assert not stale.exists()
+
+
 def test_plot_draws_from_the_episodes_and_refuses_other_benchmarks(tmp_path, capsys):
     from eval import plot
 

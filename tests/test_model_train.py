@@ -900,6 +900,12 @@ def test_a_resume_repeats_the_trajectory_settings_and_config_json_follows_the_re
     assert conf["resumed_on"] == [{"step": 2, "devices": train_mod.device_summary()}]
     train(preset("tiny"), dataclasses.replace(same, steps=4), out, _factory(), tok=tok, progress=False)
     assert len(json.loads((out / "config.json").read_text())["resumed_on"]) == 1  # the same layout again
+    conf = json.loads((out / "config.json").read_text())
+    conf.pop("resumed_on")
+    conf.pop("devices")  # a run from before devices were recorded: nothing to compare with
+    ckpt_lib.write_json(out / "config.json", conf)
+    train(preset("tiny"), dataclasses.replace(same, steps=5), out, _factory(), tok=tok, progress=False)
+    assert "resumed_on" not in json.loads((out / "config.json").read_text())
     # kept snapshots: a resume keeps the run's period (or none given), never another one
     kept = tmp_path / "kept"
     train(preset("tiny"), dataclasses.replace(tcfg, keep_every=2), kept, _factory(), tok=tok, progress=False)
