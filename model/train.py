@@ -424,8 +424,9 @@ OPTION_PARAMS = {"['num_proj']"}
 
 @contextlib.contextmanager
 def _save_uninterrupted():
-    """Ctrl-C during a checkpoint save is held until the save is done (then raised): an
-    interrupt inside Orbax's save left a half-written step folder and its threads' errors."""
+    """Ctrl-C during a checkpoint save is held until the save is done, then delivered to the
+    handler there was (KeyboardInterrupt, or nothing where SIGINT is ignored): an interrupt
+    inside Orbax's save left a half-written step folder and its threads' errors."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -436,7 +437,7 @@ def _save_uninterrupted():
     finally:
         signal.signal(signal.SIGINT, old)
     if held:
-        raise KeyboardInterrupt
+        signal.raise_signal(signal.SIGINT)
 
 
 def _shapes(tree) -> dict[str, tuple[int, ...]]:

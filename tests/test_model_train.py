@@ -981,15 +981,24 @@ def test_ctrl_c_during_a_checkpoint_save_is_held_until_it_is_done():
 
     from model.train import _save_uninterrupted
 
-    done = []
-    with pytest.raises(KeyboardInterrupt):
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN where the suite runs in the background
+    try:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a foreground process
+        done = []
+        with pytest.raises(KeyboardInterrupt):
+            with _save_uninterrupted():
+                os.kill(os.getpid(), signal.SIGINT)  # delivered here, held
+                done.append("the save finished")
+        assert done == ["the save finished"]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+        with _save_uninterrupted():  # no Ctrl-C: nothing raised
+            pass
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a process that ignores SIGINT goes on ignoring it
         with _save_uninterrupted():
-            os.kill(os.getpid(), signal.SIGINT)  # delivered here, held
-            done.append("the save finished")
-    assert done == ["the save finished"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
-    with _save_uninterrupted():  # no Ctrl-C: nothing raised
-        pass
+            os.kill(os.getpid(), signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def test_train_cli_says_how_to_resume_when_interrupted(tmp_path, capsys, monkeypatch):
