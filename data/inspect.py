@@ -40,11 +40,9 @@ def scan(root: Path, manifest: dict, keep: int = 0) -> dict:
         # checked against its entry and the manifest before anything is summarised or written:
         # a bit flip, or another dataset's shard copied in, is an error, not a count
         shard = store.read_shard(root, k, manifest["shards"][str(k)], manifest)
-        if k in picked:
-            n = len(shard.episodes_meta)  # 0 where every episode failed and none was kept
-            for e in range(n if len(picked) < keep else min(n, 1)):
-                if len(kept) < keep:
-                    kept.append(shard.episode(e))
+        if k in picked:  # its first episode, or all when fewer shards than `keep` (0 stored: none)
+            per = keep if len(picked) < keep else 1
+            kept += [shard.episode(e) for e in range(min(len(shard.episodes_meta), per, keep - len(kept)))]
         actions.append(shard.arrays["action"])
         for m in shard.meta["episodes_meta"]:
             fams.append(m["family"])

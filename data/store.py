@@ -171,6 +171,12 @@ def atomic_write(path: Path, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
+def write_json(path: str | Path, obj) -> None:
+    """`obj` as indented JSON, written with atomic_write (the project's JSON files: manifests,
+    configs, eval results)."""
+    atomic_write(Path(path), (json.dumps(obj, indent=1) + "\n").encode())
+
+
 def _zombie(pid: int) -> bool:
     """Whether pid is a zombie (Linux /proc): dead, but not yet reaped. A worker killed with its
     parent is reparented, and a container's init may never reap it."""
@@ -550,7 +556,7 @@ def write_manifest(root: str | Path, manifest: dict) -> dict:
     """Refresh `counts`, sort the shard entries and write atomically; returns the manifest."""
     manifest["shards"] = dict(sorted(manifest["shards"].items(), key=lambda kv: int(kv[0])))
     manifest["counts"] = summarize(manifest)
-    atomic_write(manifest_path(root), (json.dumps(manifest, indent=1) + "\n").encode())
+    write_json(manifest_path(root), manifest)
     return manifest
 
 

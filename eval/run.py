@@ -32,7 +32,7 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from data.store import atomic_write, remove_stale_temps
+from data.store import remove_stale_temps, write_json
 from eval import failures, metrics
 from eval.policies import (
     SPECS,
@@ -78,8 +78,7 @@ def code_version() -> dict:
     return provenance.code_version()
 
 
-def _write_json(path: Path, obj) -> None:
-    atomic_write(path, (json.dumps(obj, indent=1, sort_keys=False) + "\n").encode())
+_write_json = write_json  # one name for run.json and results.json (a test intercepts it)
 
 
 def read_episodes(path: Path) -> list[dict]:

@@ -25,7 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import serialization, traverse_util
 
-from data.store import atomic_write, remove_stale_temps
+from data.store import atomic_write, remove_stale_temps, write_json
 from langtable import checks
 from langtable.cli import out_dir
 from model.tokenizer import Tokenizer
@@ -43,10 +43,6 @@ def resolve(path: str | Path) -> Path:
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing or unreadable; the message names the path and the problem."""
-
-
-def write_json(path: Path, obj) -> None:
-    atomic_write(Path(path), json.dumps(obj, indent=1).encode())
 
 
 class Checkpointer:

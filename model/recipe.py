@@ -44,7 +44,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from data.store import atomic_write
+from data.store import write_json
 from langtable import checks
 from langtable.cli import out_dir
 
@@ -385,7 +385,7 @@ def check_same_recipe(cfg: RecipeConfig) -> None:
             raise ValueError(f"{cfg.out} holds a recipe started with other flags (theirs, now): {diff}; "
                              "rerun with those flags or use a new --out")
         return
-    atomic_write(path, json.dumps(mine, indent=1).encode())
+    write_json(path, mine)
 
 
 def run(cfg: RecipeConfig) -> dict:
@@ -404,8 +404,8 @@ def run(cfg: RecipeConfig) -> dict:
             execute([probe_step(cfg)], logs)
             rate = probe_rate(Path(cfg.out) / "train" / "probe")
             auto = auto_steps(cfg, rate)
-            atomic_write(fixed, json.dumps({"steps": auto, "probe_examples_per_s": rate,
-                                            "minutes": cfg.minutes, "batch": cfg.batch}).encode())
+            write_json(fixed, {"steps": auto, "probe_examples_per_s": rate,
+                               "minutes": cfg.minutes, "batch": cfg.batch})
         print(f"recipe: SEED:auto runs train {auto} steps of {cfg.batch}", flush=True)
     execute([run_step(cfg, s, n, auto) for s, n in cfg.runs], logs, cfg.parallel)
     execute(steps_after_runs(cfg), logs)
