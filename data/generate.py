@@ -9,8 +9,9 @@ unions to the same dataset, and rerunning the same command after a crash (even k
 only the shards that are missing. Each shard is written to a temporary name, fsync'd and renamed
 when complete; the manifest is updated under a file lock after every shard.
 
---relabel-with POLICY (DAgger): POLICY ("random" or a checkpoint path) drives the env and the
-oracle's action for each visited state is stored as the label. The policy is loaded through
+--relabel-with POLICY (DAgger): POLICY ("random", "default" or a checkpoint path) drives the env
+and the oracle's action for each visited state is stored as the label; a resume takes any name
+of the same checkpoint folder (relative, absolute, "default"). The policy is loaded through
 `eval.policies.make_policy`, imported lazily here: with `model.train`'s one-thread XLA flags for
 the relabel workers, data/'s upward imports, used only on this path (no other module of data/
 imports eval/ or model/). With
@@ -373,6 +374,16 @@ def _describe_diff(old: dict, new: dict) -> str:
     return ", ".join(f"{k}: manifest {old.get(k)!r} vs now {new.get(k)!r}" for k in keys if old.get(k) != new.get(k))
 
 
+def _comparable(args: dict) -> dict:
+    """Manifest args as a resume compares them: a checkpoint --relabel-with / --label-with by its
+    resolved path (relative, absolute and "default" alike), as `langtable eval --resume` does."""
+    specs = {k: args[k] for k in ("relabel_with", "label_with") if args.get(k) not in (None, "oracle", "random")}
+    if not specs:
+        return args
+    policies = importlib.import_module("eval.policies")  # the relabel path's upward import (module docstring)
+    return {**args, **{k: policies.policy_key(v) for k, v in specs.items()}}
+
+
 def open_dataset(root: Path, cfg: GenConfig, weights: dict | None = None) -> dict:
     """Create DIR/manifest.json, or check that the existing one has the same args. weights:
     {"relabel_with" / "label_with": the policy's parameters' fingerprint}, recorded beside the
@@ -384,7 +395,7 @@ def open_dataset(root: Path, cfg: GenConfig, weights: dict | None = None) -> dic
         store.remove_stale_temps(root)
         if store.manifest_path(root).exists():
             manifest = store.load_manifest(root)
-            if manifest["args"] != args:
+            if _comparable(manifest["args"]) != _comparable(args):
                 raise store.ManifestError(
                     f"{store.manifest_path(root)} was generated with different args ({_describe_diff(manifest['args'], args)}); "
                     f"rerun with the same args to resume (`{store.generate_command(manifest['args'], root)}`) "

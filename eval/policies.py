@@ -41,6 +41,14 @@ def resolve_spec(spec: str) -> str:
     return str(resolve(spec))
 
 
+def policy_key(spec: str | None) -> str | None:
+    """A policy spec as a resume compares it: a checkpoint by its resolved absolute path, so that
+    a relative path, an absolute one and "default" name the same shipped folder alike."""
+    if spec is None or spec in SPECS:
+        return spec
+    return str(Path(resolve_spec(spec)).resolve())
+
+
 @runtime_checkable
 class Policy(Protocol):
     def reset(self, n: int) -> None: ...

@@ -40,6 +40,7 @@ from eval.policies import (
     decoding_kwargs,
     make_policy,
     policy_config,
+    policy_key,
     resolve_spec,
 )
 from eval.rollout import (
@@ -338,13 +339,6 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
     return families, env_cfg
 
 
-def _policy_key(spec: str | None) -> str | None:
-    """A policy spec as a --resume compares it: a checkpoint by its resolved path."""
-    if spec is None or spec in SPECS:
-        return spec
-    return str(Path(resolve_spec(spec)).resolve())
-
-
 def policy_kwargs(args: argparse.Namespace) -> dict:
     if args.policy == "oracle":
         return {"noise": args.oracle_noise, "seed": args.policy_seed}
@@ -379,46 +373,21 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
     # a folder trained on or re-exported since is not resumed as the same policy
     config = {"policy": args.policy, "split": args.split, "env": asdict(env_cfg), "policy_kw": kw,
               "oracle_labels": bool(args.oracle_labels), "weights": getattr(policy, "weights", None)}
-    if args.resume and not (out / "run.json").exists() and jsonl.exists() and jsonl.stat().st_size:
-        raise UsageError(f"--resume: {out} holds episodes but no run.json, so which policy and settings "
-                         "ran them cannot be checked: evaluate into a new --out")
-    if args.resume and (out / "run.json").exists():
-        try:
-            old = json.loads((out / "run.json").read_text())
-            if not isinstance(old, dict):
-                raise ValueError("not a JSON object")
-        except ValueError as e:
-            raise UsageError(f"--resume: {out / 'run.json'} is corrupt ({e}): evaluate into a new --out") from e
-        # a run.json from before the key recorded no weights: it resumes as before, unchecked
-        old = {**CONFIG_DEFAULTS, "weights": config["weights"], **old}
-        if "escape" in kw:  # a VLA checkpoint (not a state-BC folder)
-            old["policy_kw"] = {**VLA_KW_DEFAULTS, **old.get("policy_kw", {})}
-        # a checkpoint is the same one however it was named (relative, absolute, "default")
-        old["policy"] = _policy_key(old.get("policy"))
-        diff = [k for k in CONFIG_KEYS
-                if json.dumps(old.get(k), sort_keys=True)
-                != json.dumps(_policy_key(config[k]) if k == "policy" else config[k], sort_keys=True)]
-        if diff:
-            why = (" (the checkpoint's parameters changed since: trained on or re-exported; evaluate it "
-                   "into a new --out)") if "weights" in diff else ""
-            raise UsageError(f"--resume: {out} was run with a different {', '.join(diff)}: "
-                             f"{ {k: old.get(k) for k in diff} } vs { {k: config[k] for k in diff} }{why}")
+    if args.resume:
+        check_resume(out, config)
 
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)  # what a killed write left (its pid in the name, gone)
     _write_json(out / "run.json", config)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     specs = episode_specs(families, args.seeds, args.episodes, args.first_seed)
-    wanted = {s.key for s in specs}
-    done = {}
     try:
-        kept = read_episodes(jsonl)
+        done = {(e["family"], e["seed"], e["episode"]): e for e in read_episodes(jsonl)}
     except ValueError as e:
         raise UsageError(f"--resume: {e}") from e
-    for e in kept:
-        done[(e["family"], e["seed"], e["episode"])] = e
     todo = [s for s in specs if s.key not in done]
     if done:
+        wanted = {s.key for s in specs}
         log(f"resume: {sum(k in wanted for k in done)} finished episodes kept, {len(todo)} to run")
 
     filmed = {s.key: s for s in video_specs(families, args.episodes, args.video, args.first_seed)}
@@ -471,6 +440,46 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
         "episodes": episodes,
     }
     _write_json(out / "results.json", results)
+    write_report(args, results, summary, stats, log)
+    return results
+
+
+def check_resume(out: Path, config: dict) -> None:
+    """--resume: UsageError unless `out`'s run.json names the same policy (however the checkpoint
+    was named), split, env settings, decoding and weights as `config` (evaluate()'s run.json dict)."""
+    jsonl = out / "episodes.jsonl"
+    if not (out / "run.json").exists():
+        if jsonl.exists() and jsonl.stat().st_size:
+            raise UsageError(f"--resume: {out} holds episodes but no run.json, so which policy and settings "
+                             "ran them cannot be checked: evaluate into a new --out")
+        return
+    try:
+        old = json.loads((out / "run.json").read_text())
+        if not isinstance(old, dict):
+            raise ValueError("not a JSON object")
+    except ValueError as e:
+        raise UsageError(f"--resume: {out / 'run.json'} is corrupt ({e}): evaluate into a new --out") from e
+    # a run.json from before the key recorded no weights: it resumes as before, unchecked
+    old = {**CONFIG_DEFAULTS, "weights": config["weights"], **old}
+    if "escape" in config["policy_kw"]:  # a VLA checkpoint (not a state-BC folder)
+        old["policy_kw"] = {**VLA_KW_DEFAULTS, **old.get("policy_kw", {})}
+    # a checkpoint is the same one however it was named (relative, absolute, "default")
+    old["policy"] = policy_key(old.get("policy"))
+    diff = [k for k in CONFIG_KEYS
+            if json.dumps(old.get(k), sort_keys=True)
+            != json.dumps(policy_key(config[k]) if k == "policy" else config[k], sort_keys=True)]
+    if diff:
+        why = (" (the checkpoint's parameters changed since: trained on or re-exported; evaluate it "
+               "into a new --out)") if "weights" in diff else ""
+        raise UsageError(f"--resume: {out} was run with a different {', '.join(diff)}: "
+                         f"{ {k: old.get(k) for k in diff} } vs { {k: config[k] for k in diff} }{why}")
+
+
+def write_report(args: argparse.Namespace, results: dict, summary: dict, stats: RolloutStats, log=print) -> None:
+    """table.md and success.png beside results.json, and the table and throughput printed."""
+    out: Path = args.out
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    failed, videos = results["failures"], results["videos"]
     name = args.policy + (f" + {len(args.ensemble)} more (ensemble)" if args.ensemble else "")
     title = (f"**{name}**, split `{args.split}`, {args.blocks}, {args.episodes} episodes x "
              f"{args.seeds} seeds per family{f' (seeds {seeds[0]}-{seeds[-1]})' if args.first_seed else ''}, "
@@ -494,7 +503,6 @@ def evaluate(args: argparse.Namespace, argv: list[str] | None = None, log=print)
             f"{100 * stats.policy_s / max(stats.wall_s * args.workers, 1e-9):.0f}% of the time)")
     log(f"wrote {out / 'results.json'}, {out / 'table.md'}, {out / 'success.png'}"
         + (f", {len(videos)} videos in {out / 'videos'}" if videos else ""))
-    return results
 
 
 def write_videos(out: Path, specs: list[EpisodeSpec], log=print, gif_clips: int = 4) -> list[str]:

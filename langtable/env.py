@@ -6,7 +6,7 @@ Observation (Dict): "rgb" uint8 (H, W, 3) top-down image (default 96 x 128, up t
 "effector" float32 (2,) the pusher's centre, metres; "effector_target" float32 (2,) the
 commanded target, metres; "instruction" str.
 
-Action: Box(-0.05, 0.05, (2,), float64), metres: a delta added to the previous *target*
+Action: Box(-0.05, 0.05, (2,), float64) (the bound float32's 0.05, so float32 actions fit), metres: a delta added to the previous *target*
 (Language-Table semantics), then the target is clipped to the board. Each axis is first clipped
 to [-codec.ACTION_MAX, codec.ACTION_MAX]. float64 actions are used as given (no float32 cast),
 so `codec.decode(text)` replays bit for bit. A NaN/inf entry, a wrong shape, a non-numeric
@@ -190,7 +190,10 @@ class LanguageTableEnv(gym.Env):
             "effector_target": spaces.Box(lo, hi, (2,), np.float32),
             "instruction": spaces.Text(INSTRUCTION_MAX_LEN, min_length=1, charset=INSTRUCTION_CHARSET),
         })
-        self.action_space = spaces.Box(-codec.ACTION_MAX, codec.ACTION_MAX, (2,), np.float64)  # float64: the codec's actions (codec.decode) lie in it as given
+        # float64, so the codec's actions (codec.decode) lie in it as given; the bound is float32's
+        # rounding of 5 cm (0.0500000007), so a float32 action at the edge lies in it too
+        edge = max(codec.ACTION_MAX, float(np.float32(codec.ACTION_MAX)))
+        self.action_space = spaces.Box(-edge, edge, (2,), np.float64)
         self._renderer = render.Renderer((h, w))
         self._big_renderer: render.Renderer | None = None
         self._scene: physics.Scene | None = None

@@ -23,6 +23,7 @@ The plan, re-derived every step:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -44,6 +45,9 @@ class OracleConfig:
     press: float = 0.004  # contact distance is this much inside the block's inscribed size
     align_tol: float = 0.010  # lateral error allowed to start pushing
     push_tol: float = 0.018  # lateral error allowed while already in contact
+    contact_tol: float = 0.010  # in contact: at most this much farther behind the block than c
+    push_near: float = 0.015  # pushing allowed from this much nearer than c behind the block ...
+    push_far: float = 0.012  # ... to this much farther than the pre-push point (c + gap)
     clearance: float = 0.010  # margin around objects on the pusher's and the block's path
     block2block_stop: float = 0.03  # block2block: aim to stop this far from the target's centre
     noise: float = 0.0  # std of Gaussian noise on executed actions, metres (0: off)
@@ -194,7 +198,7 @@ class Oracle:
     def __init__(self, config: OracleConfig | None = None, seed: int | None = None, noise: float | None = None):
         cfg = config or OracleConfig()
         if noise is not None:
-            cfg = OracleConfig(**{**cfg.__dict__, "noise": float(noise)})
+            cfg = dataclasses.replace(cfg, noise=float(noise))
         self.config = cfg
         self._rng = np.random.default_rng(seed)
 
@@ -232,9 +236,9 @@ class Oracle:
         rel = effector - p
         behind = -float(rel @ u)
         lateral = abs(float(u[0] * rel[1] - u[1] * rel[0]))
-        in_contact = behind < c + 0.01
+        in_contact = behind < c + cfg.contact_tol
         tol = cfg.push_tol if in_contact else cfg.align_tol
-        if lateral < tol and c - 0.015 < behind < c + cfg.gap + 0.012:
+        if lateral < tol and c - cfg.push_near < behind < c + cfg.gap + cfg.push_far:
             # block2block succeeds while the blocks are still apart: stop short of the target
             slack = cfg.block2block_stop if task.family == "block2block" else 0.0
             remaining = max(float(np.linalg.norm(goal - p)) - slack, 0.0)

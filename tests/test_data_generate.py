@@ -530,3 +530,22 @@ def test_a_relabelling_resumed_after_its_checkpoint_changed_is_refused(tmp_path)
     with pytest.raises(store.ManifestError, match="made with other weights at the same path"):
         gen.generate(tmp_path / "ds", cfg, workers=1, progress=False)
     assert len(store.load_manifest(tmp_path / "ds")["shards"]) == 1
+
+
+def test_a_relabelling_resumes_under_any_name_of_its_checkpoint(tmp_path, monkeypatch):
+    """"default", the shipped folder's absolute path and a relative one name the same checkpoint:
+    a resume under another of them goes on (as `langtable eval --resume` does); another
+    checkpoint is refused."""
+    repo = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(repo)
+    base = dict(episodes=6, tasks=("block2block",), blocks="block4", seed=3, max_steps=3, shard_size=2,
+                keep_failed=True)
+    ds = tmp_path / "ds"
+    gen.generate(ds, gen.GenConfig(**base, relabel_with="default"), workers=1, shards="0:1", progress=False)
+    absolute = str(repo / "model" / "checkpoints" / "default")
+    gen.generate(ds, gen.GenConfig(**base, relabel_with=absolute), workers=1, shards="1:2", progress=False)
+    gen.generate(ds, gen.GenConfig(**base, relabel_with="model/checkpoints/default"), workers=1, progress=False)
+    manifest = store.load_manifest(ds)
+    assert len(manifest["shards"]) == 3 and manifest["args"]["relabel_with"] == "default"
+    with pytest.raises(store.ManifestError, match="different args"):
+        gen.generate(ds, gen.GenConfig(**base, relabel_with="model/checkpoints/stage12"), workers=1, progress=False)

@@ -55,9 +55,13 @@ def test_make_registers_and_passes_check_env():
     assert obs["effector"].dtype == np.float32 and obs["effector_target"].dtype == np.float32
     assert set(info) >= {"success", "task", "instruction", "fallen", "task_spec"}
     assert info["task"] == "block2block" and info["instruction"] == obs["instruction"]
-    assert env.action_space.high[0] == codec.ACTION_MAX
-    # the codec's float64 actions, the edges included, lie in the space as the env takes them
+    assert codec.ACTION_MAX <= env.action_space.high[0] < codec.ACTION_MAX + 1e-9
+    # the codec's float64 actions, the edges included, lie in the space as the env takes them,
+    # and so do float32 ones (float32 rounds 0.05 up)
     assert all(env.action_space.contains(codec.decode(t)) for t in ("3 -2", "10 10", "-10 -10"))
+    edge = np.float32(codec.ACTION_MAX)
+    assert env.action_space.contains(np.array([edge, -edge], np.float32))
+    assert not env.action_space.contains(np.array([np.nextafter(edge, np.float32(1)), 0], np.float32))
 
 
 def test_same_seed_same_actions_identical_in_process_and_in_a_subprocess():

@@ -216,3 +216,24 @@ def test_first_hop_breaks_ties_as_the_reference_does():
         assert _first_hop(w.tolist()) == want, w
         seen["none" if want is None else "start" if want == 0 else "goal" if want == 1 else "waypoint"] += 1
     assert min(seen.values()) > 50, seen
+
+
+def test_the_push_window_and_contact_tolerance_are_the_configs():
+    """OracleConfig's push window and contact tolerance are what the oracle reads: with an
+    empty window it never pushes, and a contact tolerance that counts no state as in contact
+    (so the stricter lateral tolerance always applies) relabels some states of its episode."""
+    from langtable.oracle import OracleConfig
+
+    ok, texts = _rollout("block2block", 3, Oracle())
+    assert ok
+    never = OracleConfig(push_near=-1.0)  # pushing would need the pusher 1 m nearer than contact
+    assert not _rollout("block2block", 3, Oracle(never), max_steps=60)[0]
+    env = gym.make(langtable.ENV_ID, task="block2block", blocks="block8")
+    env.reset(seed=3)
+    states = []
+    for text in texts[:-1]:
+        states.append(env.unwrapped.get_state())
+        env.step(codec.decode(text))
+    default, strict = Oracle(), Oracle(OracleConfig(contact_tol=-1.0))
+    assert [default.act_text(s) for s in states] == texts[:-1]
+    assert any(default.act_text(s) != strict.act_text(s) for s in states)
