@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from eval import run
-from eval.policies import make_policy
+from eval.policies import make_policy, policy_key
 from eval.rollout import EnvConfig, episode_specs, rollout, split_config
 from eval.video import read_video, write_gif, write_video
 
@@ -393,8 +393,8 @@ def test_default_names_the_shipped_policy_from_any_folder(tmp_path, monkeypatch)
     args = run.build_parser().parse_args(["--out", "x", "--policy", STAGE12, "--ensemble", "default"])
     run.validate(args)
     assert args.ensemble == [SHIPPED]
-    assert run._policy_key("default") == run._policy_key(SHIPPED) == str(Path(SHIPPED).resolve())
-    assert run._policy_key("oracle") == "oracle"
+    assert policy_key("default") == policy_key(SHIPPED) == str(Path(SHIPPED).resolve())
+    assert policy_key("oracle") == "oracle"
     # the other tools take it too: they load through model.checkpoint / model.policy
     from model import checkpoint as ckpt_lib
     from model.policy import load_policy
