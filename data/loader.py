@@ -647,9 +647,19 @@ class CotrainLoader:
                 "started": self._plan is not None, "config": self._config()}
 
     def restore(self, state: dict) -> CotrainLoader:
-        """Continue from `state` (from a loader built with the same args over the same data)."""
+        """Continue from `state` (from a loader built with the same args over the same data);
+        ValueError naming the problem for a state of another version, config or shape."""
+        if not isinstance(state, dict):
+            raise ValueError(f"loader state is malformed: expected a JSON object, got {type(state).__name__}")
         if state.get("version") != STATE_VERSION:
             raise ValueError(f"loader state version {state.get('version')!r}, expected {STATE_VERSION}")
+        bad = [k for k, ok in (("config", isinstance(state.get("config"), dict)),
+                               ("started", isinstance(state.get("started"), bool)),
+                               *((k, type(state.get(k)) is int and state[k] >= 0) for k in ("epoch", "group", "pos")))
+               if not ok]
+        if bad:
+            raise ValueError(f"loader state is malformed: {', '.join(f'{k}={state.get(k)!r}' for k in bad)} "
+                             "(expected config an object, started a bool, epoch, group and pos integers >= 0)")
         if state["config"] != self._config():
             ours = self._config()
             diff = sorted(k for k in state["config"].keys() | ours.keys() if state["config"].get(k) != ours.get(k))

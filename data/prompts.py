@@ -93,7 +93,10 @@ CELL_WORDS = ("block", "other")  # the cells option's names for the first and se
 
 
 def position_cell(xy: np.ndarray) -> tuple[int, int]:
-    """Effector position (2,) metres -> (row, col) integers in [0, POS_GRID)."""
+    """Effector position (2,) metres -> (row, col) integers in [0, POS_GRID); ValueError on a
+    NaN or infinite coordinate (which would become a huge integer in the prompt)."""
+    if not np.all(np.isfinite(xy)):
+        raise ValueError(f"position must be finite metres, got {np.asarray(xy).tolist()}")
     uv = np.clip(board.to_unit(xy), 0.0, 1.0 - 1e-9)
     r, c = (uv * POS_GRID).astype(np.int64)
     return int(r), int(c)

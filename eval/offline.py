@@ -141,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
                         "failed rollouts' steps are training labels as well)")
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
     a = p.parse_args(argv)
+    if a.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {a.episodes}")
     if a.out is not None and Path(a.out).is_dir():
         p.error(f"--out {a.out} is a folder: give the JSON file to write (e.g. {Path(a.out) / 'offline.json'})")
     from model.policy import load_policy

@@ -139,6 +139,9 @@ def load(path: str | Path, step: int | None = None):
     cfg, tok, _ = read_run_files(path)
     like = param_shapes(cfg)
     if (path / "params.msgpack").is_file():
+        if step is not None:  # else --step / --average would export the one set of weights it holds
+            raise CheckpointError(f"checkpoint {path}: an export folder holds one set of weights and "
+                                  f"no steps (got step {step}); give the run folder it was exported from")
         params = _read_export(path, like)
     elif (path / "ckpt").is_dir():
         ck = Checkpointer(path)
@@ -257,7 +260,7 @@ def load_alike(paths: list[str | Path], what: str) -> list:
     """load() each of two or more distinct runs or exports, each at its latest step; they must
     share the model config (matmul_dtype included) and the tokenizer. what names the caller
     in the errors."""
-    if len(paths) < 2 or len({str(Path(p).resolve()) for p in paths}) != len(paths):
+    if len(paths) < 2 or len({str(resolve(p).resolve()) for p in paths}) != len(paths):
         raise CheckpointError(f"{what}: give two or more distinct runs or exports, got {[str(p) for p in paths]}")
     loaded = [load(p) for p in paths]
     for p, (_, c, t) in zip(paths[1:], loaded[1:], strict=True):
@@ -363,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     except CheckpointError as e:
         print(f"export: {e}", file=sys.stderr)
         return 1
-    conf = json.loads((Path(args.run) / "config.json").read_text())
+    conf = json.loads((resolve(args.run) / "config.json").read_text())  # "default": the shipped folder
     extra = {"train": conf.get("train"), "source": str(args.run)}
     if args.average is not None:
         extra["averaged_steps"] = steps

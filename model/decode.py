@@ -272,10 +272,13 @@ class Decoder:
             bias: np.ndarray | None = None) -> np.ndarray:
         """forced: per prompt, an answer prefix to emit as given (teacher forcing), or None.
         bias: float32 (B, steps, V) added to the logits, or None; steps is the answer's
-        integers when every prompt is an action prompt, else max_new."""
+        integers when every prompt is an action prompt, else max_new (at least the integers + 1
+        where some are)."""
         prompt, lens, is_action = encode_prompts(self.tok, texts, self.prompt_len)
-        # The grammar fixes an action answer's length: its integers, the forced eos left implied.
-        steps = self.ints if is_action.all() else self.max_new
+        # The grammar fixes an action answer's length: its integers, the forced eos left implied;
+        # in a batch mixed with other tasks, at least those integers and their eos
+        steps = (self.ints if is_action.all() else
+                 max(self.max_new, self.ints + 1) if is_action.any() else self.max_new)
         if lens.max() + 1 + steps > self.cfg.max_text_len:
             i = int(lens.argmax())
             raise ValueError(f"prompt of {lens[i]} tokens plus {steps} answer tokens exceeds "

@@ -145,7 +145,11 @@ class VLAPolicy:
         return np.random.default_rng([self.seed, int(key) if seeded else 2**32 + int(key)])
 
     def __call__(self, obs: dict, states: list[dict] | None = None) -> np.ndarray:
-        rgb = np.asarray(obs["rgb"], np.uint8)
+        rgb = np.asarray(obs["rgb"])
+        if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
+            # a float frame cast to uint8 would be black ([0, 1]) or wrap (> 255), silently
+            raise ValueError(f"observation rgb must be uint8 (n, H, W, 3) in 0..255, got {rgb.dtype} "
+                             f"{rgb.shape}")
         n = rgb.shape[0]
         if n != self.n:
             raise ValueError(f"policy was reset for {self.n} envs but got {n} observations")

@@ -179,6 +179,8 @@ class VLAConfig:
 
     @staticmethod
     def from_dict(d: dict) -> VLAConfig:
+        if not isinstance(d, dict):
+            raise ValueError(f"the model config must be a JSON object, got {type(d).__name__}")
         names = {f.name for f in dataclasses.fields(VLAConfig)}
         unknown = set(d) - names
         if unknown:

@@ -198,6 +198,14 @@ def test_resume_continues_the_same_stream(ds):
     other = CotrainLoader(ds, **{**kw, "batch_size": 16})
     with pytest.raises(ValueError, match="batch_size"):
         other.restore(state)
+    # a malformed state (an edited or truncated checkpoint meta) is named, not a KeyError or TypeError
+    fresh = CotrainLoader(ds, **kw)
+    for bad, why in (([], "expected a JSON object"), ({"version": state["version"]}, "config=None"),
+                     ({**state, "epoch": None}, "epoch=None"), ({**state, "pos": -1}, "pos=-1"),
+                     ({**state, "started": "yes"}, "started='yes'")):
+        with pytest.raises(ValueError, match=f"loader state is malformed: .*{why}"):
+            fresh.restore(bad)
+    fresh.close()
 
 
 def test_val_split_is_disjoint_and_hash_based(ds):

@@ -57,3 +57,12 @@ def test_parse_cell():
     assert prompts.parse_cell("12 7") == (12, 7)
     assert prompts.parse_cell("12 7 <eos>") == (12, 7)
     assert prompts.parse_cell("12") is None and prompts.parse_cell("red moon") is None
+
+
+def test_position_cell_refuses_a_position_that_is_not_finite():
+    assert prompts.position_cell(np.array([0.0, 0.0])) == prompts.position_cell(np.zeros(2))
+    for bad in ([np.nan, 0.1], [0.1, np.inf]):
+        with pytest.raises(ValueError, match="position must be finite"):
+            prompts.position_cell(np.array(bad))
+        with pytest.raises(ValueError, match="position must be finite"):
+            prompts.action_prompt("push the red moon to the blue cube", np.array(bad))

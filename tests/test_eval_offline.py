@@ -115,3 +115,6 @@ def test_an_out_folder_is_refused_before_any_work(tmp_path, capsys):
     with pytest.raises(SystemExit):
         offline.main([str(tmp_path / "no_such_checkpoint"), "--data", str(tmp_path), "--out", str(tmp_path)])
     assert f"--out {tmp_path} is a folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # not "no solved validation episodes: generate more"
+        offline.main([str(tmp_path / "no_such_checkpoint"), "--data", str(tmp_path), "--episodes", "0"])
+    assert "--episodes must be >= 1, got 0" in capsys.readouterr().err

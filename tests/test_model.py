@@ -287,9 +287,11 @@ def test_stem_is_its_strided_convolutions(tok, fuse, stem):
     np.testing.assert_allclose(got.reshape(ref.shape), ref, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("chunk,plan", [(1, ""), (4, ""), (1, "relative"), (2, "absolute")])
+@pytest.mark.parametrize("chunk,plan", [(1, ""), (4, ""), (1, "relative"), (2, "absolute"), (4, "relative")])
 def test_constrained_decoding_always_parses(tok, chunk, plan):
-    """Untrained (random) weights: every action answer still parses; other tasks are free."""
+    """Untrained (random) weights: every action answer still parses, also where it is longer
+    than max_new (4 plan + 8 action integers against 10) in a batch mixed with another task's
+    prompt, as training's eval decodes; other tasks are free."""
     rng = np.random.default_rng(chunk)
     cfg = preset("tiny", vocab_size=len(tok), chunk=chunk, execute=1, plan=plan)
     texts = [prompts.action_prompt(s) for s in
@@ -300,6 +302,7 @@ def test_constrained_decoding_always_parses(tok, chunk, plan):
     for seed in range(3):
         dec = Decoder(noisy_params(cfg, seed), cfg, tok, max_new=10, prompt_len=40)
         answers = dec(frames, texts)
+        assert answers[:3] == dec(frames[:3], texts[:3])  # the same answers without the other task
         for answer in answers[:3]:
             words = answer.split(" ")
             assert len(words) == len(answer_slots(tok, cfg))

@@ -1130,3 +1130,35 @@ def test_cells_policy_writes_its_own_locate_answers_into_the_action_prompt(tok):
     with pytest.raises(ValueError, match="not both"):
         cfg.replace(effector_in_prompt=True)
     env.close()
+
+
+def test_an_export_has_no_steps_and_default_exports_like_its_folder(run, tmp_path, monkeypatch):
+    """An export folder holds one set of weights: a step, or an average of steps, is refused
+    (it would export those weights under a false `averaged_steps`). "default" exports as the
+    shipped folder does, from any working directory, and counts as that folder in a soup."""
+    out, _ = run
+    exp = ckpt_lib.export(*ckpt_lib.load(out), tmp_path / "export", dtype="float32")
+    with pytest.raises(ckpt_lib.CheckpointError, match="export folder holds one set of weights and no steps"):
+        ckpt_lib.load(exp, 4)
+    for flags in (["--step", "4"], ["--average", "4,8"]):
+        assert ckpt_lib.main([str(exp), str(tmp_path / "bad"), *flags]) == 1
+        assert not (tmp_path / "bad").exists()
+    monkeypatch.chdir(tmp_path)
+    assert ckpt_lib.main(["default", str(tmp_path / "shipped")]) == 0
+    again, _, _ = ckpt_lib.load(tmp_path / "shipped")
+    ref, _, _ = ckpt_lib.load("default")
+    for a, b in zip(_leaves(again), _leaves(ref), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert json.loads((tmp_path / "shipped" / "config.json").read_text())["decode"] == {"escape": 1.0}
+    with pytest.raises(ckpt_lib.CheckpointError, match="two or more distinct"):
+        ckpt_lib.soup(["default", ckpt_lib.DEFAULT_CHECKPOINT])
+
+
+def test_a_config_json_of_the_wrong_shape_is_named_corrupt(tmp_path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    shutil.copy(ckpt_lib.DEFAULT_CHECKPOINT / "tokenizer.json", bad)
+    for conf in ({"model": []}, {"model": "small"}, {}):
+        (bad / "config.json").write_text(json.dumps(conf))
+        with pytest.raises(ckpt_lib.CheckpointError, match="corrupt config.json"):
+            ckpt_lib.load(bad)

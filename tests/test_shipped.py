@@ -2,6 +2,7 @@
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 import langtable
 from langtable import codec
@@ -29,6 +30,11 @@ def test_shipped_policy_actions_parse_on_a_live_env():
         assert codec.format_bins(codec.to_bins(action)) == codec.encode(action)
         assert np.allclose(codec.quantize(action), action) and np.all(np.abs(action) <= codec.ACTION_MAX)
         obs, *_ = env.step(action)
+    # a frame that is not uint8 0..255 (a float image) is refused, not cast to black
+    batch = {k: (np.asarray(v)[None] if k != "instruction" else [v]) for k, v in obs.items()}
+    for bad in (batch["rgb"] / 255.0, batch["rgb"][..., :2]):
+        with pytest.raises(ValueError, match="observation rgb must be uint8"):
+            policy({**batch, "rgb": bad})
 
 
 def test_the_shipped_policy_carries_its_decoding_and_a_bad_one_is_refused(tmp_path):
