@@ -272,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, RuntimeError) as e:
         p.error(str(e))
     print(f"{len(x)} steps ({val.sum()} held out) in {time.perf_counter() - t0:.0f} s")
+    if val.all():
+        p.error(f"{a.data}: all {len(x)} steps are in held-out (validation) episodes, none to train on: "
+                "generate more episodes")
     t1 = time.perf_counter()
     params = train(cfg, x[~val], bins[~val])
     minutes = (time.perf_counter() - t1) / 60

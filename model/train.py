@@ -204,8 +204,11 @@ def loss_fn(params, cfg: VLAConfig, batch):
 
 
 def lr_schedule(tcfg: TrainConfig) -> optax.Schedule:
-    """Linear warm-up to tcfg.lr, then cosine decay to 2% of it at tcfg.steps."""
-    return optax.warmup_cosine_decay_schedule(0.0, tcfg.lr, max(tcfg.warmup, 1),
+    """Linear warm-up from 0 (step 0) to tcfg.lr at step tcfg.warmup, then cosine decay to 2% of
+    it at tcfg.steps; with warmup 0, the cosine decay from tcfg.lr at step 0 (no step at lr 0)."""
+    if tcfg.warmup == 0:  # before session 36 a warm-up of one step: runs made so (none kept) resume unlike
+        return optax.cosine_decay_schedule(tcfg.lr, max(tcfg.steps, 1), alpha=0.02)
+    return optax.warmup_cosine_decay_schedule(0.0, tcfg.lr, tcfg.warmup,
                                               max(tcfg.steps, tcfg.warmup + 1), tcfg.lr * 0.02)
 
 
@@ -472,6 +475,27 @@ def _load_init(init_from: str | Path, cfg: VLAConfig, seed: int) -> tuple[dict, 
     return init_params_from, tok, origin
 
 
+def _resume_init(out: Path, conf: dict, init_from: str | Path | None, cfg: VLAConfig, seed: int) -> dict | None:
+    """The parameters a resumed run starts from when it holds no checkpoint yet (killed before
+    its first): its recorded --init-from's, checked to be the same weights, else None (its
+    checkpoint, or a run from scratch, decides). ValueError when --init-from names another
+    folder than config.json records, or the recorded one holds other weights now."""
+    origin = conf.get("init_from")  # {"path", "step", "weights"}; runs before b864cfc: no weights
+    same = origin is not None and (str(ckpt_lib.resolve(init_from).resolve()) == str(Path(origin["path"]).resolve())
+                                   if init_from is not None else True)
+    if init_from is not None and not same:
+        raise ValueError(f"{out} was started from {origin['path'] if origin else 'scratch'}; --init-from "
+                         f"{init_from} differs: resume with the run's own --init-from, or use a new --out")
+    if origin is None or ((out / "ckpt").is_dir() and ckpt_lib.Checkpointer(out).latest_step() is not None):
+        return None
+    params, _, _ = _load_init(origin["path"], cfg, seed)
+    if origin.get("weights") is not None and ckpt_lib.fingerprint(params) != origin["weights"]:
+        raise ValueError(f"{out} was started from {origin['path']}, which holds other weights now "
+                         "(trained on or re-exported since) and no checkpoint of this run exists yet: "
+                         "use a new --out")
+    return params
+
+
 def _check_resume(out: Path, cfg: VLAConfig, tcfg: TrainConfig, teacher) -> tuple:
     """A resume of the run in `out`: -> (its model config, tokenizer, config.json, tcfg with its
     kept period, whether config.json takes new steps or intervals). ValueError naming what
@@ -557,6 +581,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     conf_path = out / "config.json"
     if conf_path.exists():  # resuming: the run's own config and tokenizer win, and must agree
         cfg, tok, conf, tcfg, rewrite = _check_resume(out, cfg, tcfg, teacher)
+        init_params_from = _resume_init(out, conf, init_from, cfg, tcfg.seed)
     else:
         rewrite = False
         tok = tok or Tokenizer.build()
@@ -898,6 +923,10 @@ def main(argv: list[str] | None = None) -> int:
         if (where := Path(d).resolve()) in seen:
             ap.error(f"--data: {d} and {seen[where]} are the same dataset folder")
         seen[where] = d
+        if tuple(m["args"]["obs_size"]) != tuple(cfg.image_size):
+            h, w = m["args"]["obs_size"]
+            ap.error(f"--data: {d}'s frames are {h} x {w} pixels, the model's image_size is "
+                     f"{cfg.image_size[0]} x {cfg.image_size[1]}: give --set image_size={h},{w} or data of that size")
         if not 0 <= args.shift <= max_shift(m["args"]["obs_size"]):
             ap.error(f"--shift {args.shift}: must be from 0 to {max_shift(m['args']['obs_size'])} pixels for "
                      f"{d}'s {m['args']['obs_size']} frames")

@@ -1162,3 +1162,58 @@ def test_a_config_json_of_the_wrong_shape_is_named_corrupt(tmp_path):
         (bad / "config.json").write_text(json.dumps(conf))
         with pytest.raises(ckpt_lib.CheckpointError, match="corrupt config.json"):
             ckpt_lib.load(bad)
+
+
+def test_an_init_from_run_killed_before_its_first_checkpoint_resumes_from_its_init(run, tmp_path, tok):
+    """config.json exists from step 0 on: a rerun of an --init-from run that died before its
+    first checkpoint starts from the recorded init again (it trained from a random init), and
+    refuses a source whose weights changed or another --init-from."""
+    src, _ = run
+    cfg = dataclasses.replace(TCFG, eval_batches=0)
+    straight = train(preset("tiny"), cfg, tmp_path / "straight", _factory(), progress=False, init_from=src)
+    out = tmp_path / "killed"
+    with pytest.raises(KeyboardInterrupt):  # dies while fetching batch 3, before the checkpoint at 4
+        train(preset("tiny"), cfg, out, _factory(kill_after=2), progress=False, init_from=src)
+    assert (out / "config.json").exists() and ckpt_lib.Checkpointer(out).latest_step() is None
+    for again in (dict(init_from=src), {}):  # the same command, or without --init-from
+        shutil.rmtree(out / "ckpt", ignore_errors=True)
+        resumed = train(preset("tiny"), cfg, out, _factory(), progress=False, **again)
+        for a, b in zip(_leaves(straight["params"]), _leaves(resumed["params"]), strict=True):
+            np.testing.assert_array_equal(a, b)
+        shutil.rmtree(out / "ckpt")
+    with pytest.raises(ValueError, match="--init-from .* differs"):
+        train(preset("tiny"), cfg, out, _factory(), progress=False, init_from=tmp_path / "straight")
+    moved = tmp_path / "moved"
+    shutil.copytree(out, moved)
+    conf = json.loads((moved / "config.json").read_text())
+    conf["init_from"]["weights"] = "0" * 16  # as if the source had been re-exported since
+    (moved / "config.json").write_text(json.dumps(conf))
+    with pytest.raises(ValueError, match="holds other weights now"):
+        train(preset("tiny"), cfg, moved, _factory(), progress=False)
+
+
+def test_train_cli_refuses_data_of_another_frame_size_before_making_the_run(tmp_path, capsys):
+    from data import generate
+    from model.train import main
+
+    ds = tmp_path / "ds64"
+    assert generate.main(["--out", str(ds), "--episodes", "2", "--tasks", "block2block", "--blocks", "block4",
+                          "--obs-size", "64x64", "--max-steps", "3", "--keep-failed", "--workers", "1",
+                          "--quiet"]) == 0
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as e:
+        main(["--data", str(ds), "--out", str(out), "--config", "tiny", "--cpu-devices", "1"])
+    assert e.value.code == 2
+    assert "frames are 64 x 64 pixels, the model's image_size is 96 x 128" in capsys.readouterr().err
+    assert not out.exists()  # so the corrected command (--set image_size=64,64) starts afresh
+
+
+def test_the_schedule_warms_up_linearly_and_without_warm_up_starts_at_the_peak():
+    from model import train as train_mod
+
+    warm = train_mod.lr_schedule(TrainConfig(steps=10, warmup=2, lr=1e-3))
+    assert [float(warm(i)) for i in range(3)] == pytest.approx([0.0, 5e-4, 1e-3])
+    assert float(warm(10)) == pytest.approx(2e-5)
+    cold = train_mod.lr_schedule(TrainConfig(steps=10, warmup=0, lr=1e-3))
+    assert float(cold(0)) == pytest.approx(1e-3) and float(cold(10)) == pytest.approx(2e-5)
+    assert float(train_mod.lr_schedule(TrainConfig(steps=1, warmup=0, lr=1e-3))(0)) == pytest.approx(1e-3)

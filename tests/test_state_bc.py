@@ -94,3 +94,13 @@ def test_hidden_widths_are_checked(capsys):
     with pytest.raises(SystemExit):
         state_bc.main(["--data", "x", "--out", "y", "--hidden", "64,zero"])
     assert "--hidden must be positive integers" in capsys.readouterr().err
+
+
+def test_data_of_validation_episodes_only_is_refused_by_name(tmp_path, capsys):
+    ds = tmp_path / "val_only"  # episode 70 is a validation episode (data.loader.is_val), alone in its shard
+    assert gen.main(["--out", str(ds), "--episodes", "71", "--shards", "70:71", "--shard-size", "1",
+                     "--tasks", "block2block", "--blocks", "block4", "--obs-size", "24x32", "--keep-failed",
+                     "--max-steps", "200", "--workers", "1", "--quiet"]) == 0
+    with pytest.raises(SystemExit) as e:
+        state_bc.main(["--data", str(ds), "--out", str(tmp_path / "sbc"), "--steps", "5"])
+    assert e.value.code == 2 and "are in held-out (validation) episodes, none to train on" in capsys.readouterr().err
