@@ -331,8 +331,85 @@ def _init_worker(args: dict, progress) -> None:
             if "xla_cpu_multi_thread_eigen" not in flags:
                 os.environ["XLA_FLAGS"] = f"{flags} {ONE_THREAD_FLAGS}".strip()
         _WORKER["roller"] = Roller(GenConfig.from_args(args))
-    except Exception as e:  # an initializer that raises makes Pool respawn workers forever
+    except Exception as e:  # raised by the first job, so the parent reports it
         _WORKER["error"] = e
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended without finishing its shard (killed, out of memory, crashed)."""
+
+
+def _worker_loop(args: dict, ticks, jobs, results) -> None:
+    """A worker: shards from `jobs` (None: stop) to `results` as ("ok", k, entry) or ("error", k, e)."""
+    _init_worker(args, ticks)
+    while (job := jobs.get()) is not None:
+        try:
+            results.put(("ok", *_work(job)))
+        except Exception as e:  # the parent re-raises it (a bad relabel policy, a full disk, ...)
+            try:
+                results.put(("error", job[1], e))
+            except Exception:  # an exception that does not pickle
+                results.put(("error", job[1], RuntimeError(repr(e))))
+
+
+def _run_workers(args: dict, jobs: list[tuple[str, int]], workers: int, tick: Callable[[int], None]):
+    """Yield (k, entry) for every shard job, made by up to `workers` spawned processes.
+
+    Its own processes rather than multiprocessing.Pool: a Pool worker that dies (kill -9, the
+    OOM killer, a segfault) is replaced and its task silently dropped, so the parent waited
+    forever; here the parent sees the dead worker and raises WorkerDied. A worker's exception is
+    raised in the parent; on any exit the workers are terminated (Ctrl-C included: they ignore
+    SIGINT, the parent stops them). After a death the shards already sent are kept and the
+    other workers stopped: one killed mid-put may hold a queue's lock and block them."""
+    ctx = mp.get_context("spawn")  # clean workers: no inherited JAX/threads state
+    ticks, job_q, results = ctx.Queue(), ctx.Queue(), ctx.Queue()
+    procs = [ctx.Process(target=_worker_loop, args=(args, ticks, job_q, results), daemon=True)
+             for _ in range(min(workers, len(jobs)))]
+    for job in jobs:
+        job_q.put(job)
+    for _ in procs:
+        job_q.put(None)
+    for proc in procs:
+        proc.start()
+    pending = {k for _, k in jobs}
+    try:
+        while pending:
+            try:
+                kind, k, payload = results.get(timeout=0.2)
+            except queue.Empty:
+                kind = None
+                dead = [proc.exitcode for proc in procs if proc.exitcode not in (None, 0)]
+                if dead or all(proc.exitcode == 0 for proc in procs):
+                    # a worker killed mid-put may hold a queue's lock, so the others are not waited
+                    # for; the results already sent are kept first
+                    while True:
+                        try:
+                            kind, k, payload = results.get(timeout=1.0)
+                        except queue.Empty:
+                            break
+                        if kind == "ok":
+                            pending.discard(k)
+                            yield k, payload
+                    if pending:
+                        raise WorkerDied(f"a generation worker died (exit code {sorted(set(dead)) or [0]}: killed, out of "
+                                         f"memory or crashed) with shard(s) {sorted(pending)} not made") from None
+                    kind = None
+            if kind == "error":
+                raise payload
+            if kind == "ok":
+                pending.discard(k)
+                yield k, payload
+            while True:
+                try:
+                    tick(ticks.get_nowait())
+                except queue.Empty:
+                    break
+    finally:
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in procs:
+            proc.join()
 
 
 def _tick() -> None:
@@ -511,23 +588,8 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
         finally:
             roller.close()
     elif todo:
-        ctx = mp.get_context("spawn")  # clean workers: no inherited JAX/threads state
-        ticks = ctx.Queue()
-        with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(args, ticks)) as pool:
-            results = pool.imap_unordered(_work, [(str(root), k) for k in todo])
-            pending = len(todo)
-            while pending:
-                try:
-                    k, entry = results.next(timeout=0.2)
-                    manifest = store.add_shards(root, {k: {**entry, "code": code}})
-                    pending -= 1
-                except mp.TimeoutError:
-                    pass
-                while True:
-                    try:
-                        bar.update(ticks.get_nowait())
-                    except queue.Empty:
-                        break
+        for k, entry in _run_workers(args, [(str(root), k) for k in todo], workers, bar.update):
+            manifest = store.add_shards(root, {k: {**entry, "code": code}})
     bar.close()
     dt = time.perf_counter() - t0
     c = store.summarize(manifest)
@@ -595,6 +657,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, store.ManifestError, store.CorruptShardError) as e:
         print(f"langtable generate: error: {e}", file=sys.stderr)
         return 2
+    except WorkerDied as e:
+        m = store.load_manifest(a.out)
+        print(f"langtable generate: error: {e}; {len(m['shards'])} of {m['num_shards']} shards are done in "
+              f"{a.out}: rerun the same command to make the rest", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         try:
             m = store.load_manifest(a.out)

@@ -78,6 +78,36 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path, reference):
     assert not [p for p in out.rglob("*.tmp")]
 
 
+# The same wrap, killing the workers (kill -9, as the OOM killer would) after the first shard,
+# not the generator: the shards they were making are lost for certain.
+KILL_THE_WORKERS = """
+import multiprocessing, os, signal, sys
+from data import generate, store
+commit = store.add_shards
+def commit_then_kill_the_workers(*a, **k):
+    out = commit(*a, **k)
+    if len(out["shards"]) == 1:
+        for child in multiprocessing.active_children():
+            os.kill(child.pid, signal.SIGKILL)
+    return out
+store.add_shards = commit_then_kill_the_workers
+sys.exit(generate.main(sys.argv[1:]))
+"""
+
+
+def test_killed_workers_stop_the_run_with_a_resume_message_not_a_hang(tmp_path, reference):
+    """multiprocessing.Pool replaced a dead worker and dropped its shard: the run waited forever."""
+    out = tmp_path / "ds"
+    proc = subprocess.run([sys.executable, "-c", KILL_THE_WORKERS, "--out", str(out), "--workers", "2", *CLI],
+                          cwd=REPO, capture_output=True, timeout=120)
+    err = proc.stderr.decode()
+    assert proc.returncode == 1, err[-2000:]
+    assert "a generation worker died (exit code [-9]" in err and "rerun the same command" in err
+    assert 1 <= store.load_manifest(out)["counts"]["shards_done"] < 4
+    assert gen.main(["--out", str(out), "--workers", "2", *CLI]) == 0  # the resume makes the rest
+    assert _shas(out) == _shas(reference)
+
+
 def test_replay_reproduces_stored_frames_and_states(reference):
     shard = store.read_shard(reference, 0)
     for e in range(len(shard.episodes_meta)):
