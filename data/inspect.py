@@ -110,12 +110,16 @@ def plot_actions(action: np.ndarray, path: Path) -> None:
 
 
 def sample_shards(manifest: dict, n: int) -> set[int]:
-    """The shards whose episodes the contact sheet and video show: n spread over the dataset
-    (their first episodes), or all of them when there are fewer (and then every episode)."""
+    """The shards whose episodes the contact sheet and video show: n spread evenly over those
+    that store episodes (their first episodes), or all of them when there are fewer (and then
+    every episode). Shards that store none (every episode failed, without --keep-failed) are
+    passed over, so a sample is empty only when the dataset is."""
     if n <= 0:
         return set()
-    ks = sorted(int(k) for k in manifest["shards"])
-    return set(ks[:: max(1, len(ks) // n)])
+    ks = sorted(int(k) for k, e in manifest["shards"].items() if e.get("stored", 1) > 0)
+    if len(ks) <= n:
+        return set(ks)
+    return {ks[i] for i in np.linspace(0, len(ks) - 1, n).round().astype(int)}
 
 
 def contact_sheet(eps: list[store.Episode], path: Path) -> None:

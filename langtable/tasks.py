@@ -128,9 +128,13 @@ class Task:
                 if field == "goal":
                     raise ValueError("Task.goal is required")
                 continue
-            xy = tuple(float(v) for v in value)
-            if len(xy) != 2 or not all(math.isfinite(v) for v in xy):
-                raise ValueError(f"Task.{field} must be two finite numbers, got {value!r}")
+            # a str would iterate into digits ("34" -> (3.0, 4.0)), a bool is not a coordinate
+            nums = list(value) if isinstance(value, (list, tuple, np.ndarray)) else None
+            if (nums is None or len(nums) != 2 or not all(isinstance(v, (int, float, np.number))
+                                                          and not isinstance(v, (bool, np.bool_)) for v in nums)
+                    or not all(math.isfinite(float(v)) for v in nums)):
+                raise ValueError(f"Task.{field} must be two finite numbers (metres), got {value!r}")
+            xy = tuple(float(v) for v in nums)
             object.__setattr__(self, field, xy)
         needs_target = self.family in ("block2block", "block2blockrelativelocation")
         if needs_target and (self.target is None or self.target_start is None):

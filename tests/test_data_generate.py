@@ -307,6 +307,15 @@ def test_inspect_writes_its_outputs(reference, tmp_path, monkeypatch):
     assert s["episodes"] == 8 and set(s["per_family"]) <= {"block2block", "separate"}
     assert inspect.main([str(reference), "--out", str(tmp_path / "plots"), "--sheet", "1", "--video", "0"]) == 0
     assert not (tmp_path / "plots" / "oracle.webm").exists()  # --video 0 (an IndexError before)
+    # the sample is drawn from the shards that store episodes: where every shard an index spread
+    # picks stores none, the sheet and the video still show the episodes there are
+    few = tmp_path / "few"
+    gen.generate(few, gen.GenConfig(episodes=12, tasks=("block2block", "separate"), blocks="block4", seed=7,
+                                    obs_size=(24, 32), shard_size=1, max_steps=6), workers=1, progress=False)
+    stored = {int(k): e["stored"] for k, e in store.load_manifest(few)["shards"].items()}
+    assert [k for k, n in sorted(stored.items()) if n] == [5], stored  # an index spread picks 0, 3, 6, 9
+    assert inspect.sample_shards(store.load_manifest(few), 4) == {k for k, n in stored.items() if n}
+    assert inspect.main([str(few), "--out", str(tmp_path / "few_plots"), "--sheet", "4", "--video", "4"]) == 0
 
 
 def test_a_foreign_or_flipped_shard_is_refused_before_anything_is_written(reference, tmp_path, capsys):

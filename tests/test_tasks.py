@@ -338,8 +338,10 @@ def test_task_json_round_trip_and_errors():
         Task.from_dict({**d, "colour": "red"})
     with pytest.raises(ValueError, match="family"):
         Task.from_dict({**d, "family": "stack"})
-    with pytest.raises(ValueError, match="goal"):
-        Task.from_dict({**d, "goal": [0.1, float("nan")]})
+    for bad in ([0.1, float("nan")], "34", 0.3, [0.3, None], [True, 0.1], [0.1, 0.2, 0.3]):
+        with pytest.raises(ValueError, match=r"Task.goal must be two finite numbers \(metres\)"):
+            Task.from_dict({**d, "goal": bad})
+    assert Task.from_dict({**d, "goal": np.array([0.3, 0.1])}) == t  # an array is two numbers too
     with pytest.raises(ValueError, match="target"):
         Task("block2block", "red_moon", "x", (0.3, 0.1))
 
