@@ -55,8 +55,31 @@ def _matches(results: Path, args: argparse.Namespace) -> bool:
         return False
     r = json.loads(results.read_text())
     return ((r["episodes_per_family"], r["seeds"], r.get("first_seed", 0), r["split"], r["families"],
-             r["policy"].get("escape", 0.0))
-            == (args.episodes, args.seeds, 0, args.split, families_from(args.tasks), args.escape))
+             r["policy"].get("escape", 0.0), r.get("env", {}).get("blocks", "block8"))
+            == (args.episodes, args.seeds, 0, args.split, families_from(args.tasks), args.escape, args.blocks))
+
+
+def evaluate_step(run: Path, step: int, folder: Path, dest: Path, args: argparse.Namespace) -> int:
+    """Export a step to dest/policy and evaluate it into dest/eval; an evaluation that was
+    stopped (its run.json written, no results.json) is resumed, unless `langtable eval` refuses
+    the resume (other settings), and then made afresh. -> eval's exit status."""
+    from eval import run as eval_run
+
+    argv = ["--policy", str(dest / "policy"), "--tasks", args.tasks, "--blocks", args.blocks,
+            "--episodes", str(args.episodes), "--seeds", str(args.seeds), "--split", args.split,
+            "--out", str(dest / "eval"), "--num-envs", str(args.num_envs), "--escape", str(args.escape),
+            "--no-progress"]
+    # the export's manifest.json is written last: with it, the policy folder is complete
+    if (dest / "eval" / "run.json").exists() and (dest / "policy" / "manifest.json").exists():
+        try:
+            return eval_run.main([*argv, "--resume"])
+        except SystemExit as e:  # a usage error: the stopped evaluation's settings differ (named above)
+            if e.code != 2:
+                raise
+            print(f"python -m eval.curve: evaluating step {step} afresh", file=sys.stderr)
+    shutil.rmtree(dest, ignore_errors=True)
+    export_step(run, step, folder, dest / "policy")
+    return eval_run.main(argv)
 
 
 def export_step(run: Path, step: int, folder: Path, out: Path) -> Path:
@@ -127,12 +150,13 @@ def main(argv: list[str] | None = None) -> int:
         dest = args.run / "curve" / f"step_{step}"
         results = dest / "eval" / "results.json"
         if not _matches(results, args):  # finished steps are kept: rerunning resumes the curve
-            shutil.rmtree(dest, ignore_errors=True)
-            policy = export_step(args.run, step, folder, dest / "policy")
-            eval_run.main(["--policy", str(policy), "--tasks", args.tasks, "--blocks", args.blocks,
-                           "--episodes", str(args.episodes), "--seeds", str(args.seeds),
-                           "--split", args.split, "--out", str(dest / "eval"),
-                           "--num-envs", str(args.num_envs), "--escape", str(args.escape), "--no-progress"])
+            if results.exists():  # evaluated with other settings: made again
+                shutil.rmtree(dest)
+            rc = evaluate_step(args.run, step, folder, dest, args)
+            if rc:
+                print(f"python -m eval.curve: step {step}'s evaluation stopped (exit {rc}); rerun the same "
+                      "command to resume the curve from there", file=sys.stderr)
+                return rc
         r = json.loads(results.read_text())
         points.append({"step": step, "minutes": round(_minutes_at(minutes, step), 2),
                        "mean": r["overall"]["mean"], "std": r["overall"]["std"],

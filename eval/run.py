@@ -350,7 +350,8 @@ def policy_kwargs(args: argparse.Namespace) -> dict:
     # escape resolved here, not left to the checkpoint, so that run.json says what ran and a
     # --resume cannot mix another decoding into the folder
     kw = {**kw, **decoding_kwargs(args.policy, args.escape, args.policy_seed)}
-    kw = {**kw, "ensemble": list(args.ensemble)} if args.ensemble else kw
+    # members by their resolved paths, so that a resume names them however it likes (as --policy)
+    kw = {**kw, "ensemble": [policy_key(m) for m in args.ensemble]} if args.ensemble else kw
     return {**kw, "true_plan": True} if args.true_plan else kw
 
 
@@ -463,6 +464,8 @@ def check_resume(out: Path, config: dict) -> None:
     old = {**CONFIG_DEFAULTS, "weights": config["weights"], **old}
     if "escape" in config["policy_kw"]:  # a VLA checkpoint (not a state-BC folder)
         old["policy_kw"] = {**VLA_KW_DEFAULTS, **old.get("policy_kw", {})}
+    if old["policy_kw"].get("ensemble"):  # a run.json from before members were recorded resolved
+        old["policy_kw"] = {**old["policy_kw"], "ensemble": [policy_key(m) for m in old["policy_kw"]["ensemble"]]}
     # a checkpoint is the same one however it was named (relative, absolute, "default")
     old["policy"] = policy_key(old.get("policy"))
     diff = [k for k in CONFIG_KEYS

@@ -562,3 +562,18 @@ def test_resume_refuses_what_it_cannot_check(tmp_path, capsys):
     with pytest.raises(SystemExit):
         compare_main([str(out), str(tmp_path / "edited.json")])
     assert "episodes[0]: negative seed, episode or steps" in capsys.readouterr().err
+
+
+def test_an_ensemble_resumes_under_any_name_of_its_members(tmp_path, monkeypatch):
+    """Members are recorded by their resolved paths, as --policy is: a resume that names the
+    shipped member "default", absolutely or relatively is the same evaluation."""
+    monkeypatch.chdir(Path(SHIPPED).parents[2])  # the repository root
+    base = ["--policy", STAGE12, "--tasks", "block2block", "--blocks", "block4", "--episodes", "1",
+            "--seeds", "2", "--max-steps", "3", "--workers", "1", "--num-envs", "1", "--no-progress",
+            "--out", str(tmp_path / "ens")]
+    assert run.main([*base, "--ensemble", "default", "--seeds", "1"]) == 0
+    assert run.main([*base, "--ensemble", "model/checkpoints/default", "--resume"]) == 0
+    r = json.loads((tmp_path / "ens" / "results.json").read_text())
+    assert len(r["episodes"]) == 2
+    conf = json.loads((tmp_path / "ens" / "run.json").read_text())
+    assert conf["policy_kw"]["ensemble"] == [str(Path(SHIPPED).resolve())]

@@ -31,9 +31,43 @@ def test_a_step_evaluated_with_another_escape_is_evaluated_again(tmp_path):
     r = {"episodes_per_family": 10, "seeds": 1, "first_seed": 0, "split": "seen",
          "families": families_from("all"), "policy": {"escape": 0.0}}
     results.write_text(json.dumps(r))
-    args = argparse.Namespace(episodes=10, seeds=1, split="seen", tasks="all", escape=0.0)
+    args = argparse.Namespace(episodes=10, seeds=1, split="seen", tasks="all", escape=0.0, blocks="block8")
     assert _matches(results, args)
     assert not _matches(results, argparse.Namespace(**{**vars(args), "escape": 1.0}))
+    assert not _matches(results, argparse.Namespace(**{**vars(args), "blocks": "block4"}))
     r["policy"] = {}  # a results.json from before escape was recorded: greedy
     results.write_text(json.dumps(r))
     assert _matches(results, args)
+
+
+def test_a_stopped_step_resumes_and_a_curve_with_other_blocks_is_evaluated_again(tmp_path, capsys, monkeypatch):
+    """A step whose evaluation stopped (run.json, no results.json) is resumed, not remade;
+    Ctrl-C in a step's evaluation ends the curve with eval's status and a resume message; a
+    curve with another --blocks is not served the cached step's results."""
+    from model_fakes import FakeLoader
+
+    from eval import curve
+    from eval import run as eval_run
+    from model.train import TrainConfig, train
+    from model.vla import preset
+
+    run = tmp_path / "run"
+    train(preset("tiny"), TrainConfig(steps=4, batch=8, warmup=1, log_every=2, eval_batches=0, ckpt_every=4),
+          run, lambda split, seed: FakeLoader(8, seed), progress=False)
+    argv = [str(run), "--episodes", "1", "--tasks", "block2block", "--num-envs", "1"]
+    assert curve.main([*argv, "--blocks", "block4"]) == 0
+    results = run / "curve" / "step_4" / "eval" / "results.json"
+    first = json.loads(results.read_text())
+    assert first["env"]["blocks"] == "block4"
+    results.unlink()  # as if stopped after its episodes were logged
+    capsys.readouterr()
+    assert curve.main([*argv, "--blocks", "block4"]) == 0
+    assert "resume: 1 finished episodes kept, 0 to run" in capsys.readouterr().out
+    assert json.loads(results.read_text())["episodes"] == first["episodes"]
+    real = eval_run.main
+    monkeypatch.setattr(eval_run, "main", lambda a: 130)  # Ctrl-C inside the step's evaluation
+    assert curve.main([*argv, "--blocks", "block8"]) == 130
+    assert "rerun the same command to resume the curve" in capsys.readouterr().err
+    monkeypatch.setattr(eval_run, "main", real)
+    assert curve.main([*argv, "--blocks", "block8"]) == 0
+    assert json.loads(results.read_text())["env"]["blocks"] == "block8"
