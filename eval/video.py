@@ -69,9 +69,10 @@ class VideoWriter:
         self._size = (h, w)
 
     def write(self, frame: np.ndarray) -> None:
-        frame = _even(np.ascontiguousarray(frame, dtype=np.uint8))
-        if frame.ndim != 3 or frame.shape[2] != 3:
+        frame = np.ascontiguousarray(frame, dtype=np.uint8)
+        if frame.ndim != 3 or frame.shape[2] != 3:  # before the padding, which needs three axes
             raise ValueError(f"frames must be RGB (H, W, 3), got shape {frame.shape}")
+        frame = _even(frame)
         if self._size is None:
             self._open(*frame.shape[:2])
         elif frame.shape[:2] != self._size:

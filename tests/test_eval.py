@@ -217,6 +217,9 @@ def test_video_round_trip(tmp_path, suffix, capfd):
     assert len(back) == 17 and back[0].shape == (72, 104, 3)
     assert np.abs(back[5].astype(int) - frames[5].astype(int)).mean() < 20
     assert not list(tmp_path.glob(".*"))  # no temporary left behind
+    for bad in (frames[0][..., 0], frames[0][..., :2]):  # grey (H, W) and two channels: named
+        with pytest.raises(ValueError, match=r"frames must be RGB \(H, W, 3\)"):
+            write_video(tmp_path / f"bad{suffix}", [bad])
 
 
 def test_webm_writer_names_a_path_it_cannot_open(tmp_path, capfd):
