@@ -84,6 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reuse", type=float, default=4.0, help="examples drawn per decoded frame")
     p.add_argument("--train-rate", type=float, default=1000.0, help="examples/s the training step consumes")
     a = p.parse_args(argv)
+    for flag, ok in (("--seconds", a.seconds > 0), ("--batch-size", a.batch_size >= 1), ("--reuse", a.reuse > 0),
+                     ("--pool-shards", a.pool_shards >= 1), ("--train-rate", a.train_rate > 0)):
+        if not ok:
+            p.error(f"{flag} must be positive, got {getattr(a, flag[2:].replace('-', '_'))}")
     try:
         dec = bench_decode(a.data)
         naive = bench_naive(a.data, a.batch_size, min(a.seconds, 3.0))

@@ -63,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--episodes must be at least 1")
     if args.workers < 1:
         ap.error("--workers must be at least 1")
+    if args.max_steps < 1:  # before the pool, whose workers would raise it inside a traceback
+        ap.error(f"--max-steps must be at least 1, got {args.max_steps}")
 
     print(provenance.machine_line(provenance.machine()))
     chunk = max(1, math.ceil(args.episodes / (4 * args.workers)))

@@ -55,7 +55,10 @@ class OracleConfig:
 
 @functools.cache
 def _inner_radius(name: str) -> float:
-    """A push contact size: mean of the footprint's inscribed and bounding radius."""
+    """A push contact size: the mean of the footprint's bounding radius and its nearest vertex's
+    distance from the centre (not the inscribed radius: for a regular polygon that is the
+    bounding radius, so a cube's contact size is its bounding radius; the labels of every
+    dataset rest on this formula, so it stays)."""
     spec = ALL_OBJECTS[name]
     pts = np.concatenate([np.asarray(p) for p in spec.polygons])
     return 0.5 * (spec.radius + float(np.min(np.hypot(pts[:, 0], pts[:, 1]))))
@@ -123,6 +126,10 @@ def _pairs_d2(nodes: np.ndarray, centres: np.ndarray) -> np.ndarray:
 
 def plan_next(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """First waypoint of the shortest path from start to goal around discs (a visibility graph).
+
+    Only discs within _CORRIDOR (8 cm) of the straight start -> goal segment are planned
+    around, so a long detour may graze one farther out (about 1 in 1,000 random queries);
+    re-planning every step corrects it, and the labels of every dataset rest on this rule.
 
     start, goal (2,) metres; discs: centres (m, 2), radii (m,). Discs that contain the start or
     the goal shrink to leave it just outside (the pusher may already touch a block, a goal may

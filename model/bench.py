@@ -251,7 +251,8 @@ def bench_latency(cfg, tok, iters: int) -> dict:
     dt = time.perf_counter() - t
     ms = np.array(times) * 1e3
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "actions_per_s_b32": 32 * cfg.chunk * n / dt, "decodes_per_s_b32": 32 * n / dt}
+            # the env gets the `execute` first actions of each decoded chunk (model.policy)
+            "actions_per_s_b32": 32 * cfg.execute * n / dt, "decodes_per_s_b32": 32 * n / dt}
 
 
 def default_runtime(args: list[str]) -> dict:

@@ -4,6 +4,7 @@ import importlib
 
 import pytest
 
+from langtable import cli
 from langtable.cli import SUBCOMMANDS
 
 # subcommand -> the other arguments it needs to get as far as parsing --out
@@ -61,3 +62,14 @@ def test_the_demos_default_out_is_checked_too(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit):
         demo.main(["--policy", "oracle", "--episodes", "1"])
     assert "langtable demo: error: argument --out: 'runs/demo'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bench-oracle", "--episodes", "1", "--max-steps", "0"], "--max-steps must be at least 1, got 0"),
+    (["bench-data", "--data", "nowhere", "--seconds", "0"], "--seconds must be positive, got 0.0"),
+    (["bench-data", "--data", "nowhere", "--batch-size", "0"], "--batch-size must be positive, got 0"),
+])
+def test_benchmarks_name_a_bad_setting_before_any_work(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 2 and message in capsys.readouterr().err

@@ -817,7 +817,8 @@ def test_train_cli_shift_reaches_the_train_loader_only(tmp_path, capsys, monkeyp
 
     make_dataset(tmp_path / "ds", episodes=80, shard_size=10)  # 24 x 32 frames: shifts of 0 to 6; a val split
     out = tmp_path / "run"
-    base = ["--data", str(tmp_path / "ds"), "--out", str(out), "--config", "tiny", "--cpu-devices", "1"]
+    base = ["--data", str(tmp_path / "ds"), "--out", str(out), "--config", "tiny", "--cpu-devices", "1",
+            "--set", "image_size=24,32", "--set", "patch=8"]
     for bad, message in (("-1", "--shift -1: must be from 0 to 6"), ("7", "--shift 7: must be from 0 to 6")):
         with pytest.raises(SystemExit) as e:
             mt.main([*base, "--shift", bad])
