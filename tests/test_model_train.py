@@ -1013,7 +1013,7 @@ def test_train_cli_says_how_to_resume_when_interrupted(tmp_path, capsys, monkeyp
         raise KeyboardInterrupt
     monkeypatch.setattr(train_mod, "train", interrupted)
     code = train_mod.main(["--data", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--config", "tiny",
-                           "--cpu-devices", "1", "--steps", "2", "--batch", "4"])
+                           "--cpu-devices", "1", "--steps", "2", "--batch", "4", "--set", "image_size=24,32", "--set", "patch=8"])
     err = capsys.readouterr().err
     assert code == 130 and "interrupted; no checkpoint was saved yet" in err and "rerun the same command" in err
     assert "Traceback" not in err
