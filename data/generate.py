@@ -627,7 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--relabel-escape", type=float, default=None, metavar="T",
                    help="with a checkpoint --relabel-with: its loop-escape temperature (model.policy; 0: "
                         "greedy; default: the export's own decode.escape), recorded in the manifest")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary line (errors still print)")
     return p
 
 
@@ -648,6 +648,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.episodes < 1 or a.shard_size < 1 or a.workers < 1:
             raise ValueError("--episodes, --shard-size and --workers must be positive")
+        if a.noise and a.relabel_with:  # the policy drives relabel rollouts, not the noisy oracle
+            raise ValueError("--noise applies to oracle episodes, not to --relabel-with rollouts "
+                             "(--relabel-beta mixes the oracle's clean labels in)")
         cfg = GenConfig(episodes=a.episodes, tasks=tasks.parse_families(a.tasks), blocks=a.blocks, seed=a.seed,
                         keep_failed=a.keep_failed, noise=a.noise, obs_size=parse_size(a.obs_size),
                         max_steps=a.max_steps, relabel_with=a.relabel_with, shard_size=a.shard_size,

@@ -505,7 +505,9 @@ def write_report(args: argparse.Namespace, results: dict, summary: dict, stats: 
             f"({stats.first_call_s:.1f} s) ({args.workers} worker(s) x {args.num_envs} envs; policy calls "
             f"{100 * stats.policy_s / max(stats.wall_s * args.workers, 1e-9):.0f}% of the time)")
     log(f"wrote {out / 'results.json'}, {out / 'table.md'}, {out / 'success.png'}"
-        + (f", {len(videos)} videos in {out / 'videos'}" if videos else ""))
+        + (f", {sum(not Path(v).name.startswith('grid.') for v in videos)} episode videos and "
+           f"{', '.join(Path(v).name for v in videos if Path(v).name.startswith('grid.'))} in {out / 'videos'}"
+           if videos else ""))
 
 
 def write_videos(out: Path, specs: list[EpisodeSpec], log=print, gif_clips: int = 4) -> list[str]:

@@ -67,7 +67,9 @@ def parse(text: str, k: int = 1) -> np.ndarray:
         raise ValueError(f"k (the actions in a chunk) must be an integer >= 1, got {k!r}")
     parts = text.split(" ")
     if len(parts) != 2 * k:
-        raise ValueError(f"malformed action {text!r}: expected {2 * k} integers separated by single spaces")
+        hint = (f" (a chunk of {len(parts) // 2} actions? parse(text, k={len(parts) // 2}))"
+                if len(parts) % 2 == 0 and len(parts) > 2 and all(_INT.fullmatch(q) for q in parts) else "")
+        raise ValueError(f"malformed action {text!r}: expected {2 * k} integers separated by single spaces{hint}")
     if not all(_INT.fullmatch(p) for p in parts):
         raise ValueError(f"malformed action {text!r}: every value must be an integer")
     if any(len(p.lstrip("+-")) > 3 for p in parts):  # before int64, which would overflow

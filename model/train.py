@@ -504,8 +504,8 @@ def _check_resume(out: Path, cfg: VLAConfig, tcfg: TrainConfig, teacher) -> tupl
     if cfg_saved.replace(vocab_size=0) != cfg.replace(vocab_size=0):
         ours, theirs = cfg.to_dict(), cfg_saved.to_dict()
         diff = {k: (theirs[k], ours[k]) for k in ours if k != "vocab_size" and theirs[k] != ours[k]}
-        raise ValueError(f"{out} holds a run with a different model config (saved vs now: {diff}); "
-                         "use a new --out")
+        raise ValueError(f"{out} holds a run with a different model config (saved vs now: {diff}): to "
+                         "resume it, rerun its own command (--config and every --set it had), or use a new --out")
     cfg = cfg_saved
     saved = conf.get("train", {})
     saved_ema = saved.get("ema", 0.0)
@@ -531,7 +531,8 @@ def _check_resume(out: Path, cfg: VLAConfig, tcfg: TrainConfig, teacher) -> tupl
                if k in saved and _resume_value(k, saved[k]) != _resume_value(k, now_d[k])}
     if changed:
         raise ValueError(f"{out} was trained with other settings (saved vs now: {changed}): a run resumes "
-                         "only with its own; change only --steps and the logging, evaluation and "
+                         "only with its own (rerun its command with every flag it had: a flag left out "
+                         "takes its default); change only --steps and the logging, evaluation and "
                          "checkpoint intervals, or use a new --out")
     # a resume that does not repeat --keep-every must not let Orbax delete the kept snapshots,
     # and another period would: Orbax applies the new one to the snapshots already kept

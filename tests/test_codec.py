@@ -42,8 +42,10 @@ def test_chunks():
     text = codec.format_bins(bins)
     assert text == "1 -2 3 4 0 0"
     assert codec.parse(text, k=3).tolist() == bins.tolist()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"a chunk of 3 actions\? parse\(text, k=3\)"):
         codec.parse(text, k=2)
+    with pytest.raises(ValueError, match=r"separated by single spaces$"):  # no hint: not a chunk
+        codec.parse("1 2 3", k=2)
     for k in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="k .* integer >= 1"):
             codec.parse("1 2", k=k)

@@ -278,6 +278,9 @@ def test_bad_relabel_beta_is_refused(tmp_path, capsys):
     assert "--relabel-beta needs --relabel-with" in capsys.readouterr().err
     assert gen.main(["--out", str(tmp_path / "d"), "--episodes", "2", "--relabel-with", "random", "--relabel-beta", "1.5"]) == 2
     assert "--relabel-beta must be in [0, 1]" in capsys.readouterr().err
+    assert gen.main(["--out", str(tmp_path / "d"), "--episodes", "2", "--relabel-with", "random", "--noise", "0.01"]) == 2
+    assert "--noise applies to oracle episodes, not to --relabel-with rollouts" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
 
 
 def test_inspect_writes_its_outputs(reference, tmp_path, monkeypatch):

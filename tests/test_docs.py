@@ -193,3 +193,26 @@ def test_table_checker_finds_a_wrong_separator(tmp_path):
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
 def test_tables_are_well_formed(path):
     assert misshapen_tables(path) == []
+
+
+def test_the_readmes_dataset_example_runs_on_a_small_dataset(tmp_path):
+    """The Data section's "Reading a dataset from Python" block, run as it stands on a small
+    generated dataset (its root path replaced), replays its episode to the bit."""
+    import subprocess
+    import sys
+
+    from data import generate
+
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    block = re.search(r"Reading a dataset from Python.*?```python\n(.*?)```", readme, re.S)
+    assert block, "the README's dataset example is gone"
+    code = block.group(1)
+    assert 'root = "runs/data/default"' in code
+    ds = tmp_path / "ds"
+    assert generate.main(["--out", str(ds), "--episodes", "3", "--tasks", "block2block", "--blocks", "block4",
+                          "--obs-size", "48x64", "--keep-failed", "--max-steps", "20", "--workers", "1",
+                          "--quiet"]) == 0
+    r = subprocess.run([sys.executable, "-c", code.replace('"runs/data/default"', repr(str(ds)))],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("1 shards;") and "steps, success" in r.stdout

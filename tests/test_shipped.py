@@ -88,5 +88,8 @@ def test_the_readmes_python_example_runs_as_written(tmp_path):
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     outcomes = [line.rsplit(" -> ", 1)[1] for line in lines[:5]]
-    assert set(outcomes) <= {"True", "False"} and outcomes.count("True") >= 1  # 3 of 5 on the machines measured
+    stated = re.search(r"runs this block as it stands,\s+(\d) of 5 succeed", readme)
+    assert stated, "the README no longer says how many of the five succeed"
+    # the count the README states (a fixed checkpoint's rollouts reproduce across CPUs)
+    assert set(outcomes) <= {"True", "False"} and outcomes.count("True") == int(stated.group(1)), outcomes
     assert codec.parse(lines[5]).shape == (2,)  # the oracle's "X Y"
