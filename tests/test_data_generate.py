@@ -43,19 +43,24 @@ def _shas(root: Path) -> dict:
 
 
 # Runs the generator with store.add_shards wrapped: right after the first shard enters the
-# manifest, the generator SIGKILLs its own process group (itself and its workers). The kill is
-# real and lands at the same point every time, however fast or slow the machine is.
-KILL_AFTER_FIRST_SHARD = """
-import os, signal, sys
+# manifest, the wrapper runs KILL. The kill is real and lands at the same point every time,
+# however fast or slow the machine is.
+def _kill_after_first_shard(kill: str) -> str:
+    return f"""
+import multiprocessing, os, signal, sys
 from data import generate, store
 commit = store.add_shards
-def commit_then_die(*a, **k):
+def commit_then_kill(*a, **k):
     out = commit(*a, **k)
-    os.killpg(0, signal.SIGKILL)
+    if len(out["shards"]) == 1:
+        {kill}
     return out
-store.add_shards = commit_then_die
+store.add_shards = commit_then_kill
 sys.exit(generate.main(sys.argv[1:]))
 """
+
+
+KILL_AFTER_FIRST_SHARD = _kill_after_first_shard("os.killpg(0, signal.SIGKILL)")  # itself and its workers
 
 
 def test_resume_after_kill_matches_uninterrupted_run(tmp_path, reference):
@@ -78,21 +83,9 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path, reference):
     assert not [p for p in out.rglob("*.tmp")]
 
 
-# The same wrap, killing the workers (kill -9, as the OOM killer would) after the first shard,
-# not the generator: the shards they were making are lost for certain.
-KILL_THE_WORKERS = """
-import multiprocessing, os, signal, sys
-from data import generate, store
-commit = store.add_shards
-def commit_then_kill_the_workers(*a, **k):
-    out = commit(*a, **k)
-    if len(out["shards"]) == 1:
-        for child in multiprocessing.active_children():
-            os.kill(child.pid, signal.SIGKILL)
-    return out
-store.add_shards = commit_then_kill_the_workers
-sys.exit(generate.main(sys.argv[1:]))
-"""
+# the workers (kill -9, as the OOM killer would), not the generator: their shards are lost for certain
+KILL_THE_WORKERS = _kill_after_first_shard(
+    "[os.kill(child.pid, signal.SIGKILL) for child in multiprocessing.active_children()]")
 
 
 def test_killed_workers_stop_the_run_with_a_resume_message_not_a_hang(tmp_path, reference):
