@@ -44,6 +44,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 
 import numpy as np
@@ -199,10 +200,14 @@ class Roller:
     range, so the data does not depend on the worker count or on which process runs the shard.
     """
 
-    def __init__(self, cfg: GenConfig):
+    def __init__(self, cfg: GenConfig, fingerprint: str | None = None):
+        """fingerprint: the dataset's, stamped on every shard (default: cfg's args'). A resume
+        that names its relabel checkpoint otherwise than the manifest does has other args but
+        the manifest's dataset, whose readers check each shard against its fingerprint."""
         import gymnasium as gym
 
         self.cfg = cfg
+        self.fingerprint = fingerprint or store.fingerprint(cfg.to_args())
         self._gym = gym
         self.idle: dict[str, list] = {}  # family -> idle envs, reused across episodes (reset re-seeds)
         self.policy = None
@@ -307,7 +312,7 @@ class Roller:
                     episodes.append(ep)
                 if tick is not None:
                     tick()
-        return store.write_shard(root, k, (a, b), episodes, store.fingerprint(args))
+        return store.write_shard(root, k, (a, b), episodes, self.fingerprint)
 
 
 # ----------------------------------------------------------------------------- worker processes
@@ -315,7 +320,7 @@ class Roller:
 _WORKER: dict = {}  # per worker process: its Roller, progress queue and parent pid
 
 
-def _init_worker(args: dict, progress) -> None:
+def _init_worker(args: dict, progress, fingerprint: str | None = None) -> None:
     # Ctrl-C reaches the whole process group: the parent stops the pool and says how to resume
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER.update(progress=progress, parent=os.getppid())
@@ -330,7 +335,7 @@ def _init_worker(args: dict, progress) -> None:
             flags = os.environ.get("XLA_FLAGS", "")
             if "xla_cpu_multi_thread_eigen" not in flags:
                 os.environ["XLA_FLAGS"] = f"{flags} {ONE_THREAD_FLAGS}".strip()
-        _WORKER["roller"] = Roller(GenConfig.from_args(args))
+        _WORKER["roller"] = Roller(GenConfig.from_args(args), fingerprint)
     except Exception as e:  # raised by the first job, so the parent reports it
         _WORKER["error"] = e
 
@@ -339,20 +344,22 @@ class WorkerDied(RuntimeError):
     """A worker process ended without finishing its shard (killed, out of memory, crashed)."""
 
 
-def _worker_loop(args: dict, ticks, jobs, results) -> None:
+def _worker_loop(args: dict, fingerprint: str, ticks, jobs, results) -> None:
     """A worker: shards from `jobs` (None: stop) to `results` as ("ok", k, entry) or ("error", k, e)."""
-    _init_worker(args, ticks)
+    _init_worker(args, ticks, fingerprint)
     while (job := jobs.get()) is not None:
         try:
             results.put(("ok", *_work(job)))
         except Exception as e:  # the parent re-raises it (a bad relabel policy, a full disk, ...)
-            try:
-                results.put(("error", job[1], e))
-            except Exception:  # an exception that does not pickle
-                results.put(("error", job[1], RuntimeError(repr(e))))
+            try:  # here, not in the queue's feeder thread, where a failure would be lost
+                ForkingPickler.dumps(e)
+            except Exception:
+                e = RuntimeError(repr(e))
+            results.put(("error", job[1], e))
 
 
-def _run_workers(args: dict, jobs: list[tuple[str, int]], workers: int, tick: Callable[[int], None]):
+def _run_workers(args: dict, fingerprint: str, jobs: list[tuple[str, int]], workers: int,
+                 tick: Callable[[int], None]):
     """Yield (k, entry) for every shard job, made by up to `workers` spawned processes.
 
     Its own processes rather than multiprocessing.Pool: a Pool worker that dies (kill -9, the
@@ -363,7 +370,10 @@ def _run_workers(args: dict, jobs: list[tuple[str, int]], workers: int, tick: Ca
     other workers stopped: one killed mid-put may hold a queue's lock and block them."""
     ctx = mp.get_context("spawn")  # clean workers: no inherited JAX/threads state
     ticks, job_q, results = ctx.Queue(), ctx.Queue(), ctx.Queue()
-    procs = [ctx.Process(target=_worker_loop, args=(args, ticks, job_q, results), daemon=True)
+    # the jobs still queued when the workers are stopped are dropped: without this, exit would
+    # wait for the queue's feeder thread, blocked on a full pipe nobody reads (a hang)
+    job_q.cancel_join_thread()
+    procs = [ctx.Process(target=_worker_loop, args=(args, fingerprint, ticks, job_q, results), daemon=True)
              for _ in range(min(workers, len(jobs)))]
     for job in jobs:
         job_q.put(job)
@@ -391,8 +401,10 @@ def _run_workers(args: dict, jobs: list[tuple[str, int]], workers: int, tick: Ca
                             pending.discard(k)
                             yield k, payload
                     if pending:
+                        lost = (f"shard {min(pending)}" if len(pending) == 1 else
+                                f"{len(pending)} shards ({min(pending)}-{max(pending)})")
                         raise WorkerDied(f"a generation worker died (exit code {sorted(set(dead)) or [0]}: killed, out of "
-                                         f"memory or crashed) with shard(s) {sorted(pending)} not made") from None
+                                         f"memory or crashed) with {lost} not made") from None
                     kind = None
             if kind == "error":
                 raise payload
@@ -581,14 +593,15 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
     bar = progress_bar(total, f"generate {root.name}", progress, unit="ep", smoothing=0.1)
     t0 = time.perf_counter()
     if todo and workers <= 1:
-        roller = Roller(cfg)
+        roller = Roller(cfg, manifest["fingerprint"])
         try:
             for k in todo:
                 manifest = store.add_shards(root, {k: {**roller.shard(str(root), k, lambda: bar.update(1)), "code": code}})
         finally:
             roller.close()
     elif todo:
-        for k, entry in _run_workers(args, [(str(root), k) for k in todo], workers, bar.update):
+        for k, entry in _run_workers(args, manifest["fingerprint"], [(str(root), k) for k in todo], workers,
+                                     bar.update):
             manifest = store.add_shards(root, {k: {**entry, "code": code}})
     bar.close()
     dt = time.perf_counter() - t0
@@ -648,9 +661,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.episodes < 1 or a.shard_size < 1 or a.workers < 1:
             raise ValueError("--episodes, --shard-size and --workers must be positive")
-        if a.noise and a.relabel_with:  # the policy drives relabel rollouts, not the noisy oracle
-            raise ValueError("--noise applies to oracle episodes, not to --relabel-with rollouts "
-                             "(--relabel-beta mixes the oracle's clean labels in)")
+        if a.noise and a.relabel_with:  # a warning: datasets made so before must still resume
+            print("warning: --noise applies to oracle episodes, not to --relabel-with rollouts, and does "
+                  "nothing here (--relabel-beta mixes the oracle's clean labels in)", file=sys.stderr)
         cfg = GenConfig(episodes=a.episodes, tasks=tasks.parse_families(a.tasks), blocks=a.blocks, seed=a.seed,
                         keep_failed=a.keep_failed, noise=a.noise, obs_size=parse_size(a.obs_size),
                         max_steps=a.max_steps, relabel_with=a.relabel_with, shard_size=a.shard_size,

@@ -119,12 +119,14 @@ def plot(points: list[dict], path: Path, title: str, devices: str | None = None)
 
 
 def main(argv: list[str] | None = None) -> int:
+    from eval.rollout import SPLITS
+
     ap = argparse.ArgumentParser(prog="python -m eval.curve", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", type=Path, help="training run folder (langtable train --out)")
     ap.add_argument("--episodes", type=int, default=10, help="episodes per family per seed")
     ap.add_argument("--seeds", type=int, default=1)
-    ap.add_argument("--split", default="seen")
+    ap.add_argument("--split", default="seen", choices=tuple(SPLITS))
     ap.add_argument("--blocks", default="block8")
     ap.add_argument("--tasks", default="all", help="'all' or a comma list of families")
     ap.add_argument("--num-envs", type=int, default=25)
@@ -134,10 +136,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     from eval import run as eval_run
     from langtable import checks
+    from langtable.objects import MODES
 
-    try:  # before any step's folder is removed for re-evaluation
+    try:  # before any step's folder is removed for re-evaluation (a usage error later would)
         eval_run.families_from(args.tasks)
         checks.nonneg("--escape", args.escape)
+        if args.blocks not in MODES:
+            raise ValueError(f"unknown --blocks {args.blocks!r}: expected one of {tuple(MODES)}")
     except ValueError as e:
         ap.error(str(e))
 

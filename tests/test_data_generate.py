@@ -99,6 +99,14 @@ def test_killed_workers_stop_the_run_with_a_resume_message_not_a_hang(tmp_path, 
     assert 1 <= store.load_manifest(out)["counts"]["shards_done"] < 4
     assert gen.main(["--out", str(out), "--workers", "2", *CLI]) == 0  # the resume makes the rest
     assert _shas(out) == _shas(reference)
+    # with thousands of shards still queued (more than a pipe holds) it exits too, not waiting on
+    # the job queue's feeder thread at exit
+    many = ["--episodes", "3000", "--shard-size", "1", "--tasks", "block2block", "--blocks", "block4",
+            "--obs-size", "24x32", "--max-steps", "3", "--keep-failed", "--quiet"]
+    proc = subprocess.run([sys.executable, "-c", KILL_THE_WORKERS, "--out", str(tmp_path / "many"), "--workers", "2",
+                           *many], cwd=REPO, capture_output=True, timeout=120)
+    err = proc.stderr.decode()
+    assert proc.returncode == 1 and "shards (" in err and "not made" in err, err[-2000:]
 
 
 def test_replay_reproduces_stored_frames_and_states(reference):
@@ -271,9 +279,10 @@ def test_bad_relabel_beta_is_refused(tmp_path, capsys):
     assert "--relabel-beta needs --relabel-with" in capsys.readouterr().err
     assert gen.main(["--out", str(tmp_path / "d"), "--episodes", "2", "--relabel-with", "random", "--relabel-beta", "1.5"]) == 2
     assert "--relabel-beta must be in [0, 1]" in capsys.readouterr().err
-    assert gen.main(["--out", str(tmp_path / "d"), "--episodes", "2", "--relabel-with", "random", "--noise", "0.01"]) == 2
-    assert "--noise applies to oracle episodes, not to --relabel-with rollouts" in capsys.readouterr().err
-    assert not (tmp_path / "d").exists()
+    # --noise does nothing to relabel rollouts: a warning (datasets made so before still resume)
+    assert gen.main(["--out", str(tmp_path / "d"), "--episodes", "2", "--relabel-with", "random", "--noise", "0.01",
+                     "--workers", "1", "--max-steps", "3", "--quiet"]) == 0
+    assert "warning: --noise applies to oracle episodes, not to --relabel-with rollouts" in capsys.readouterr().err
 
 
 def test_inspect_writes_its_outputs(reference, tmp_path, monkeypatch):
@@ -582,5 +591,7 @@ def test_a_relabelling_resumes_under_any_name_of_its_checkpoint(tmp_path, monkey
     gen.generate(ds, gen.GenConfig(**base, relabel_with="model/checkpoints/default"), workers=1, progress=False)
     manifest = store.load_manifest(ds)
     assert len(manifest["shards"]) == 3 and manifest["args"]["relabel_with"] == "default"
+    for k in range(3):  # every shard is this dataset's, whichever name made it (as the loader reads them)
+        store.read_shard(ds, k, manifest["shards"][str(k)], manifest)
     with pytest.raises(store.ManifestError, match="different args"):
         gen.generate(ds, gen.GenConfig(**base, relabel_with="model/checkpoints/stage12"), workers=1, progress=False)
