@@ -121,9 +121,19 @@ def test_soft_targets_mix_teacher_and_label_and_one_hot_equals_hard(data, tok):
         encode_examples(tok, cfg, raw["prompt"], raw["target"], (probs, np.arange(len(has)) == i))
 
 
-def test_distilled_run_trains_resumes_and_refuses_another_teacher(data, teacher_dir, tmp_path, tok):
+def test_distilled_run_trains_resumes_and_refuses_another_teacher(data, teacher_dir, tmp_path, tok, monkeypatch):
+    from model import train as train_mod
+    from model.state_bc import Teacher
+
     tcfg = TrainConfig(steps=4, batch=8, lr=3e-3, warmup=1, log_every=2, eval_every=4,
-                       ckpt_every=2, eval_batches=0, distill=str(teacher_dir))
+                       ckpt_every=2, eval_batches=0, distill=str(teacher_dir), distill_weight=0.75)
+    batches, real = [], train_mod.to_device
+
+    def recorded(tok_, cfg_, raw, mesh, weight=1.0):
+        batches.append((raw, weight))
+        return real(tok_, cfg_, raw, mesh, weight)
+
+    monkeypatch.setattr(train_mod, "to_device", recorded)
 
     def make(split, seed):
         return CotrainLoader(data, WEIGHTS, batch_size=8, seed=seed, split=split,
@@ -131,6 +141,14 @@ def test_distilled_run_trains_resumes_and_refuses_another_teacher(data, teacher_
 
     cfg = preset("tiny").replace(history=False)
     res = train(cfg, tcfg, tmp_path / "run", make, tok=tok, progress=False)
+    # every training batch carries the teacher's distributions at its true scenes, and the weight
+    assert len(batches) == 4
+    teacher = Teacher(str(teacher_dir))
+    for raw, weight in batches:
+        probs, has = teacher(raw["scene"])
+        np.testing.assert_array_equal(raw["soft"][0], probs)
+        np.testing.assert_array_equal(raw["soft"][1], has)
+        assert has.any() and weight == 0.75
     rows = [json.loads(r) for r in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert res["step"] == 4 and {r["task"] for r in rows} == {"action", "position"}
     assert all(np.isfinite(r["loss"]) for r in rows)

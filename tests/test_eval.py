@@ -5,6 +5,7 @@ episodes of a few families with short step limits."""
 from __future__ import annotations
 
 import json
+import re
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -102,22 +103,24 @@ def test_worker_processes_give_the_same_episodes(tmp_path):
     assert two["episodes"] == one["episodes"]
 
 
-def test_resume_keeps_finished_episodes(tmp_path):
+def test_resume_keeps_finished_episodes(tmp_path, capsys):
     out, first = _eval(tmp_path)
     lines = (out / "episodes.jsonl").read_bytes().splitlines(keepends=True)
     # keep 3 episodes and a torn fourth line, as an interrupted run leaves them
     (out / "episodes.jsonl").write_bytes(b"".join(lines[:3]) + lines[3][:17])
     with pytest.raises(SystemExit):  # no --resume: refuses to mix runs
         run.main(["--policy", "oracle", "--tasks", ",".join(FAMS), "--episodes", "2", "--out", str(out)])
+    assert "already holds episodes: pass --resume" in capsys.readouterr().err
     _, res = _eval(tmp_path, "--resume")
     assert res["throughput"]["episodes_run"] == 5
     assert res["episodes"] == first["episodes"]  # same episodes, same outcomes
     kept = [json.loads(x) for x in lines[:3]]
     assert all(k in res["episodes"] for k in kept)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 8
-    with pytest.raises(SystemExit):  # --resume with another policy is refused
+    with pytest.raises(SystemExit):  # --resume with another policy is refused, naming the policy
         run.main(["--policy", "random", "--tasks", ",".join(FAMS), "--episodes", "2", "--seeds", "2",
                   "--max-steps", "20", "--out", str(out), "--resume"])
+    assert re.search(r"was run with a different policy[,:]", capsys.readouterr().err)
 
 
 def test_resume_refuses_to_mix_labelled_and_unlabelled_episodes(tmp_path, capsys):

@@ -103,30 +103,39 @@ def test_training_lowers_loss_and_writes_metrics(run, tok):
 
 
 def test_drawing_the_curves_is_left_out_of_the_rate_and_throttled(tmp_path, tok, monkeypatch):
-    """A slow curves.png (0.3 s a draw) neither lowers the logged examples/s nor is redrawn at
-    every log step; the last step always redraws it."""
+    """On a fake clock (each batch takes 0.1 s, a draw of curves.png 30 s): the logged
+    examples/s is the steps' alone, curves.png is not redrawn at every log step (PLOT_EVERY_S),
+    and the last step always redraws it."""
+    from types import SimpleNamespace
+
     from model import train as train_mod
 
+    clock = SimpleNamespace(t=0.0)
+    monkeypatch.setattr(train_mod, "time", SimpleNamespace(perf_counter=lambda: clock.t))
     drawn = []
 
     def slow_plot(metrics_path, out_png):
         drawn.append(1)
-        import time
-
-        time.sleep(0.3)
+        clock.t += 30.0
         Path(out_png).write_bytes(b"png")
+
+    class Timed(FakeLoader):
+        def __iter__(self):
+            for batch in super().__iter__():
+                clock.t += 0.1
+                yield batch
 
     monkeypatch.setattr(train_mod, "plot_curves", slow_plot)
     tcfg = dataclasses.replace(TCFG, steps=6, log_every=1, eval_batches=0, ckpt_every=6)
-    train(preset("tiny"), tcfg, tmp_path, _factory(), tok=tok, progress=False)
+    train(preset("tiny"), tcfg, tmp_path, lambda split, seed: Timed(8, seed), tok=tok, progress=False)
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     rates = {r["step"]: r["examples_per_s"] for r in rows if r["split"] == "train"}
     # a row at step n logs the rate its last step (index n - 1) applied, not the next one's
     schedule = train_mod.lr_schedule(tcfg)
     assert {r["step"]: r["lr"] for r in rows} == {n: pytest.approx(float(schedule(n - 1))) for n in range(1, 7)}
-    assert drawn == [1, 1]  # step 1 (the first log) and the last; PLOT_EVERY_S is 30 s
-    # a draw would hold a one-step interval of 8 examples to below 8 / 0.3 = 27 examples/s
-    assert rates[2] > 8 / 0.3
+    assert drawn == [1, 1]  # step 1 (the first log) and the last: 0.5 s of steps between, not 30
+    # 8 examples in 0.1 s at every step; with the draw counted, step 2 would log 8 / 30.1
+    assert rates == {n: pytest.approx(80.0) for n in range(1, 7)}
 
 
 def test_counterfactual_examples_are_scored_as_actions(run, tok):
@@ -592,13 +601,15 @@ def test_true_plan_policy_hands_the_decoder_the_scene_plan(tok):
     env.close()
 
 
-def test_cpu_devices_divide_the_batch():
+def test_cpu_devices_divide_the_batch(monkeypatch):
+    from model import train as train_mod
     from model.train import cpu_devices
 
     assert cpu_devices(64, 2) == 2
     assert cpu_devices(63, 2) == 1  # an odd batch cannot be split over two devices
     assert cpu_devices(96, 5) == 4
-    assert 1 <= cpu_devices(128) <= 128
+    monkeypatch.setattr(train_mod, "usable_cores", lambda: 6)  # none requested: one per usable core
+    assert cpu_devices(96) == 6 and cpu_devices(128) == 4 and cpu_devices(7) == 1
 
 
 _CPU_DEVICES_SCRIPT = """

@@ -48,11 +48,20 @@ def test_oracle_is_stateless():
 
 
 def test_noise_is_seeded():
+    """The same seed gives the same noisy actions; another seed, or no noise, others."""
     env = gym.make(langtable.ENV_ID, task="block2block", blocks="block8")
     env.reset(seed=0)
-    s = env.unwrapped.get_state()
-    a = [Oracle(noise=0.01, seed=7).act(s).tolist() for _ in range(2)]
-    assert a[0] == a[1]
+    states = []
+    for _ in range(6):
+        states.append(env.unwrapped.get_state())
+        env.step(codec.from_bins(Oracle().act(states[-1])))
+
+    def acts(oracle):
+        return [oracle.act(s).tolist() for s in states]
+
+    assert acts(Oracle(noise=0.01, seed=7)) == acts(Oracle(noise=0.01, seed=7))
+    assert acts(Oracle(noise=0.01, seed=7)) != acts(Oracle(noise=0.01, seed=8))
+    assert acts(Oracle(noise=0.01, seed=7)) != acts(Oracle())
 
 
 def test_plan_goes_around_a_disc_and_straight_when_free():

@@ -64,7 +64,8 @@ def test_centred_push_moves_the_object_along_the_push_then_it_stops(name, angle)
     # the pusher is held still; table friction stops the object well before it drifts off
     traj = push(scene, [0.0, 0.0], 0, settle=10)
     assert np.abs(scene.velocities()).max() == 0.0
-    assert scene.poses()[0][0] - traj[0][0][0][0] < 0.02 if name != "puck" else True
+    # (the puck glides on, a little: test_puck_glides_farther_than_a_block measures how far)
+    assert scene.poses()[0][0] - traj[0][0][0][0] < (0.01 if name == "puck" else 0.002)
 
 
 def test_puck_glides_farther_than_a_block():

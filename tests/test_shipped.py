@@ -26,9 +26,9 @@ def test_shipped_policy_actions_parse_on_a_live_env():
     for _ in range(3):
         batch = {k: (np.asarray(v)[None] if k != "instruction" else [v]) for k, v in obs.items()}
         action = policy(batch)[0]
-        # every action is exactly a decoded "X Y" text
-        assert codec.format_bins(codec.to_bins(action)) == codec.encode(action)
-        assert np.allclose(codec.quantize(action), action) and np.all(np.abs(action) <= codec.ACTION_MAX)
+        # every action is exactly a decoded "X Y" text, to the bit
+        np.testing.assert_array_equal(codec.decode(codec.encode(action)), action)
+        assert np.all(np.abs(action) <= codec.ACTION_MAX)
         obs, *_ = env.step(action)
     # a frame that is not uint8 0..255 (a float image) is refused, not cast to black
     batch = {k: (np.asarray(v)[None] if k != "instruction" else [v]) for k, v in obs.items()}

@@ -167,6 +167,17 @@ def test_sample_deterministic_and_order_free(family):
         assert a == b
 
 
+@pytest.mark.parametrize("mode, least", [("block4", 15), ("block8", 25)])
+def test_every_family_is_posed_on_most_layouts(mode, least):
+    """The property tests skip layouts where sample_task returns None: it must not return None
+    for most of them (50 layouts each: every family but separate poses on all; separate, which
+    needs an object with a neighbour within 8 cm and a goal on the board, on 19 and 34)."""
+    for family in tasks.FAMILIES:
+        posed = sum(tasks.sample_task(family, layout(objects.BLOCK_MODES[mode], seed), np.random.default_rng(seed))
+                    is not None for seed in range(50))
+        assert posed >= (least if family == "separate" else 50), (family, posed)
+
+
 _SETS: dict = {}
 
 
