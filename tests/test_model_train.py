@@ -1229,3 +1229,33 @@ def test_the_schedule_warms_up_linearly_and_without_warm_up_starts_at_the_peak()
     cold = train_mod.lr_schedule(TrainConfig(steps=10, warmup=0, lr=1e-3))
     assert float(cold(0)) == pytest.approx(1e-3) and float(cold(10)) == pytest.approx(2e-5)
     assert float(train_mod.lr_schedule(TrainConfig(steps=1, warmup=0, lr=1e-3))(0)) == pytest.approx(1e-3)
+
+
+def test_held_out_scores_are_computed_from_the_answers(run, tok, monkeypatch):
+    """evaluate()'s exact match and L1 in bins, with the decoder's answers fixed: "0 0" for every
+    action-like example (L1 = the target's mean absolute bin), the target itself for the rest."""
+    from model import train as train_mod
+
+    _, res = run
+    rows, frames = examples()
+    raw = {"frames": frames, "prompt": [r[1] for r in rows], "target": [r[2] for r in rows],
+           "task": [r[0] for r in rows]}
+    actionish = [t in prompts.ACTION_TASKS for t in raw["task"]]
+    answers = ["0 0" if a else t for a, t in zip(actionish, raw["target"], strict=True)]
+
+    class Fixed:
+        def __init__(self, *a, **kw):
+            pass
+
+        def __call__(self, frames, texts):
+            assert texts == raw["prompt"]
+            return answers
+
+    monkeypatch.setattr(train_mod, "Decoder", Fixed)
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
+    out = evaluate(res["params"], res["cfg"], tok, make_eval_step(res["cfg"]), [raw], mesh)
+    for task in ("action", "counterfactual"):
+        bins = [codec.parse(t) for t, k in zip(raw["target"], raw["task"], strict=True) if k == task]
+        assert out[task]["l1_bins"] == pytest.approx(np.mean([np.abs(b).mean() for b in bins]))
+        assert out[task]["exact"] == np.mean([not b.any() for b in bins])
+    assert all(out[t]["exact"] == 1.0 for t in out if t not in prompts.ACTION_TASKS)
