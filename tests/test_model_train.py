@@ -555,7 +555,7 @@ def test_init_from_starts_a_new_run_from_parameters(run, tmp_path, tok):
     assert conf["init_from"]["fresh"] == ["['num_proj']"]
 
 
-def test_plan_run_scores_the_action_and_the_plan_apart(tmp_path, tok):
+def test_plan_run_scores_the_action_and_the_plan_apart(tmp_path, tok, monkeypatch):
     """With a plan, held-out L1 is over the action part only, plan_l1 over the 4 plan integers."""
     def make(split, seed):
         return FakeLoader(8, seed, plan="absolute")
@@ -574,6 +574,30 @@ def test_plan_run_scores_the_action_and_the_plan_apart(tmp_path, tok):
     obs = {"rgb": np.zeros((1, 96, 128, 3), np.uint8), "effector": np.full((1, 2), 0.3),
            "instruction": ["push the red moon to the blue cube"]}
     np.testing.assert_array_equal(pol(obs)[0], codec.decode("5 -6"))
+    # the scores with fixed answers: each action example answered with its own target's plan
+    # moved by 1, 2, 0, 0 (plan_l1 0.75) and its action moved by +1 on X (l1_bins 0.5)
+    import model.train as train_mod
+
+    raw = next(iter(make("val", 12345)))
+
+    def moved(target):
+        w = [int(v) for v in target.split(" ")]
+        return " ".join(map(str, [w[0] + 1, w[1] + 2, w[2], w[3], w[4] + 1 if w[4] < 10 else w[4] - 1, w[5]]))
+
+    answers = [moved(t) if k in prompts.ACTION_TASKS else t for t, k in zip(raw["target"], raw["task"], strict=True)]
+
+    class Answers:
+        def __init__(self, *a, **kw):
+            pass
+
+        def __call__(self, frames, texts):
+            return answers
+
+    monkeypatch.setattr(train_mod, "Decoder", Answers)
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
+    cfg = res["cfg"]
+    out = train_mod.evaluate(res["params"], cfg, res["tok"], train_mod.make_eval_step(cfg), [raw], mesh)["action"]
+    assert out["plan_l1"] == pytest.approx(0.75) and out["l1_bins"] == pytest.approx(0.5) and out["exact"] == 0.0
 
 
 def test_true_plan_policy_hands_the_decoder_the_scene_plan(tok):
