@@ -381,41 +381,37 @@ def _run_workers(args: dict, fingerprint: str, jobs: list[tuple[str, int]], work
         job_q.put(None)
     for proc in procs:
         proc.start()
-    pending = {k for _, k in jobs}
+    def drain_ticks() -> None:  # the episodes finished so far, for the progress bar
+        while True:
+            try:
+                tick(ticks.get_nowait())
+            except queue.Empty:
+                return
+
+    pending, dead, stopping = {k for _, k in jobs}, [], False
     try:
         while pending:
+            drain_ticks()
             try:
-                kind, k, payload = results.get(timeout=0.2)
+                kind, k, payload = results.get(timeout=1.0 if stopping else 0.2)
             except queue.Empty:
-                kind = None
+                if stopping:  # the results already sent are in: what is still pending is lost
+                    lost = (f"shard {min(pending)}" if len(pending) == 1 else
+                            f"{len(pending)} shards ({min(pending)}-{max(pending)})")
+                    raise WorkerDied(f"a generation worker died (exit code {sorted(set(dead)) or [0]}: killed, out of "
+                                     f"memory or crashed) with {lost} not made") from None
+                # after a death the others are not waited for (one killed mid-put may hold a
+                # queue's lock): the results already sent are taken, then the run stops
                 dead = [proc.exitcode for proc in procs if proc.exitcode not in (None, 0)]
-                if dead or all(proc.exitcode == 0 for proc in procs):
-                    # a worker killed mid-put may hold a queue's lock, so the others are not waited
-                    # for; the results already sent are kept first
-                    while True:
-                        try:
-                            kind, k, payload = results.get(timeout=1.0)
-                        except queue.Empty:
-                            break
-                        if kind == "ok":
-                            pending.discard(k)
-                            yield k, payload
-                    if pending:
-                        lost = (f"shard {min(pending)}" if len(pending) == 1 else
-                                f"{len(pending)} shards ({min(pending)}-{max(pending)})")
-                        raise WorkerDied(f"a generation worker died (exit code {sorted(set(dead)) or [0]}: killed, out of "
-                                         f"memory or crashed) with {lost} not made") from None
-                    kind = None
+                stopping = bool(dead) or all(proc.exitcode == 0 for proc in procs)
+                continue
             if kind == "error":
+                if stopping:  # reported as the death it follows
+                    continue
                 raise payload
-            if kind == "ok":
-                pending.discard(k)
-                yield k, payload
-            while True:
-                try:
-                    tick(ticks.get_nowait())
-                except queue.Empty:
-                    break
+            pending.discard(k)
+            yield k, payload
+        drain_ticks()
     finally:
         for proc in procs:
             if proc.is_alive():

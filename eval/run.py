@@ -504,9 +504,9 @@ def write_report(args: argparse.Namespace, results: dict, summary: dict, stats: 
             f"steps/s, {stats.warm_steps_per_s:.0f} after the first policy call "
             f"({stats.first_call_s:.1f} s) ({args.workers} worker(s) x {args.num_envs} envs; policy calls "
             f"{100 * stats.policy_s / max(stats.wall_s * args.workers, 1e-9):.0f}% of the time)")
+    grids = [Path(v).name for v in videos if Path(v).name.startswith("grid.")]
     log(f"wrote {out / 'results.json'}, {out / 'table.md'}, {out / 'success.png'}"
-        + (f", {sum(not Path(v).name.startswith('grid.') for v in videos)} episode videos and "
-           f"{', '.join(Path(v).name for v in videos if Path(v).name.startswith('grid.'))} in {out / 'videos'}"
+        + (f", {len(videos) - len(grids)} episode videos and {', '.join(grids)} in {out / 'videos'}"
            if videos else ""))
 
 

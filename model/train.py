@@ -481,9 +481,7 @@ def _resume_init(out: Path, conf: dict, init_from: str | Path | None, cfg: VLACo
     checkpoint, or a run from scratch, decides). ValueError when --init-from names another
     folder than config.json records, or the recorded one holds other weights now."""
     origin = conf.get("init_from")  # {"path", "step", "weights"}; runs before b864cfc: no weights
-    same = origin is not None and (str(ckpt_lib.resolve(init_from).resolve()) == str(Path(origin["path"]).resolve())
-                                   if init_from is not None else True)
-    if init_from is not None and not same:
+    if init_from is not None and (origin is None or ckpt_lib.resolve(init_from).resolve() != Path(origin["path"]).resolve()):
         raise ValueError(f"{out} was started from {origin['path'] if origin else 'scratch'}; --init-from "
                          f"{init_from} differs: resume with the run's own --init-from, or use a new --out")
     if origin is None or ((out / "ckpt").is_dir() and ckpt_lib.Checkpointer(out).latest_step() is not None):
