@@ -3,7 +3,8 @@
 Writes to DIR2: summary.json (counts per family, success, episode-length percentiles, size),
 lengths.png (episode-length histogram per family), actions.png (the 21 x 21 histogram of stored
 action bins and each axis' marginal), contact_sheet.png (first and last frame of a few episodes
-with their instructions) and oracle.webm (a few episodes at 10 fps, VP8: browsers play it).
+with their instructions) and episodes.webm (a few episodes at 10 fps, VP8: browsers play it;
+the oracle's episodes, or a relabelled dataset's policy-driven rollouts).
 Reads the shards' small arrays only (frames just for the sheet and the video).
 
 `langtable inspect A --compare B` instead checks that two datasets hold the same states (every
@@ -213,6 +214,7 @@ def compare_labels(a_root: str | Path, b_root: str | Path) -> dict:
 
 
 def inspect(root: str | Path, out: str | Path, n_sheet: int = 12, n_video: int = 4) -> dict:
+    """The summary dict (also DIR2/summary.json), with "written": the file names made in out."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -227,11 +229,14 @@ def inspect(root: str | Path, out: str | Path, n_sheet: int = 12, n_video: int =
     plot_lengths(s, out / "lengths.png")
     plot_actions(s["action"], out / "actions.png")
     eps = s["kept"]
+    written = ["summary.json", "lengths.png", "actions.png"]
     if n_sheet:  # 0 of either: that one is not made
         contact_sheet(eps[:n_sheet], out / "contact_sheet.png")
+        written.append("contact_sheet.png")
     if n_video:
-        write_video(eps[:n_video], out / "oracle.webm")
-    return result
+        write_video(eps[:n_video], out / "episodes.webm")
+        written.append("episodes.webm")
+    return {**result, "written": written}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -277,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     for f, v in r["per_family"].items():
         print(f"{f:<30} {v['episodes']:>8} {v['success_rate']:>8.1%} {v['length']['median']:>8.0f} "
               f"{v['length']['p90']:>6.0f}")
-    print(f"wrote {out}/summary.json lengths.png actions.png contact_sheet.png oracle.webm")
+    print(f"wrote {out}/{' '.join(r['written'])}")
     return 0
 
 

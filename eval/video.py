@@ -9,6 +9,7 @@ renamed when complete, so a half-written video never carries the final name.
 from __future__ import annotations
 
 import os
+import secrets
 import subprocess
 from pathlib import Path
 
@@ -31,7 +32,17 @@ def _even(frame: np.ndarray) -> np.ndarray:
 
 
 def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.stem}.tmp{path.suffix}")
+    """A temporary name beside path, unique to this writer (two writers of one path never share
+    one), keeping the suffix that the encoders read. Temporaries of this path left by killed
+    writers (their pid, in the name, gone) are removed first."""
+    for old in path.parent.glob(f".{path.stem}.*.tmp{path.suffix}"):
+        try:
+            os.kill(int(old.name[len(path.stem) + 2:].split(".")[0]), 0)
+        except ProcessLookupError:
+            old.unlink(missing_ok=True)
+        except (ValueError, PermissionError):  # not ours, or another user's live process
+            pass
+    return path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
 
 
 class VideoWriter:

@@ -737,7 +737,19 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     ck.close()
     if hasattr(loader, "close"):
         loader.close()
-    return {"step": step, "val": last_val, "params": params if avg is None else avg, "cfg": cfg, "tok": tok}
+    if step == start and not last_val:  # nothing trained (a finished run resumed): its last held-out rows
+        last_val = _last_val(metrics_path)
+    return {"step": step, "trained": step - start, "val": last_val,
+            "params": params if avg is None else avg, "cfg": cfg, "tok": tok}
+
+
+def _last_val(path: Path) -> dict:
+    """{task: metrics} of metrics.jsonl's last held-out evaluation ({} when it has none)."""
+    rows = [json.loads(r) for r in _metric_rows(path)] if path.exists() else []
+    val = [r for r in rows if r.get("split") == "val"]
+    last = max((r["step"] for r in val), default=None)
+    return {r["task"]: {k: v for k, v in r.items() if k not in ("step", "split", "task")}
+            for r in val if r["step"] == last}
 
 
 def _metric_rows(path: Path) -> list[str]:
@@ -965,6 +977,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nlangtable train: interrupted; {kept} in {args.out}: rerun the same command to resume "
               "from it (an unfinished save is discarded)", file=sys.stderr)
         return 130
+    if not res["trained"]:
+        print(f"langtable train: {args.out} is already at step {res['step']} of --steps {tcfg.steps}: nothing "
+              "to train (a larger --steps trains on); its last held-out figures follow", file=sys.stderr)
     print(json.dumps({"step": res["step"], "val": res["val"]}, indent=1))
     return 0
 

@@ -285,7 +285,7 @@ def test_bad_relabel_beta_is_refused(tmp_path, capsys):
     assert "warning: --noise applies to oracle episodes, not to --relabel-with rollouts" in capsys.readouterr().err
 
 
-def test_inspect_writes_its_outputs(reference, tmp_path, monkeypatch):
+def test_inspect_writes_its_outputs(reference, tmp_path, monkeypatch, capsys):
     from data import inspect
 
     read, real = [], store.read_shard
@@ -306,12 +306,14 @@ def test_inspect_writes_its_outputs(reference, tmp_path, monkeypatch):
     stored = [e["stored"] for e in store.load_manifest(sparse)["shards"].values()]
     assert 0 in stored and sum(stored) > 0, stored
     assert inspect.main([str(sparse), "--out", str(tmp_path / "sparse_plots"), "--sheet", "2", "--video", "0"]) == 0
-    for name in ("summary.json", "lengths.png", "actions.png", "contact_sheet.png", "oracle.webm"):
+    for name in ("summary.json", "lengths.png", "actions.png", "contact_sheet.png", "episodes.webm"):
         assert (tmp_path / name).stat().st_size > 0, name
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["episodes"] == 8 and set(s["per_family"]) <= {"block2block", "separate"}
+    capsys.readouterr()
     assert inspect.main([str(reference), "--out", str(tmp_path / "plots"), "--sheet", "1", "--video", "0"]) == 0
-    assert not (tmp_path / "plots" / "oracle.webm").exists()  # --video 0 (an IndexError before)
+    assert not (tmp_path / "plots" / "episodes.webm").exists()  # --video 0 (an IndexError before)
+    assert capsys.readouterr().out.splitlines()[-1].endswith("/plots/summary.json lengths.png actions.png contact_sheet.png")
     # the sample is drawn from the shards that store episodes: where every shard an index spread
     # picks stores none, the sheet and the video still show the episodes there are
     few = tmp_path / "few"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -220,6 +221,24 @@ def test_video_round_trip(tmp_path, suffix, capfd):
     assert len(back) == 17 and back[0].shape == (72, 104, 3)
     assert np.abs(back[5].astype(int) - frames[5].astype(int)).mean() < 20
     assert not list(tmp_path.glob(".*"))  # no temporary left behind
+    # two writers of one path at once each finish a whole file (they shared one temporary name);
+    # a temporary left by a killed writer (its pid gone) is removed, a live writer's is not
+    from eval.video import VideoWriter
+
+    dead = subprocess.Popen([sys.executable, "-c", ""])
+    dead.wait()
+    stale = tmp_path / f".w.{dead.pid}.0000.tmp{suffix}"
+    stale.write_bytes(b"torn")
+    a, b = VideoWriter(tmp_path / f"w{suffix}"), VideoWriter(tmp_path / f"w{suffix}")
+    assert not stale.exists()
+    for i, f in enumerate(frames):
+        a.write(f)
+        if i < 5:
+            b.write(f)
+    b.close()
+    a.close()
+    assert len(read_video(tmp_path / f"w{suffix}")) == 17
+    assert not list(tmp_path.glob(".*"))
     for bad in (frames[0][..., 0], frames[0][..., :2]):  # grey (H, W) and two channels: named
         with pytest.raises(ValueError, match=r"frames must be RGB \(H, W, 3\)"):
             write_video(tmp_path / f"bad{suffix}", [bad])

@@ -868,7 +868,7 @@ def test_train_cli_shift_reaches_the_train_loader_only(tmp_path, capsys, monkeyp
     def fake_train(cfg, tcfg, out, make_loader, **kw):
         seen.update(tcfg=tcfg, train=make_loader("train", 0).shift, val=make_loader("val", 0).shift,
                     provenance=kw["provenance"])
-        return {"step": 0, "val": {}}
+        return {"step": 0, "trained": 0, "val": {}}
 
     monkeypatch.setattr(mt, "train", fake_train)
     assert mt.main([*base, "--shift", "2"]) == 0
@@ -1052,6 +1052,25 @@ def test_train_cli_says_how_to_resume_when_interrupted(tmp_path, capsys, monkeyp
     err = capsys.readouterr().err
     assert code == 130 and "interrupted; no checkpoint was saved yet" in err and "rerun the same command" in err
     assert "Traceback" not in err
+
+
+def test_a_finished_run_resumed_says_so_and_prints_its_last_held_out_figures(tmp_path, capsys):
+    from test_data_store import make_dataset
+
+    from model.train import main
+
+    make_dataset(tmp_path / "ds", episodes=80, shard_size=10)  # with validation episodes
+    base = ["--data", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--config", "tiny", "--cpu-devices", "1",
+            "--steps", "2", "--batch", "4", "--eval-batches", "1", "--no-progress",
+            "--set", "image_size=24,32", "--set", "patch=8"]
+    assert main(base) == 0
+    first = capsys.readouterr()
+    assert "nothing to train" not in first.err
+    assert main(base) == 0
+    again = capsys.readouterr()
+    assert "is already at step 2 of --steps 2: nothing to train" in again.err
+    got, want = json.loads(again.out), json.loads(first.out)
+    assert got == want and got["val"], got  # the run's own last evaluation, not {}
 
 
 def test_train_cli_reports_a_dataset_without_validation_episodes_cleanly(tmp_path, capsys):
