@@ -52,7 +52,7 @@ import numpy as np
 import langtable
 from data import store
 from langtable import checks, codec, provenance, render, tasks
-from langtable.cli import out_dir
+from langtable.checks import out_dir
 from langtable.env import MAX_STEPS, EnvConfig
 from langtable.oracle import Oracle
 from langtable.progress import progress_bar

@@ -27,7 +27,7 @@ import numpy as np
 
 from data import store
 from langtable import codec
-from langtable.cli import out_dir
+from langtable.checks import out_dir
 from langtable.render import webm_writer
 
 

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from eval import run
-from langtable.cli import out_path
+from langtable.checks import out_path
 from langtable.env import MAX_STEPS
 from model.policy import DEFAULT_CHECKPOINT
 

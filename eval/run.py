@@ -53,7 +53,7 @@ from eval.rollout import (
     split_config,
 )
 from langtable import checks, provenance
-from langtable.cli import out_path
+from langtable.checks import out_path
 from langtable.env import MAX_STEPS
 from langtable.progress import no_process_lock, progress_bar
 

@@ -6,10 +6,8 @@ builds its own argparse parser, so `langtable SUB --help` is that module's help.
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
-from pathlib import Path
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench-sim": ("langtable.bench_sim", "benchmark env steps/s against gym-pusht"),
@@ -26,27 +24,6 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("eval.compare", "paired test of two eval results on the same scenes"),
     "demo": ("eval.demo", "roll out the shipped policy: table, video and GIF"),
 }
-
-
-def out_dir(value: str) -> str:
-    """argparse type of an output folder (`--out`): refused, with the path named, when it or a
-    folder above it exists as something other than a folder, before anything is written."""
-    for a in (Path(value), *Path(value).parents):
-        try:
-            exists, is_dir = a.exists(), a.is_dir()
-        except OSError as e:  # e.g. a folder above it that may not be read
-            raise argparse.ArgumentTypeError(f"{value!r}: cannot check {str(a)!r} ({e.strerror})") from None
-        if exists:
-            if not is_dir:
-                where = "" if a == Path(value) else f" ({str(a)!r} above it)"
-                raise argparse.ArgumentTypeError(f"{value!r}{where} exists and is not a folder")
-            break
-    return value
-
-
-def out_path(value: str) -> Path:
-    """out_dir, as a Path."""
-    return Path(out_dir(value))
 
 
 def _usage() -> str:

@@ -27,7 +27,7 @@ from flax import serialization, traverse_util
 
 from data.store import atomic_write, remove_stale_temps, write_json
 from langtable import checks
-from langtable.cli import out_dir
+from langtable.checks import out_dir
 from model.tokenizer import Tokenizer
 from model.vla import VLAConfig, param_shapes
 

@@ -46,7 +46,7 @@ from pathlib import Path
 
 from data.store import write_json
 from langtable import checks
-from langtable.cli import out_dir
+from langtable.checks import out_dir
 
 WEIGHTS = "action=0.8,locate=0.1,position=0.1"
 WEAK_INIT = "model/checkpoints/stage11"  # the card's weak policy always starts here, unwidened

@@ -41,7 +41,7 @@ import optax
 from data import prompts, store
 from data.loader import Scene, is_val
 from langtable import board, codec
-from langtable.cli import out_dir
+from langtable.checks import out_dir
 from langtable.tasks import Task, goal_point, positions
 
 NEIGHBOURS = 7

@@ -75,7 +75,7 @@ from data import prompts
 from data.loader import EmptySplitError, check_weights
 from data.store import atomic_write, remove_stale_temps
 from langtable import codec
-from langtable.cli import out_dir
+from langtable.checks import out_dir
 from langtable.progress import progress_bar
 from langtable.provenance import machine
 from model import checkpoint as ckpt_lib
