@@ -141,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     try:  # before any step's folder is removed for re-evaluation (a usage error later would)
         eval_run.families_from(args.tasks)
         checks.nonneg("--escape", args.escape)
+        for flag in ("--episodes", "--seeds", "--num-envs"):  # every flag handed on to langtable eval
+            checks.integer(flag, getattr(args, flag[2:].replace("-", "_")), 1)
         if args.blocks not in MODES:
             raise ValueError(f"unknown --blocks {args.blocks!r}: expected one of {tuple(MODES)}")
     except ValueError as e:

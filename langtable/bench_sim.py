@@ -77,14 +77,25 @@ def _rss() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
+PEER_MARK = ".langtable-peer-venv"  # in a venv ensure_peer made: the one kind it may clear
+
+
 def ensure_peer(venv_dir: Path) -> Path:
-    """A Python with gym-pusht: `venv_dir`'s, created and installed on first use."""
+    """A Python with gym-pusht: `venv_dir`'s, created and installed on first use. Only a missing
+    or empty folder, or one this function made before (its PEER_MARK), is (re)made: gym-pusht
+    pins pymunk < 7, and a venv made afresh clears what the folder held (another folder named
+    by mistake, the project's own venv), so any other folder is refused (ValueError)."""
     python = venv_dir / "bin" / "python"
     ok = python.exists() and subprocess.run([str(python), "-c", "import gym_pusht"],
                                             capture_output=True).returncode == 0
     if not ok:
+        if venv_dir.exists() and (not venv_dir.is_dir() or (any(venv_dir.iterdir())
+                                                             and not (venv_dir / PEER_MARK).exists())):
+            raise ValueError(f"--peer-venv {str(venv_dir)!r} exists and has no gym-pusht, and it was not made "
+                             "by bench-sim: name a new folder (it is created), or give --peer-python")
         print(f"creating {venv_dir} with {PEER_PACKAGE} (one-off, a few minutes) ...", flush=True)
         venv.create(venv_dir, with_pip=True, clear=True)
+        (venv_dir / PEER_MARK).write_text("made by langtable bench-sim for gym-pusht; it may clear this folder\n")
         subprocess.run([str(python), "-m", "pip", "install", "-q", PEER_PACKAGE], check=True)
     return python
 
@@ -202,7 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(1)
     peer = None
     if not args.no_peer:
-        peer = args.peer_python or ensure_peer(args.peer_venv)
+        try:
+            peer = args.peer_python or ensure_peer(args.peer_venv)
+        except ValueError as e:
+            p.error(str(e))
 
     print(provenance.machine_line(machine))
     pin = f"pinned to CPU {cpu}" if cpu >= 0 else "not pinned"

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from data import prompts
-from langtable import codec, provenance
+from langtable import checks, codec, provenance
 from model.decode import Decoder
 from model.tokenizer import Tokenizer
 from model.train import (
@@ -287,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     tok = Tokenizer.build()
     try:
+        for flag in ("--batch", "--steps", "--iters"):  # timed counts: none of them may be empty
+            checks.integer(flag, getattr(args, flag[2:]), 1)
         cfg = preset(args.config, vocab_size=len(tok), **parse_overrides(args.set))
     except ValueError as e:
         ap.error(str(e))

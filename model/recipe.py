@@ -149,11 +149,11 @@ def model_sets(cfg: RecipeConfig) -> list[str]:
 
 
 def num(x: float) -> str:
-    """A flag's number as the card writes it: 3e-4, not 0.0003."""
+    """A flag's number as the card writes it: 3e-4, not 0.0003; exactly x (repr's digits where
+    six significant ones would round it)."""
     mant, exp = f"{x:e}".split("e")
-    if abs(int(exp)) < 3:
-        return f"{x:g}"
-    return f"{mant.rstrip('0').rstrip('.')}e{int(exp)}"
+    short = f"{x:g}" if abs(int(exp)) < 3 else f"{mant.rstrip('0').rstrip('.')}e{int(exp)}"
+    return short if float(short) == x else repr(float(x))
 
 
 def train_argv(cfg: RecipeConfig, out: str, seed: int, steps: int | str, init: str, data: str,
@@ -246,6 +246,8 @@ def dry_run(cfg: RecipeConfig) -> list[str]:
         cores = None
         if groups and step.name in runs:
             cores, i = groups[i % len(groups)], i + 1
+        elif step.name == "probe":
+            cores = run_share(cfg)
         lines.append(pinned_line(step, cores))
     return lines
 
@@ -299,17 +301,23 @@ def cpu_list(cores: tuple[int, ...]) -> str:
     return ",".join(map(str, cores))
 
 
-def execute(steps: list[Step], logs: Path, parallel: int = 1) -> None:
+def run_share(cfg: RecipeConfig) -> tuple[int, ...] | None:
+    """The cores one step-3 run gets when the runs go side by side (None: every core)."""
+    return (pinnable_cores(min(cfg.parallel, len(cfg.runs))) or [None])[0]
+
+
+def execute(steps: list[Step], logs: Path, parallel: int = 1, cores: tuple[int, ...] | None = None) -> None:
     """Run steps in order, up to `parallel` at a time (the next starts when one ends), each on its
     own share of the cores where there are enough (pinnable_cores); a failure stops the recipe with the
-    step's name and its log's tail."""
+    step's name and its log's tail. cores: where steps run one at a time, pin them there."""
     queue, running = [], []
     for s in steps:
         if s.done and Path(s.done).exists():
             print(f"recipe: {s.name}: done ({s.done} exists)", flush=True)
         else:
             queue.append(s)
-    free = pinnable_cores(min(parallel, len(queue))) or []  # a lone step keeps every core
+    free = [cores] if cores is not None and parallel == 1 else (
+        pinnable_cores(min(parallel, len(queue))) or [])  # a lone step keeps every core
     pinned = bool(free)
     if parallel > 1 and len(queue) > 1 and not pinned:
         print(f"recipe: warning: fewer cores than --parallel {parallel}: side-by-side steps run unpinned, "
@@ -369,6 +377,7 @@ def auto_steps(cfg: RecipeConfig, rate: float) -> int:
 # (pinnable_cores), so a run resumed under another --parallel on a machine with more cores than
 # runs continues in another thread layout (the same training, other last bits).
 RUN_ONLY = ("workers", "parallel", "eval_seeds")
+PATHS = ("out", "init")  # compared as folders, not as strings
 RECIPE_BEFORE = {"escape": 0.0}  # what a recipe.json written before a flag existed meant by its absence
 
 
@@ -380,7 +389,13 @@ def check_same_recipe(cfg: RecipeConfig) -> None:
     mine["runs"] = [list(r) for r in cfg.runs]
     if path.exists():
         theirs = {**RECIPE_BEFORE, **json.loads(path.read_text())}
-        diff = {k: (theirs.get(k), v) for k, v in mine.items() if theirs.get(k) != v}
+
+        def same(k: str) -> bool:  # a folder named otherwise ("runs/r/", an absolute path) is the same
+            if k in PATHS and isinstance(theirs.get(k), str):
+                return Path(theirs[k]).resolve() == Path(mine[k]).resolve()
+            return theirs.get(k) == mine[k]
+
+        diff = {k: (theirs.get(k), v) for k, v in mine.items() if not same(k)}
         if diff:
             raise ValueError(f"{cfg.out} holds a recipe started with other flags (theirs, now): {diff}; "
                              "rerun with those flags or use a new --out")
@@ -400,8 +415,8 @@ def run(cfg: RecipeConfig) -> dict:
         fixed = Path(cfg.out) / "train" / "auto_steps.json"
         if fixed.exists():  # a resumed recipe keeps the step count its runs started with
             auto = json.loads(fixed.read_text())["steps"]
-        else:
-            execute([probe_step(cfg)], logs)
+        else:  # timed on the share of the cores each run will get, so its rate is theirs
+            execute([probe_step(cfg)], logs, cores=run_share(cfg))
             rate = probe_rate(Path(cfg.out) / "train" / "probe")
             auto = auto_steps(cfg, rate)
             write_json(fixed, {"steps": auto, "probe_examples_per_s": rate,
@@ -445,6 +460,11 @@ def main(argv: list[str] | None = None) -> int:
                              "root (the folder that holds model/)")
         if not (Path(cfg.init) / "config.json").exists():
             raise ValueError(f"--init {cfg.init}: no config.json there (a run or export folder)")
+        if cfg.layers:  # model.widen's own bound, checked now rather than after the data steps
+            src = json.loads((Path(cfg.init) / "config.json").read_text())["model"]["layers"]
+            if not src < cfg.layers <= 2 * src:
+                raise ValueError(f"--layers {cfg.layers}: must be in ({src}, {2 * src}] for --init "
+                                 f"{cfg.init}'s {src} text blocks (model.widen deepens up to twice)")
         if args.dry_run:
             print("\n".join(dry_run(cfg)))
             return 0

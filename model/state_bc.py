@@ -171,6 +171,9 @@ def save(out: str | Path, params, meta: dict) -> None:
     arrays = {f"{kind}{i}": np.asarray(a) for i, (w, b) in enumerate(params) for kind, a in (("w", w), ("b", b))}
     buf = io.BytesIO()
     np.savez(buf, **arrays)
+    # a save over an older one: its config goes first, so a kill between the two writes leaves
+    # no complete-looking folder that pairs the old config with the new parameters
+    (out / CONFIG_FILE).unlink(missing_ok=True)
     store.atomic_write(out / PARAMS_FILE, buf.getvalue())
     # the config is written last: its presence marks a complete save
     store.atomic_write(out / CONFIG_FILE, json.dumps(meta, indent=1).encode())

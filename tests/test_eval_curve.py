@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from eval.curve import checkpoint_steps, training_minutes
 
 
@@ -70,4 +72,16 @@ def test_a_stopped_step_resumes_and_a_curve_with_other_blocks_is_evaluated_again
     assert "rerun the same command to resume the curve" in capsys.readouterr().err
     monkeypatch.setattr(eval_run, "main", real)
     assert curve.main([*argv, "--blocks", "block8"]) == 0
-    assert json.loads(results.read_text())["env"]["blocks"] == "block8"
+    done = json.loads(results.read_text())
+    assert done["env"]["blocks"] == "block8"
+    # curve.json: the step, its training minutes (from metrics.jsonl) and its evaluation's figures
+    (point,) = json.loads((run / "curve" / "curve.json").read_text())
+    assert point["step"] == 4 and point["minutes"] == round(training_minutes(run)[4], 2) > 0
+    assert point["mean"] == done["overall"]["mean"] and point["families"] == {
+        "block2block": done["summary"]["block2block"]["mean"]}
+    # a flag langtable eval would refuse is refused before a finished step's folder is removed
+    for flag, bad in (("--episodes", "0"), ("--seeds", "0"), ("--num-envs", "0")):
+        with pytest.raises(SystemExit):
+            curve.main([str(run), "--tasks", "block2block", "--episodes", "1", "--num-envs", "1", flag, bad])
+        assert f"{flag} must be an integer >= 1" in capsys.readouterr().err
+        assert json.loads(results.read_text()) == done

@@ -1,6 +1,8 @@
 """langtable bench-model's profile: op names map to model parts, and a traced tiny step's time
 lands in the parts it runs (no timing thresholds: the figures themselves are the bench's)."""
 
+import pytest
+
 from model.bench import bench_train, op_category
 from model.tokenizer import Tokenizer
 from model.vla import preset
@@ -44,3 +46,12 @@ def test_attention_timing_reports_both_parts():
     res = attention_timing(preset("tiny", vocab_size=100), examples=2, tokens=8, reps=1)
     assert set(res) == {"attention_ms", "matmuls_ms", "attention_gflops", "matmuls_gflops"}
     assert all(v > 0 for v in res.values())
+
+
+@pytest.mark.parametrize("flag", ["--batch", "--steps", "--iters"])
+def test_bench_model_refuses_an_empty_timed_count(flag, capsys):
+    from model.bench import main
+
+    with pytest.raises(SystemExit) as e:  # --iters 0 was an IndexError after the whole training benchmark
+        main(["--config", "tiny", flag, "0"])
+    assert e.value.code == 2 and f"{flag} must be an integer >= 1, got 0" in capsys.readouterr().err

@@ -90,6 +90,8 @@ def test_parse_runs():
 
 def test_num_writes_flags_as_the_card_does():
     assert [recipe.num(x) for x in (3e-4, 1e-3, 0.01, 0.5, 2.5e-5)] == ["3e-4", "1e-3", "0.01", "0.5", "2.5e-5"]
+    for x in (0.0123456789, 1.23456789e-4, 3.0000001e-4):  # six significant digits would round these
+        assert float(recipe.num(x)) == x, recipe.num(x)
 
 
 # The steps are fork + exec'd at once: JAX's warning about forking a process that imported it
@@ -133,6 +135,13 @@ def test_probe_rate_and_auto_steps(tmp_path):
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in one_step))
     with pytest.raises(RuntimeError, match=r"at 1 step\(s\)"):
         recipe.probe_rate(tmp_path)
+
+
+def test_cli_refuses_a_depth_the_grow_step_would_refuse(capsys):
+    for bad in ("4", "9"):  # stage 11 has 4 text blocks: deepening goes to 5-8
+        assert recipe.main(["--layers", bad, "--dry-run"]) == 2
+        assert f"--layers {bad}: must be in (4, 8]" in capsys.readouterr().err
+    assert recipe.main(["--layers", "6", "--dry-run"]) == 0
 
 
 def test_cli_refuses_a_missing_init(tmp_path, capsys, monkeypatch):
@@ -209,7 +218,7 @@ def test_parallel_steps_run_on_a_share_of_the_cores_each(tmp_path):
 
 def test_a_rerun_with_other_flags_is_refused_and_a_killed_grow_is_cleared(tmp_path, monkeypatch):
     ran = []
-    monkeypatch.setattr(recipe, "execute", lambda steps, logs, parallel=1: ran.extend(s.name for s in steps))
+    monkeypatch.setattr(recipe, "execute", lambda steps, logs, parallel=1, cores=None: ran.extend(s.name for s in steps))
     out = tmp_path / "r"
     (out / "exp/init").mkdir(parents=True)
     (out / "exp/init/.params.msgpack.99999.abcd.tmp").write_text("half")  # a grow step killed mid-export
@@ -221,6 +230,29 @@ def test_a_rerun_with_other_flags_is_refused_and_a_killed_grow_is_cleared(tmp_pa
         recipe.run(dataclasses.replace(cfg, lr=1e-3))
     with pytest.raises(ValueError, match="'runs'"):
         recipe.run(dataclasses.replace(cfg, runs=((1, 10), (2, 10))))
+    # the same folders named otherwise are the same recipe (a string comparison refused them)
+    recipe.run(dataclasses.replace(cfg, out=str(out) + "/", init=str(Path(cfg.init).resolve())))
+    with pytest.raises(ValueError, match="'init'"):
+        recipe.run(dataclasses.replace(cfg, init="model/checkpoints/stage12"))
+
+
+def test_the_probe_is_timed_on_the_share_of_the_cores_a_run_gets(tmp_path, monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(4)), raising=False)
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cores: None, raising=False)
+    calls = []
+    monkeypatch.setattr(recipe, "execute", lambda steps, logs, parallel=1, cores=None: calls.append(
+        ([s.name for s in steps], parallel, cores)))
+    monkeypatch.setattr(recipe, "probe_rate", lambda run_dir: 100.0)
+    cfg = recipe.RecipeConfig(out=str(tmp_path / "r"), runs=((1, None), (2, None)), minutes=1)
+    recipe.run(cfg)
+    assert (["probe"], 1, (0, 1)) in calls  # the runs go two at a time, on cores 0-1 and 2-3
+    assert (["run_s1_auto", "run_s2_auto"], 2, None) in calls
+    (probe,) = [ln for ln in recipe.dry_run(cfg) if "train/probe" in ln]  # --dry-run shows it
+    assert probe.startswith("taskset -c 0-1 ")
+    one = dataclasses.replace(cfg, out=str(tmp_path / "one"), runs=((1, None),))
+    calls.clear()
+    recipe.run(one)
+    assert (["probe"], 1, None) in calls  # a lone run keeps every core, and so does its probe
 
 
 def test_an_init_made_with_another_preset_gets_its_model_without_growing(tmp_path):

@@ -67,6 +67,29 @@ def test_a_broken_save_is_a_clear_error(tmp_path):
         policies.make_policy(str(tmp_path))
 
 
+def test_a_save_killed_over_an_older_one_does_not_look_complete(tmp_path, monkeypatch):
+    import jax.numpy as jnp
+
+    from data import store
+
+    old = [(jnp.ones((22, 4)), jnp.zeros(4))]
+    state_bc.save(tmp_path, old, {"config": {"features": "full"}})
+    assert state_bc.is_state_bc(tmp_path)
+    real, writes = store.atomic_write, []
+
+    def killed_after_the_params(path, data):
+        writes.append(path.name)
+        if path.name == state_bc.CONFIG_FILE:
+            raise KeyboardInterrupt  # the kill, between the two writes
+        real(path, data)
+
+    monkeypatch.setattr(store, "atomic_write", killed_after_the_params)
+    with pytest.raises(KeyboardInterrupt):
+        state_bc.save(tmp_path, [(jnp.ones((4, 4)), jnp.zeros(4))], {"config": {"features": "plan_relative"}})
+    assert writes == [state_bc.PARAMS_FILE, state_bc.CONFIG_FILE]
+    assert not state_bc.is_state_bc(tmp_path)  # not the old config beside the new parameters
+
+
 def test_plan_features_are_the_plan_integers(data, tmp_path):
     task = Task(family="block2block", block="red_moon", instruction="push the red moon to the blue cube",
                 goal=(0.4, 0.1), target="blue_cube", target_start=(0.4, 0.1))
