@@ -28,7 +28,7 @@ def test_oracle_data_is_recoverable_from_its_first_and_last_step(tmp_path):
     assert r["failed"]["episodes"] == 0 and r["frames_in_failed_episodes"] == 0.0
 
 
-def test_failed_random_rollouts_are_counted_and_checked(tmp_path):
+def test_failed_random_rollouts_are_counted_and_checked(tmp_path, monkeypatch):
     cfg = gen.GenConfig(episodes=4, seed=4, max_steps=5, keep_failed=True, relabel_with="random", **SMALL)
     gen.generate(tmp_path, cfg, progress=False)
     r = recover.recovery(tmp_path, episodes=3, steps=200)
@@ -36,6 +36,13 @@ def test_failed_random_rollouts_are_counted_and_checked(tmp_path):
     assert r["frames_in_failed_episodes"] == 1.0
     assert 0.0 < r["failed"]["oracle_success"] <= 1.0  # the oracle finishes from such states
     assert set(r["failed"]["per_family"]) <= set(SMALL["tasks"])
+    # a failed episode is replayed to a step drawn in it (not always its start), a solved one from 0
+    calls, real = [], recover.oracle_finishes
+    monkeypatch.setattr(recover, "oracle_finishes", lambda env, ep, t, steps: calls.append(
+        (ep.success, t, ep.length)) or real(env, ep, t, steps))
+    assert recover.recovery(tmp_path, episodes=3, steps=200) == r  # seeded: the same draws
+    failed = [(t, n) for ok, t, n in calls if not ok]
+    assert len(failed) == 3 and all(0 <= t < n for t, n in failed) and any(t > 0 for t, _ in failed), failed
 
 
 def test_label_reversals_count_pairs_within_episodes_only():

@@ -52,6 +52,29 @@ def test_paired_counts_interval_and_family_weighting():
     assert compare.compare(a, b) == r  # the bootstrap has a fixed seed
 
 
+def test_the_bootstrap_interval_is_the_normal_one_at_large_n():
+    """At 400 scenes a family the bootstrap's 95% interval is the normal one, mean +- 1.96 se,
+    per family and for the mean of the families (whose se is theirs combined, halved)."""
+    n = 400
+    # x: B alone succeeds on 60 scenes, A alone on 20 (+0.1); y: 40 each way (0)
+    a = _result({"x": [False] * 60 + [True] * 20 + [False] * 320, "y": [False] * 40 + [True] * 40 + [False] * 320})
+    b = _result({"x": [True] * 60 + [False] * 20 + [False] * 320, "y": [True] * 40 + [False] * 40 + [False] * 320})
+    r = compare.compare(a, b)
+
+    def se(plus, minus):  # the standard error of the mean of n differences in {-1, 0, +1}
+        mean = (plus - minus) / n
+        return math.sqrt(((plus + minus) / n - mean ** 2) / n)
+
+    want = {"x": (0.1, se(60, 20)), "y": (0.0, se(40, 40)),
+            "overall": (0.05, math.hypot(se(60, 20), se(40, 40)) / 2)}
+    for name, (mean, s) in want.items():
+        row = r["overall"] if name == "overall" else r["families"][name]
+        assert row["diff"] == pytest.approx(mean)
+        lo, hi = row["ci95"]
+        assert lo == pytest.approx(mean - 1.96 * s, abs=0.15 * s), (name, lo, mean - 1.96 * s)
+        assert hi == pytest.approx(mean + 1.96 * s, abs=0.15 * s), (name, hi, mean + 1.96 * s)
+
+
 def test_identical_runs_differ_by_nothing():
     a = _result({"x": [True, False, True, True]})
     o = compare.compare(a, a)["overall"]

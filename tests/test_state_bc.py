@@ -38,6 +38,26 @@ def test_features_are_relative_and_padded():
     assert not f[10:].any()
 
 
+def test_each_steps_features_are_those_of_the_state_its_action_was_taken_in(data):
+    """Replayed from its initial state, the first solved episode's rows are the states before
+    each stored action, paired with that action (not the next frame's state)."""
+    from data import store
+    from langtable.env import LanguageTableEnv
+
+    x, bins, _ = state_bc.dataset_features(data)
+    man = store.load_manifest(data)
+    shard = store.read_shard(data, 0, man["shards"]["0"], manifest=man)
+    e = next(i for i, m in enumerate(shard.episodes_meta) if m["success"])
+    ep = shard.episode(e)
+    env = LanguageTableEnv(task=ep.family, blocks=man["args"]["blocks"], obs_size=tuple(man["args"]["obs_size"]))
+    env.reset(options={"state": ep.initial_state})
+    for t, a in enumerate(ep.action):
+        np.testing.assert_allclose(x[t], state_bc.state_features(env.unwrapped.get_state()), atol=1e-5)
+        assert (bins[t] == a).all()
+        env.step(codec.from_bins(a.astype(np.int64)))
+    env.close()
+
+
 def test_trains_saves_and_acts_in_the_env(data, tmp_path):
     x, bins, val = state_bc.dataset_features(data)
     assert len(x) == len(bins) == len(val) and x.shape[1] == 8 + 2 * state_bc.NEIGHBOURS
