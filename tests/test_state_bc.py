@@ -147,3 +147,18 @@ def test_data_of_validation_episodes_only_is_refused_by_name(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         state_bc.main(["--data", str(ds), "--out", str(tmp_path / "sbc"), "--steps", "5"])
     assert e.value.code == 2 and "are in held-out (validation) episodes, none to train on" in capsys.readouterr().err
+
+
+def test_the_cli_records_its_held_out_figures(tmp_path):
+    data = tmp_path / "ds"  # enough episodes that some are validation ones (70, 75, 76, 84, 85)
+    gen.generate(data, gen.GenConfig(episodes=90, tasks=("separate",), blocks="block4", seed=3, obs_size=(24, 32),
+                                     shard_size=30, max_steps=60), workers=1, progress=False)
+    assert state_bc.main(["--data", str(data), "--out", str(tmp_path / "p"), "--steps", "30"]) == 0
+    held = json.loads((tmp_path / "p" / state_bc.CONFIG_FILE).read_text())["held_out"]
+    x, bins, val = state_bc.dataset_features(data)
+    assert val.any() and held["steps"] == int(val.sum())
+    params, _ = state_bc.load(tmp_path / "p")
+    pred = state_bc.predict(params, x[val])
+    assert held["l1_bins"] == pytest.approx(float(np.abs(pred - bins[val]).mean()))
+    assert held["exact"] == pytest.approx(float((pred == bins[val]).all(1).mean()))
+    assert 1 / 21 <= held["p_argmax"] <= 1 and 0 <= held["entropy_nats"] <= np.log(21)
