@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from eval import run
+from eval.policies import decoding_kwargs
 from langtable.checks import out_path
 from langtable.env import MAX_STEPS
 from model.policy import DEFAULT_CHECKPOINT
@@ -23,6 +24,7 @@ from model.policy import DEFAULT_CHECKPOINT
 REPO = Path(__file__).resolve().parents[1]
 # files a previous demo in the same directory left; removed so the demo can be rerun in place
 _OUTPUTS = ("episodes.jsonl", "run.json", "results.json", "table.md", "success.png")
+MARK = "demo.txt"  # written by the demo into its --out: the one kind of eval folder it may clear
 
 
 def shipped_policy() -> str | None:
@@ -31,6 +33,12 @@ def shipped_policy() -> str | None:
 
 
 def _clear(out: Path) -> None:
+    """Remove a previous demo's outputs from out; ValueError when out holds a `langtable eval`'s
+    results that no demo wrote (rerun in place is the demo's, never another evaluation's)."""
+    if not (out / MARK).exists() and any((out / name).exists() for name in _OUTPUTS):
+        raise ValueError(f"--out {str(out)!r} holds a langtable eval's results that the demo did not write: "
+                         "name another folder (the demo replaces only its own outputs; a demo folder from before "
+                         f"session 37, which lacks {MARK}, is removed by hand)")
     for name in _OUTPUTS:
         (out / name).unlink(missing_ok=True)
     videos = out / "videos"
@@ -72,9 +80,13 @@ def main(argv: list[str] | None = None) -> int:
     ev = run.build_parser().parse_args(ev_argv)
     try:
         run.validate(ev)
+        if policy not in run.SPECS:  # its config.json read now: a bad checkpoint clears nothing
+            decoding_kwargs(policy, None)
+        _clear(args.out)
     except ValueError as e:
         p.error(str(e))
-    _clear(args.out)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / MARK).write_text("written by langtable demo, which may replace this folder's evaluation\n")
     t0 = time.perf_counter()
     try:
         res = run.evaluate(ev, argv=ev_argv, log=print)  # results name the equivalent eval command

@@ -23,3 +23,22 @@ def test_demo_one_episode_per_family(tmp_path, capsys):
     # rerunning in place replaces the previous demo instead of refusing the directory
     assert demo.main(["--out", str(out), "--episodes", "1", "--max-steps", "5", "--no-progress"]) == 0
     assert json.loads((out / "results.json").read_text())["env"]["max_steps"] == 5
+
+
+def test_demo_never_clears_another_evaluation_or_clears_before_its_policy_loads(tmp_path, capsys):
+    import pytest
+
+    ev = tmp_path / "myeval"  # a langtable eval's folder, named as the demo's --out by mistake
+    (ev / "videos").mkdir(parents=True)
+    for name in ("episodes.jsonl", "results.json", "videos/block2block_s0_e3.mp4"):
+        (ev / name).write_text("mine")
+    with pytest.raises(SystemExit) as e:
+        demo.main(["--out", str(ev), "--episodes", "1", "--no-progress"])
+    assert e.value.code == 2 and "that the demo did not write" in capsys.readouterr().err
+    empty = tmp_path / "emptyckpt"
+    empty.mkdir()
+    (ev / demo.MARK).write_text("")  # even the demo's own folder is kept when the policy is bad
+    with pytest.raises(SystemExit) as e:
+        demo.main(["--out", str(ev), "--policy", str(empty), "--episodes", "1", "--no-progress"])
+    assert e.value.code == 2 and "config.json" in capsys.readouterr().err
+    assert all((ev / n).read_text() == "mine" for n in ("episodes.jsonl", "results.json", "videos/block2block_s0_e3.mp4"))
