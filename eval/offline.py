@@ -11,6 +11,9 @@ oracle's labels, as L1 in bins per axis:
 - `as_trained`: the input the policy sees in closed loop (frames (t-1, t), or (t, t) when its
   config has history off) against the label of step t: the usual held-out figure;
 - `vs_previous_label`: the same answers against the label of step t-1 (t >= 1);
+- `vs_previous_motion`: against the action executed at step t-1, the motion between the two
+  frames (t >= 1): the previous label on oracle data, the policy's or a noisy action on
+  relabelled (DAgger) or noisy data, whose stored `executed` differs from the labels;
 - `without_history`: frames (t, t) against the label of step t;
 - `repeat_previous_label`, `answer_zero`: what answering the previous label, or "0 0", scores.
 
@@ -21,9 +24,10 @@ each step's true plan (data.prompts.true_plan of the stored scene, a forced answ
 - `true_plan_blank_frames`: the same with all-zero frames. Near `answer_zero` or worse, the
   action does not read the plan: it comes from the pixels alone.
 
-A policy that sees the previous frame and scores better against the previous label than the
-current one reads the last action off the motion between the frames and repeats it: the copycat
-shortcut (model.vla.VLAConfig.history). It looks good offline and drifts in closed loop.
+A policy that sees the previous frame and scores better against the previous motion than
+against the current label (both over steps t >= 1, where there is a motion to read) reads the
+last action off the frames and repeats it: the copycat shortcut (`copycat`,
+model.vla.VLAConfig.history). It looks good offline and drifts in closed loop.
 """
 
 from __future__ import annotations
@@ -74,8 +78,10 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
     (solved ones only unless `with_failed`)."""
     cfg, dec = policy.cfg, policy.decoder
     man = store.load_manifest(data)
-    err = {k: [] for k in ("as_trained", "vs_previous_label", "without_history", "repeat_previous_label",
-                           "answer_zero", *(("true_plan", "true_plan_blank_frames") if cfg.plan else ()))}
+    err = {k: [] for k in ("as_trained", "vs_previous_label", "vs_previous_motion", "without_history",
+                           "repeat_previous_label", "answer_zero",
+                           *(("true_plan", "true_plan_blank_frames") if cfg.plan else ()))}
+    current = []
     used = skipped = 0
     for k in sorted(int(k) for k in man["shards"]):
         if used >= episodes:
@@ -106,6 +112,9 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
             lab = ep.action.astype(np.int64)
             err["as_trained"].append(np.abs(seen - lab))
             err["vs_previous_label"].append(np.abs(seen[1:] - lab[:-1]))
+            moved = lab[:-1] if ep.executed is None else codec.to_bins(ep.executed[:-1]).astype(np.int64)
+            err["vs_previous_motion"].append(np.abs(seen[1:] - moved))
+            current.append(np.abs(seen[1:] - lab[1:]))  # as_trained over the same steps, for copycat
             err["without_history"].append(np.abs((seen if not cfg.history else
                                                   _answers(dec, np.stack([cur, cur], 1), texts, cfg)) - lab))
             err["repeat_previous_label"].append(np.abs(lab[:-1] - lab[1:]))
@@ -125,7 +134,7 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
     res = {k: float(np.concatenate(v).mean()) for k, v in err.items()}
     res.update(episodes=used, with_failed=with_failed, skipped_failed=skipped, steps=int(sum(len(v) for v in err["as_trained"])),
                history=cfg.history)
-    res["copycat"] = bool(cfg.history and res["vs_previous_label"] < res["as_trained"])
+    res["copycat"] = bool(cfg.history and res["vs_previous_motion"] < float(np.concatenate(current).mean()))
     return res
 
 

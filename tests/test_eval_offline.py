@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from test_data_store import make_dataset, synthetic_episode
 
+from data import store
 from data.loader import is_val
 from eval import offline
 from langtable import codec
@@ -49,6 +50,26 @@ def test_a_copycat_is_caught(ds):
     assert res["vs_previous_label"] == 0.0  # it repeats the last action exactly
     assert res["without_history"] == pytest.approx(res["answer_zero"])  # and knows nothing else
     assert res["as_trained"] > res["vs_previous_label"] and res["copycat"]
+
+
+def test_a_copycat_of_the_executed_motion_is_caught_on_relabelled_data(tmp_path):
+    """On DAgger or noisy data the frames move by the executed action, not the label: a policy
+    that repeats that motion is a copycat, though it matches no previous label."""
+    rng = np.random.default_rng(5)
+
+    def relabelled(ep):  # executed: the label's motion replaced by another, in metres
+        ep.executed = codec.from_bins(rng.integers(-10, 11, ep.action.shape))
+        return ep
+
+    make_dataset(tmp_path, episodes=200, shard_size=20, edit=relabelled)
+    eps = [store.read_shard(tmp_path, k).episode(e) for k in range(10) for e in range(20)]
+    decoder = CopycatDecoder(eps)  # repeats the stored frames' motion: executed, as bins
+    decoder.moved = {key: codec.to_bins(ep.executed[t]) for ep in eps for t in range(ep.length)
+                     for key in [ep.frames[t].tobytes() + ep.frames[t + 1].tobytes()]}
+    res = offline.agreement(SimpleNamespace(cfg=preset("tiny", history=True), decoder=decoder), tmp_path, 5,
+                            ("block2block", "separate"))
+    assert res["vs_previous_motion"] == 0.0 and res["vs_previous_label"] > 1.0
+    assert res["copycat"]  # vs_previous_label < as_trained alone did not catch it
 
 
 def test_history_off_sees_the_current_frame_twice(ds):
