@@ -19,9 +19,9 @@ misplaced (`Misplacement`): Gaussian offsets on every object's centre and on the
 commanded target moves with it, so the arm's motion stays true), and with probability `swap`
 the named block trading places with another object. `--per episode` draws once per episode
 (a systematic misplacement, as a pixel model's may be); `--per step` draws afresh every step
-(jitter). Draws are hashed from the episode's task, the object and (per step) the step, so a run
-reproduces in any process. Given the `misplace` figures it answers: what would a policy with
-perfect control score with this VLA's perception?
+(jitter). Draws are hashed from the episode's seed (its task where no seed is given), the
+object and (per step) the step, so a run reproduces in any process. Given the `misplace`
+figures it answers: what would a policy with perfect control score with this VLA's perception?
 
 `modular` asks the same with the VLA's real errors, which come and go with the scene rather than
 by a chosen law: at every step the VLA answers `locate` for every object on the board (their
@@ -29,6 +29,15 @@ names are the block set's, which the robot knows), and the state-BC policy acts 
 centres. The arm's position and its commanded target come from proprioception, the task from
 the instruction's template, as the state-BC policy reads them. It is a diagnostic, not the
 benchmark's VLA: its controller was trained on true states.
+
+Both keep the task's goal as the simulator fixed it at reset. Where that goal was computed from
+the reset layout (block2relativelocation: the block's start plus the named offset; separate:
+away from its neighbours' centroid) the misplaced or perceived block moves and its goal does not:
+`modular` then does not pay for misperceiving the reset layout (optimistic for those two
+families), and `noise --per episode` charges a standing offset that a pixel policy, misplacing
+the block and its goal alike, would not pay (pessimistic). block2block and
+block2blockrelativelocation read their goal from the target's (misplaced) position, and
+block2absolutelocation's goal is a board location, so neither is affected.
 """
 
 from __future__ import annotations
