@@ -20,7 +20,7 @@ import numpy as np
 from eval.metrics import wilson
 from eval.run import families_from
 from langtable import codec, provenance
-from langtable.env import MAX_STEPS
+from langtable.env import MAX_STEPS, EnvConfig
 
 
 def run_episodes(family: str, blocks: str, seeds: list[int], max_steps: int) -> list[tuple[bool, int]]:
@@ -65,6 +65,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--workers must be at least 1")
     if args.max_steps < 1:  # before the pool, whose workers would raise it inside a traceback
         ap.error(f"--max-steps must be at least 1, got {args.max_steps}")
+    try:  # the env settings too (a block mode, a family one block cannot pose), for the same reason
+        for f in families:
+            EnvConfig(task=f, blocks=args.blocks, max_steps=args.max_steps)
+    except ValueError as e:
+        ap.error(str(e))
 
     print(provenance.machine_line(provenance.machine()))
     chunk = max(1, math.ceil(args.episodes / (4 * args.workers)))

@@ -66,6 +66,8 @@ def test_the_demos_default_out_is_checked_too(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.parametrize("argv, message", [
     (["bench-oracle", "--episodes", "1", "--max-steps", "0"], "--max-steps must be at least 1, got 0"),
+    (["bench-oracle", "--episodes", "1", "--blocks", "nope"], "unknown block mode 'nope'"),
+    (["bench-oracle", "--episodes", "1", "--blocks", "block1", "--tasks", "block2block"], "block1"),
     (["bench-data", "--data", "nowhere", "--seconds", "0"], "--seconds must be positive, got 0.0"),
     (["bench-data", "--data", "nowhere", "--batch-size", "0"], "--batch-size must be positive, got 0"),
 ])

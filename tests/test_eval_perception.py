@@ -136,6 +136,15 @@ def test_noise_cli_refuses_a_policy_that_reads_no_state(tmp_path, capsys):
     assert e.value.code == 2 and "not a state-BC policy" in capsys.readouterr().err
 
 
+def test_noise_cli_names_a_family_its_blocks_cannot_pose(tmp_path, capsys):
+    from model import state_bc
+
+    state_bc.save(tmp_path, [(np.ones((22, 4), np.float32), np.zeros(4, np.float32))], {"config": {}})
+    with pytest.raises(SystemExit) as e:  # a traceback from inside the rollout before
+        perception.main(["noise", str(tmp_path), "--blocks", "block1", "--tasks", "block2block"])
+    assert e.value.code == 2 and "block1" in capsys.readouterr().err
+
+
 def test_cell_centres_lie_in_their_cells():
     rng = np.random.default_rng(0)
     for xy in rng.uniform(board.BOUNDS[0], board.BOUNDS[1], (50, 2)):
