@@ -324,6 +324,35 @@ def test_rendering_colours_sizes_and_render_frame():
     assert not np.array_equal(frame[4 * 180:], np.full_like(frame[4 * 180:], frame[-1, -1]))  # text
 
 
+def test_each_object_is_drawn_where_its_physics_polygons_are():
+    """The drawn outline of every object, odd ones included, at random angles, covers the
+    pixels of its pymunk polygons in world coordinates and no more than their antialiased edge
+    (a rotation drawn the wrong way round, or a shape drawn off its body, fails)."""
+    import cv2
+
+    env = LanguageTableEnv(task="block2block", blocks="block8", odd_objects=True, obs_size=(180, 320))
+    env.reset(seed=4)
+    scene, r = env._scene, render.Renderer(render.MAX_SIZE)  # large: edge pixels weigh little
+    h, w = render.MAX_SIZE
+    away = np.array([board.X_MAX + 1.0, 0.0])  # the pusher off the picture
+    rng = np.random.default_rng(0)
+    for body, name in zip(scene.bodies, scene.names, strict=True):
+        body.angle = float(rng.uniform(-np.pi, np.pi))
+        body.position = tuple(board.CENTER)
+        one = [sh for sh in scene.shapes if sh.body is body]
+        want = np.zeros((h, w), np.uint8)
+        for sh in one:
+            world = np.array([body.local_to_world(v) for v in sh.get_vertices()])
+            cv2.fillPoly(want, [np.rint(r.to_pixels(world)[:, ::-1]).astype(np.int32)], 1)
+        pose = np.array([[*board.CENTER, body.angle]])
+        got = (r.draw((name,), pose, away) != r.draw((), np.zeros((0, 3)), away)).any(-1)
+        near = cv2.dilate(want, np.ones((3, 3), np.uint8)).astype(bool)  # antialiased edges: 1 pixel
+        want = want.astype(bool)
+        missed, extra = (want & ~got).sum() / want.sum(), (got & ~near).sum() / got.sum()
+        assert missed < 0.03 and extra < 0.03, (name, body.angle, missed, extra)
+    env.close()
+
+
 @pytest.mark.parametrize("mode", ["sync", "async"])
 def test_make_vec_runs_and_matches_single_envs(mode):
     # gymnasium 1.x reads Text observations from shared memory only once (blank instructions),

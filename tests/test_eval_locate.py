@@ -62,6 +62,21 @@ def test_true_answers_score_zero_and_roles_are_counted():
         locate.locate_scores(TruthDecoder(_truth("block2block"), "no such"), ("block2block",), 1, blocks="block4"))
 
 
+def test_located_means_within_near_cells():
+    """Answers NEAR_CELLS off count as located, NEAR_CELLS + 1 off do not; the median is theirs."""
+    cells = _truth("block2absolutelocation")  # 4 objects: 1 named, 3 others
+    far = {}
+    for i, (t, rc) in enumerate(cells.items()):
+        r, c = (int(v) for v in rc.split(" ")[:2])
+        d = locate.NEAR_CELLS + (i % 2)  # 4, 5, 4, 5 cells off, along the row
+        far[t] = f"{r + d if r + d < prompts.POS_GRID else r - d} {c}"
+    res = locate.locate_scores(TruthDecoder(far, garble="no such object"), ("block2absolutelocation",), episodes=1,
+                               blocks="block4")["block2absolutelocation"]
+    n = sum(v["n"] for v in res.values())
+    assert n == 4 and sum(v["located"] * v["n"] for v in res.values()) == pytest.approx(2)
+    assert res["named"]["median_cells"] == locate.NEAR_CELLS  # the first object asked is the named one
+
+
 def test_cli_on_a_tiny_checkpoint(tmp_path, capsys):
     tok = Tokenizer.build()
     cfg = preset("tiny", vocab_size=len(tok))

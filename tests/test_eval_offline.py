@@ -72,6 +72,20 @@ def test_a_copycat_of_the_executed_motion_is_caught_on_relabelled_data(tmp_path)
     assert res["copycat"]  # vs_previous_label < as_trained alone did not catch it
 
 
+def test_the_first_step_is_shown_its_own_frame_twice(ds):
+    """At t = 0 there is no previous frame: the policy sees frame 0 twice, never a later one.
+    Each decode call holds one episode's steps in order, so its first row is a step 0."""
+    firsts = []
+
+    def decoder(frames, texts, forced=None):
+        firsts.append(frames[0])
+        return ["0 0"] * len(texts)
+
+    res = offline.agreement(SimpleNamespace(cfg=preset("tiny", history=True), decoder=decoder), ds, 3, ("separate",))
+    assert res["episodes"] == 3 and len(firsts) >= 3
+    assert all((f[0] == f[1]).all() for f in firsts)
+
+
 def test_history_off_sees_the_current_frame_twice(ds):
     res = offline.agreement(_policy(False), ds, 5, ("block2block", "separate"))
     assert res["as_trained"] == res["without_history"] == pytest.approx(res["answer_zero"])

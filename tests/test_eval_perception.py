@@ -89,6 +89,47 @@ def test_true_answers_are_exact_and_another_objects_cell_is_a_confusion(pool):
     assert "| named |" in perception.misplacement_markdown(wrong)
 
 
+def test_near_misses_set_the_exact_rates_and_gross_ones_are_counted_apart(pool):
+    """The named block answered off by a cycle over its episode's steps: exact, one row off, two
+    columns off, a word. The exact rates and sigmas come from the three near answers per axis;
+    the word is gross, unparsed, at no other object, and counted per episode."""
+    cycle = [(0, 0), (1, 0), (0, 2), None]
+    frame_of = {pool.frames[f].tobytes(): f for f in range(pool.num_frames)}
+
+    class OffsetDecoder(LookupDecoder):
+        def __call__(self, frames, texts, forced=None):
+            out = []
+            for (_, b), t in zip(frames, texts, strict=True):
+                f, truth = frame_of[b.tobytes()], self.cells[b.tobytes(), t]
+                off = cycle[int(pool.frame_t[f]) % 4]
+                if t != prompts.locate_prompt(ALL_OBJECTS[pool.tasks[int(pool.frame_ep[f])].block].phrase):
+                    out.append(truth)
+                elif off is None:
+                    out.append("moon")
+                else:
+                    r, c = (int(v) for v in truth.split(" ")[:2])
+                    out.append(f"{r + off[0]} {c + off[1]}")
+            return out
+
+    dec = OffsetDecoder(pool, other_for_named=False)
+    dec.history = False
+    v = perception.misplacement(dec, pool, history=False, every=1)["named"]
+    asked = [f for f in range(pool.num_frames)  # the frames whose named block is on the board
+             if not np.isnan(pool.obj_xy[f, pool.names[int(pool.frame_ep[f])].index(
+                 pool.tasks[int(pool.frame_ep[f])].block)]).any()]
+    k = np.array([int(pool.frame_t[f]) % 4 for f in asked])
+    n = np.bincount(k, minlength=4)
+    assert v["n"] == len(asked) and v["l1_cells"] == {"0": n[0] / len(k), "1": n[1] / len(k), "2": n[2] / len(k), "3": 0.0}
+    assert v["exact"] == [(n[0] + n[2]) / n[:3].sum(), (n[0] + n[1]) / n[:3].sum()]
+    assert v["sigma_mm"] == [perception.sigma_for_exact(v["exact"][0], perception.CELL_MM[0]),
+                             perception.sigma_for_exact(v["exact"][1], perception.CELL_MM[1])]
+    assert (v["gross_n"], v["unparsed"], v["gross_at_other"]) == (n[3], n[3], 0) and v["gross"] == n[3] / len(k)
+    eps = np.array([int(pool.frame_ep[f]) for f in asked])
+    hit = sorted(set(eps[k == 3].tolist()))
+    assert v["episodes_gross"] == len(hit) > 0
+    assert v["gross_share_in_those"] == pytest.approx(np.mean([np.mean(k[eps == e] == 3) for e in hit]))
+
+
 def _state(family="block2block"):
     env = make_env(family, split_config("seen", blocks="block4"))
     env.reset(seed=env_seed(family, 0, 0))
