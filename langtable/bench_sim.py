@@ -77,6 +77,22 @@ def _rss() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
+def _imports_peer(python: Path) -> bool:
+    """Whether `python` runs and imports gym_pusht."""
+    try:
+        return subprocess.run([str(python), "-c", "import gym_pusht"], capture_output=True).returncode == 0
+    except OSError:  # missing, or not executable
+        return False
+
+
+def check_peer(python: Path) -> Path:
+    """--peer-python, checked: ValueError unless it runs and imports gym-pusht."""
+    if not _imports_peer(python):
+        raise ValueError(f"--peer-python {str(python)!r} does not run, or cannot import gym_pusht: give a "
+                         f"Python with {PEER_PACKAGE} installed, or leave it out (bench-sim makes one)")
+    return python
+
+
 PEER_MARK = ".langtable-peer-venv"  # in a venv ensure_peer made: the one kind it may clear
 
 
@@ -86,9 +102,7 @@ def ensure_peer(venv_dir: Path) -> Path:
     pins pymunk < 7, and a venv made afresh clears what the folder held (another folder named
     by mistake, the project's own venv), so any other folder is refused (ValueError)."""
     python = venv_dir / "bin" / "python"
-    ok = python.exists() and subprocess.run([str(python), "-c", "import gym_pusht"],
-                                            capture_output=True).returncode == 0
-    if not ok:
+    if not _imports_peer(python):
         if venv_dir.exists() and (not venv_dir.is_dir() or (any(venv_dir.iterdir())
                                                              and not (venv_dir / PEER_MARK).exists())):
             raise ValueError(f"--peer-venv {str(venv_dir)!r} exists and has no gym-pusht, and it was not made "
@@ -214,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     peer = None
     if not args.no_peer:
         try:
-            peer = args.peer_python or ensure_peer(args.peer_venv)
+            peer = check_peer(args.peer_python) if args.peer_python else ensure_peer(args.peer_venv)
         except ValueError as e:
             p.error(str(e))
 

@@ -210,12 +210,40 @@ def _read_export(path: Path, like):
     return params
 
 
+EXPORT_FILES = ("params.msgpack", "config.json", "tokenizer.json", "manifest.json")
+
+
+def check_export_folder(out: Path) -> None:
+    """CheckpointError unless `out` is missing, empty or an export's own folder (a re-export, or
+    one a kill cut short): an export writes config.json and manifest.json, which would wreck a
+    run folder (its config, and `load` would read the export's weights before its ckpt/), a
+    dataset (its manifest) or anything else named by mistake, e.g. the two arguments swapped."""
+    if not out.is_dir():
+        return
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in EXPORT_FILES and not p.name.endswith(".tmp"))
+    manifest = out / "manifest.json"
+    if not foreign and (out / "config.json").is_file() and not (out / "params.msgpack").is_file():
+        foreign = ["config.json without params.msgpack (an export writes its weights first: a run?)"]
+    if not foreign and manifest.is_file():
+        try:
+            ours = "dtype" in json.loads(manifest.read_text())
+        except (OSError, ValueError):
+            ours = False
+        if not ours:
+            foreign = ["manifest.json (not an export's)"]
+    if foreign:
+        raise CheckpointError(f"export folder {str(out)!r} holds {', '.join(foreign[:4])}"
+                              f"{' ...' if len(foreign) > 4 else ''}: it is not an export folder (a run, "
+                              "a dataset, an evaluation?); name a new folder (RUN first, then OUT)")
+
+
 def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str = "float16",
            extra: dict | None = None) -> Path:
     """Write a compact, self-contained policy folder (float16 halves the size)."""
     if dtype not in ("float16", "float32"):
         raise ValueError(f"export dtype must be float16 or float32, got {dtype!r}")
     out = Path(out)
+    check_export_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)  # what a killed write left (its pid in the name, gone)
     host = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), params)
@@ -349,6 +377,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             ap.error(str(e))
     try:
+        check_export_folder(Path(args.out))  # before the weights are read: a swapped pair fails at once
         if args.average is not None:
             try:
                 steps = [int(x) for x in args.average.split(",")]

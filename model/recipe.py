@@ -91,7 +91,10 @@ class RecipeConfig:
                         ("widen", self.widen), ("workers", self.workers), ("parallel", self.parallel)):
             if v < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+        for name, v in (("eval_seeds", self.eval_seeds), ("layers", self.layers), ("warmup", self.warmup)):
+            checks.integer(f"--{name.replace('_', '-')}", v, 0)
         checks.nonneg("--escape", self.escape)
+        checks.nonneg("--lr", self.lr)
 
 
 @dataclass(frozen=True)
@@ -429,9 +432,11 @@ def run(cfg: RecipeConfig) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     d = RecipeConfig()
-    ap = argparse.ArgumentParser(prog="python -m model.recipe", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m model.recipe", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--out", default=d.out, type=out_dir, help="folder for the data, runs, exports and logs")
-    ap.add_argument("--init", default=d.init, help="what the runs start from (run or export folder)")
+    ap.add_argument("--init", default=d.init, help="what step 3's runs start from (run or export folder); "
+                    f"step 1's weak policy starts from {WEAK_INIT} whatever this says")
     ap.add_argument("--episodes", type=int, default=d.episodes, help="oracle episodes (step 0)")
     ap.add_argument("--weak-steps", type=int, default=d.weak_steps, help="the weak policy's steps (step 1)")
     ap.add_argument("--dagger-episodes", type=int, default=d.dagger_episodes, help="relabelled rollouts (step 2)")
@@ -444,7 +449,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--layers", type=int, default=d.layers, help="grow --init to L text blocks first")
     ap.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock of each SEED:auto run")
     ap.add_argument("--workers", type=int, default=d.workers, help="generation and eval processes")
-    ap.add_argument("--parallel", type=int, default=d.parallel, help="step-3 runs at a time")
+    ap.add_argument("--parallel", type=int, default=d.parallel,
+                    help="step-3 runs at a time, each pinned to its share of the cores (1: one run at a "
+                         "time on every core, whose float bits differ from the card's one-core runs)")
     ap.add_argument("--cpu-devices", type=int, default=d.cpu_devices, help="each run's --cpu-devices")
     ap.add_argument("--eval-seeds", type=int, default=d.eval_seeds,
                     help="evaluate the policy on the seen split, 50 episodes x this many seeds (0: skip)")

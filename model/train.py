@@ -571,6 +571,9 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                              f"(got chunk={cfg.chunk}, plan={cfg.plan!r})")
         from model.state_bc import Teacher
         teacher = Teacher(tcfg.distill)
+    if (Path(out) / "params.msgpack").is_file() and not (Path(out) / "ckpt").is_dir():
+        raise ValueError(f"--out {out} is a policy export (params.msgpack, no ckpt/), not a run folder: "
+                         "train into a new --out (to start from it: --init-from it)")
     init_params_from, origin = None, None
     if init_from is not None and not (Path(out) / "config.json").exists():
         init_params_from, tok, origin = _load_init(init_from, cfg, tcfg.seed)

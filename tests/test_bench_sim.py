@@ -49,3 +49,12 @@ def test_bench_sim_cli_names_a_folder_it_will_not_clear(tmp_path, capsys):
         bench_sim.main(["--peer-venv", str(tmp_path), "--seconds", "0.1", "--rounds", "1"])
     assert e.value.code == 2 and "was not made by bench-sim" in capsys.readouterr().err
     assert (tmp_path / "x.txt").exists()
+
+
+def test_a_peer_python_that_cannot_run_gym_pusht_is_named(tmp_path, capsys):
+    import sys
+
+    for python in (tmp_path / "no" / "python", sys.executable):  # missing; a Python without gym-pusht
+        with pytest.raises(SystemExit) as e:
+            bench_sim.main(["--peer-python", str(python), "--seconds", "0.1", "--rounds", "1"])
+        assert e.value.code == 2 and "cannot import gym_pusht" in capsys.readouterr().err

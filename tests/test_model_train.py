@@ -251,6 +251,31 @@ def test_checkpoint_load_export_and_errors(run, tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ckpt_lib.CheckpointError, match="config.json"):
         load_policy(tmp_path / "empty")
+    # an export goes only into a new, empty or export folder: with the arguments swapped, an
+    # export named as RUN and the run as OUT, the run's config.json was replaced and its weights shadowed
+    ckpt_lib.export(params, cfg, tok, exp, dtype="float32")  # a re-export in place is fine (and mends exp)
+    assert ckpt_lib.load(exp)[1] == cfg
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert ckpt_lib.main([str(exp), str(out)]) == 1
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    for foreign in ("shards", "ckpt", "results.json"):
+        folder = tmp_path / f"not_an_export_{foreign}"
+        (folder / foreign).parent.mkdir(parents=True, exist_ok=True)
+        (folder / foreign).write_text("x")
+        with pytest.raises(ckpt_lib.CheckpointError, match="not an export folder"):
+            ckpt_lib.export(params, cfg, tok, folder)
+    data = tmp_path / "dataset"  # a manifest that is not an export's
+    data.mkdir()
+    (data / "manifest.json").write_text('{"fingerprint": "f", "shards": {}}')
+    with pytest.raises(ckpt_lib.CheckpointError, match="not an export's"):
+        ckpt_lib.export(params, cfg, tok, data)
+    killed = tmp_path / "killed"  # a run killed before its first checkpoint: config.json alone
+    killed.mkdir()
+    (killed / "config.json").write_text("{}")
+    with pytest.raises(ckpt_lib.CheckpointError, match="without params.msgpack"):
+        ckpt_lib.export(params, cfg, tok, killed)
+    with pytest.raises(ValueError, match="is a policy export"):  # nor does a run train into an export
+        train(cfg, TrainConfig(steps=1), exp, lambda split, seed: FakeLoader(8, seed), progress=False)
 
 
 def test_an_export_refuses_an_edited_config_or_tokenizer(tmp_path, tok):

@@ -75,6 +75,9 @@ def test_growing_sets_the_model_and_starts_the_runs_from_the_grown_init():
     (dict(runs=()), "at least one"),
     (dict(batch=0), "--batch must be >= 1"),
     (dict(widen=0), "--widen must be >= 1"),
+    (dict(eval_seeds=-1), "--eval-seeds must be an integer >= 0"),  # failed at step 5, hours in, before
+    (dict(layers=-2), "--layers must be an integer >= 0"),
+    (dict(lr=float("nan")), "--lr must be finite"),
 ])
 def test_config_refuses_bad_settings(kw, msg):
     with pytest.raises(ValueError, match=msg):
