@@ -1,7 +1,9 @@
 """The docs stay true to the repo: every relative link `[text](path#anchor)` in the README, docs/
 and the model cards names a file and, with an anchor, a heading of it (GitHub's slugs); every
-`langtable SUB --flag` and `python -m MODULE --flag` they quote is a flag that command has;
-every table's separator row has as many columns as its header."""
+`langtable SUB --flag` and `python -m MODULE --flag` they quote is a flag that command has, and
+a quoted command that gives one of its command's required flags gives them all (`langtable eval
+--policy P ...` pasted without `--out` is refused); every table's separator row has as many
+columns as its header."""
 
 from __future__ import annotations
 
@@ -149,6 +151,70 @@ def unknown_flags(text: str, flags: dict[str, set[str]]) -> list[str]:
 @pytest.fixture(scope="module")
 def flags():
     return command_flags()
+
+
+def logical_lines(text: str) -> list[str]:
+    """The doc's lines as a reader pastes them: backslash continuations joined, a prose paragraph
+    (where an inline command may wrap) as one line, code blocks and table rows line by line."""
+    out, fenced, para = [], False, []
+    for line in re.sub(r"\\\n\s*", " ", text).splitlines():
+        if FENCE.match(line.strip()) or fenced or not line.strip() or line.lstrip().startswith("|"):
+            if para:
+                out.append(" ".join(para))
+                para = []
+            if FENCE.match(line.strip()):
+                fenced = not fenced
+            elif line.strip():
+                out.append(line)
+        else:
+            para.append(line.strip())
+    return out + ([" ".join(para)] if para else [])
+
+
+def required_flags() -> dict[str, set[str]]:
+    """{"langtable eval": {"--policy", "--out"}, ...}: the flags each subcommand's usage line
+    shows outside brackets (argparse's required options)."""
+    out = {}
+    for name, (mod, _) in SUBCOMMANDS.items():
+        text = io.StringIO()
+        with contextlib.redirect_stdout(text), contextlib.suppress(SystemExit):
+            importlib.import_module(mod).main(["--help"])
+        usage, depth, flat = text.getvalue().split("\n\n")[0], 0, []
+        for ch in usage:
+            depth += (ch == "[") - (ch == "]")
+            flat.append(ch if depth == 0 and ch != "]" else " ")
+        out[f"langtable {name}"] = set(FLAG.findall("".join(flat)))
+    return out
+
+
+def incomplete_commands(text: str, required: dict[str, set[str]]) -> list[str]:
+    """'langtable SUB: missing --x' for each quoted command that gives some of its required flags
+    but not all (a bare mention, `langtable eval --escape T`, gives none and is left alone)."""
+    bad = []
+    for line in logical_lines(text):
+        for m in COMMAND.finditer(line):
+            need = required.get(m.group(1), set())
+            given = set(FLAG.findall(re.split(r"`|&&|\||;|langtable |python -m ", line[m.end():])[0]))
+            if given & need and need - given:
+                bad.append(f"{m.group(1)}: missing {' '.join(sorted(need - given))}")
+    return bad
+
+
+@pytest.fixture(scope="module")
+def required():
+    return required_flags()
+
+
+def test_incomplete_command_checker(required):
+    assert required["langtable eval"] == {"--policy", "--out"}
+    text = ("`langtable eval --policy P --tasks all\n--seeds 3` and `langtable eval --escape T`\n\n"
+            "```bash\nlangtable eval --policy P \\\n    --out DIR\nlangtable train --data D --steps 3\n```\n")
+    assert incomplete_commands(text, required) == ["langtable eval: missing --out", "langtable train: missing --out"]
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_quoted_commands_give_every_required_flag(path, required):
+    assert incomplete_commands(path.read_text(encoding="utf-8"), required) == []
 
 
 def test_every_subcommand_has_a_module():
