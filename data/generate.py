@@ -571,6 +571,7 @@ def generate(root: str | Path, cfg: GenConfig, workers: int = 1, shards: str | N
              progress: bool = True) -> dict:
     """Generate the missing shards of `shards` (default all); returns the final manifest."""
     root = Path(root)
+    store.check_dataset_folder(root)
     weights = {}
     if cfg.relabel_with:  # fail fast on a bad policy or teacher, before any manifest or worker
         roller = Roller(cfg)

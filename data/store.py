@@ -429,6 +429,18 @@ def manifest_path(root: str | Path) -> Path:
     return Path(root) / MANIFEST
 
 
+NOT_A_DATASET = ("config.json", "params.msgpack", "state_bc.json", "ckpt", "results.json", "episodes.jsonl")
+
+
+def check_dataset_folder(root: str | Path) -> None:
+    """ValueError when `root` holds a run, a policy or an evaluation (NOT_A_DATASET), which a
+    dataset written into it would mix with: a --out named by mistake."""
+    found = [n for n in NOT_A_DATASET if (Path(root) / n).exists()]
+    if found:
+        raise ValueError(f"{root} holds {', '.join(found)}: it is a run, policy or evaluation folder, not a "
+                         "dataset; give a new --out")
+
+
 def load_manifest(root: str | Path) -> dict:
     """Read and schema-check DIR/manifest.json."""
     path = manifest_path(root)
@@ -445,6 +457,9 @@ def load_manifest(root: str | Path) -> dict:
 def check_schema(manifest: dict, path: str | Path) -> None:
     if not isinstance(manifest, dict):
         raise ManifestError(f"manifest {path} is not a JSON object (got {type(manifest).__name__})")
+    if "format" not in manifest and "dtype" in manifest and "sha256" in manifest:
+        raise ManifestError(f"{Path(path).parent} is a policy export (its manifest.json pins weights), not a "
+                            "dataset: give a folder made by `langtable generate`")
     if manifest.get("format") != FORMAT or manifest.get("schema") != SCHEMA_VERSION:
         raise ManifestError(
             f"manifest {path} has format {manifest.get('format')!r} schema version "

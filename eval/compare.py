@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.plot import default_label, load_results
+from eval.plot import default_labels, load_results
 
 BOOTSTRAP_RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0
@@ -181,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         result = compare(res_a, res_b, seeds)
     except ValueError as e:
         p.error(str(e))
-    labels = [s.strip() for s in args.labels.split(",")] if args.labels else [default_label(res_a), default_label(res_b)]
+    labels = [s.strip() for s in args.labels.split(",")] if args.labels else default_labels(
+        [res_a, res_b], [str(args.a), str(args.b)])
     if len(labels) != 2:
         p.error(f"--labels gives {len(labels)} names; expected two (A,B)")
     print(markdown_table(result, *labels))

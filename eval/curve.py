@@ -148,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
 
+    if not args.run.is_dir():
+        ap.error(f"{args.run}: no such run folder")
+    if (args.run / "params.msgpack").is_file() and not (args.run / "ckpt").is_dir():
+        ap.error(f"{args.run} is a policy export (one set of weights, no steps): give the run folder "
+                 "it was exported from (langtable train --out)")
     steps = checkpoint_steps(args.run)
     if not steps:
         ap.error(f"{args.run}: no completed checkpoints in ckpt/ or snapshots/")

@@ -155,7 +155,11 @@ def main(argv: list[str] | None = None) -> int:
     if a.out is not None and Path(a.out).is_dir():
         p.error(f"--out {a.out} is a folder: give the JSON file to write (e.g. {Path(a.out) / 'offline.json'})")
     from model.policy import load_policy
+    from model.state_bc import is_state_bc
 
+    if is_state_bc(a.policy):
+        p.error(f"{a.policy} is a state-BC policy, which reads the scene state, not a prompt: offline "
+                "scores a VLA checkpoint's answers (langtable state-bc prints its own held-out figures)")
     try:
         fams = parse_families(a.tasks)
         res = agreement(load_policy(a.policy, pick=a.pick, escape=0.0), a.data, a.episodes, fams, a.with_failed)

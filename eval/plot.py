@@ -69,6 +69,14 @@ def default_label(res: dict) -> str:
     return f"{Path(str(res['policy']['spec'])).name} ({res['split']})"
 
 
+def default_labels(results: list[dict], dirs: list[str]) -> list[str]:
+    """default_label of each result; where two would read the same (one policy decoded two ways,
+    say), each of those also names its eval folder (or results.json's folder)."""
+    base = [default_label(r) for r in results]
+    folders = [Path(d).parent.name if Path(d).suffix == ".json" else Path(d).name for d in dirs]
+    return [f"{b}, {f}" if base.count(b) > 1 else b for b, f in zip(base, folders, strict=True)]
+
+
 def plot_success(results: list[dict], path: str | Path, labels: list[str] | None = None,
                  title: str = "Language-Table success per family") -> Path:
     """Grouped bar chart PNG: x = families (+ mean), one bar per result, error bar = std."""
@@ -145,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     if mismatch and not args.mixed_env:
         p.error("the results ran different env settings, so their bars are not the same benchmark: "
                 + ", ".join(mismatch) + " (--mixed-env plots them anyway)")
-    labels = [s.strip() for s in args.labels.split(",")] if args.labels else [default_label(r) for r in results]
+    labels = [s.strip() for s in args.labels.split(",")] if args.labels else default_labels(results, args.dirs)
     if len(labels) != len(results):
         p.error(f"--labels gives {len(labels)} labels for {len(results)} results")
     plot_success(results, args.out, labels, args.title)

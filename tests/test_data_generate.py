@@ -557,6 +557,11 @@ def test_bad_out_or_shards_are_refused_before_anything_is_written(tmp_path, caps
         assert "--shards" in capsys.readouterr().err
         assert not out.exists()  # no manifest left to block the folder
     assert gen.main(["--out", str(out), "--episodes", "2", "--workers", "1", "--quiet"]) == 0
+    sbc = tmp_path / "state_bc"  # a policy folder named as --out: refused, nothing written into it
+    sbc.mkdir()
+    (sbc / "state_bc.json").write_text("{}")
+    assert gen.main(["--out", str(sbc), "--episodes", "2", "--workers", "1", "--quiet"]) == 2
+    assert "not a dataset" in capsys.readouterr().err and sorted(p.name for p in sbc.iterdir()) == ["state_bc.json"]
 
 
 def test_a_relabelling_resumed_after_its_checkpoint_changed_is_refused(tmp_path):

@@ -146,6 +146,10 @@ def test_other_schema_version_is_refused(tmp_path):
 def test_missing_manifest_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="langtable generate"):
         store.load_manifest(tmp_path)
+    from model.policy import DEFAULT_CHECKPOINT  # a policy export named as --data: said so
+
+    with pytest.raises(store.ManifestError, match="is a policy export .* not a dataset"):
+        store.load_manifest(DEFAULT_CHECKPOINT)
 
 
 def test_atomic_write_leaves_no_temp_files(tmp_path):

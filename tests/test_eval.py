@@ -283,6 +283,11 @@ def test_plot_groups_several_results(tmp_path, capsys):
     with pytest.raises(SystemExit):  # before the comparison, not an IsADirectoryError after it
         compare_main([str(a), str(b), "--json", str(tmp_path)])
     assert "is a folder" in capsys.readouterr().err
+    # two evals of one policy get labels that tell them apart (both read "oracle (seen)" before)
+    c, _ = _eval(tmp_path, name="c")
+    assert plot.default_labels([json.loads((d / "results.json").read_text()) for d in (a, b, c)],
+                               [str(a), str(b), str(c / "results.json")]) == ["oracle (seen), a", "random (seen)",
+                                                                            "oracle (seen), c"]
 
 
 def test_a_killed_writers_temp_file_is_swept_by_the_next_run(tmp_path):

@@ -85,3 +85,13 @@ def test_a_stopped_step_resumes_and_a_curve_with_other_blocks_is_evaluated_again
             curve.main([str(run), "--tasks", "block2block", "--episodes", "1", "--num-envs", "1", flag, bad])
         assert f"{flag} must be an integer >= 1" in capsys.readouterr().err
         assert json.loads(results.read_text()) == done
+
+
+def test_curve_names_a_missing_folder_and_an_export(tmp_path, capsys):
+    from eval import curve
+    from model.policy import DEFAULT_CHECKPOINT
+
+    for where, message in ((tmp_path / "nope", "no such run folder"), (DEFAULT_CHECKPOINT, "is a policy export")):
+        with pytest.raises(SystemExit):
+            curve.main([str(where)])
+        assert message in capsys.readouterr().err

@@ -153,3 +153,12 @@ def test_an_out_folder_is_refused_before_any_work(tmp_path, capsys):
     with pytest.raises(SystemExit):  # not "no solved validation episodes: generate more"
         offline.main([str(tmp_path / "no_such_checkpoint"), "--data", str(tmp_path), "--episodes", "0"])
     assert "--episodes must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_a_state_bc_policy_is_named_as_such(tmp_path, capsys):
+    from model import state_bc
+
+    state_bc.save(tmp_path / "sbc", [(np.ones((22, 4), np.float32), np.zeros(4, np.float32))], {"config": {}})
+    with pytest.raises(SystemExit):  # "missing config.json" before
+        offline.main([str(tmp_path / "sbc"), "--data", str(tmp_path)])
+    assert "is a state-BC policy" in capsys.readouterr().err
