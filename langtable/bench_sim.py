@@ -225,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
 
     cv2.setNumThreads(1)
+    print(provenance.machine_line(machine))  # first, also above a one-off peer venv's creation
     peer = None
     if not args.no_peer:
         try:
@@ -232,7 +233,6 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             p.error(str(e))
 
-    print(provenance.machine_line(machine))
     pin = f"pinned to CPU {cpu}" if cpu >= 0 else "not pinned"
     print(f"langtable bench-sim: random actions, {args.rounds} alternating rounds of {args.seconds:g} s, {pin}")
     ours, theirs, peer_mem = [], [], None

@@ -95,6 +95,13 @@ class RecipeConfig:
             checks.integer(f"--{name.replace('_', '-')}", v, 0)
         checks.nonneg("--escape", self.escape)
         checks.nonneg("--lr", self.lr)
+        # the weak run (step 1) evaluates on step 0's validation episodes: there must be one
+        from data.loader import is_val
+
+        first = next(i for i in range(10**6) if is_val(i))
+        if self.episodes <= first:
+            raise ValueError(f"--episodes {self.episodes}: step 0 would hold no validation episode (the first "
+                             f"is index {first}), which step 1's held-out evaluation needs; give more than {first}")
 
 
 @dataclass(frozen=True)

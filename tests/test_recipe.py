@@ -78,6 +78,7 @@ def test_growing_sets_the_model_and_starts_the_runs_from_the_grown_init():
     (dict(eval_seeds=-1), "--eval-seeds must be an integer >= 0"),  # failed at step 5, hours in, before
     (dict(layers=-2), "--layers must be an integer >= 0"),
     (dict(lr=float("nan")), "--lr must be finite"),
+    (dict(episodes=40), "no validation episode"),  # step 1 failed naming train's --eval-batches
 ])
 def test_config_refuses_bad_settings(kw, msg):
     with pytest.raises(ValueError, match=msg):
