@@ -77,6 +77,8 @@ class RecipeConfig:
     escape: float = 1.0  # the export's decoding (config.json's decode.escape; the card's: 1.0)
 
     def __post_init__(self):
+        for name in ("out", "init"):  # "runs/r/" and "runs/r" name one folder: one spelling in the commands
+            object.__setattr__(self, name, str(Path(getattr(self, name))))
         if not self.runs:
             raise ValueError("--runs: give at least one SEED:STEPS entry")
         if any(steps is None for _, steps in self.runs) and self.minutes <= 0:
