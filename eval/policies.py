@@ -261,8 +261,13 @@ def batch_obs(obs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def act(policy: Any, obs: dict[str, Any], states: list[dict | None] | None) -> np.ndarray:
-    """policy(obs, states) as (n, 2) float64 metres; ValueError naming the shape if it is not."""
-    actions = np.asarray(policy(obs, states), dtype=np.float64)
+    """policy(obs, states) as (n, 2) float64 metres; ValueError naming the shape if it is not,
+    and, as env.step does, an integer or bool array (bins, read as metres, are 5 cm steps)."""
+    raw = np.asarray(policy(obs, states))
+    if raw.dtype == np.bool_ or np.issubdtype(raw.dtype, np.integer):
+        raise ValueError(f"policy returned {raw.dtype} actions, which look like action bins: a policy returns "
+                         "float metres (langtable.codec.from_bins converts bins)")
+    actions = raw.astype(np.float64)
     n = len(obs["instruction"])
     if actions.shape != (n, 2):
         raise ValueError(f"policy returned actions of shape {actions.shape}, expected ({n}, 2)")

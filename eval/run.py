@@ -458,6 +458,9 @@ def check_resume(out: Path, config: dict) -> None:
         old = json.loads((out / "run.json").read_text())
         if not isinstance(old, dict):
             raise ValueError("not a JSON object")
+        old.setdefault("policy_kw", {})  # a run.json from before the key: no options
+        if not isinstance(old["policy_kw"], dict):
+            raise ValueError(f"its policy_kw is {old['policy_kw']!r}, not an object")
     except ValueError as e:
         raise UsageError(f"--resume: {out / 'run.json'} is corrupt ({e}): evaluate into a new --out") from e
     # a run.json from before the key recorded no weights: it resumes as before, unchecked

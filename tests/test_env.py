@@ -156,6 +156,24 @@ def test_named_object_falling_off_means_failure():
     assert terminated and not truncated  # a lost task ends the episode, as a failure
 
 
+@pytest.mark.parametrize("which, ends", [("target", True), ("other", False)])
+def test_the_reference_object_falling_off_ends_the_episode_and_another_does_not(which, ends):
+    """block2block's goal is the target block: without it the task cannot succeed. Another object
+    falling changes nothing. On the last step, a lost task terminates rather than truncates."""
+    env = LanguageTableEnv(task="block2block", blocks="block4", max_steps=1)
+    env.reset(seed=1)
+    state = env.get_state()
+    name = env.task.target if which == "target" else next(
+        o["name"] for o in state["objects"] if o["name"] not in (env.task.block, env.task.target))
+    for o in state["objects"]:
+        if o["name"] == name:
+            o.update(x=board.X_MIN + 0.005, vx=-1.0)
+    env.reset(options={"state": state})
+    _, _, terminated, truncated, info = env.step(np.zeros(2))
+    assert info["fallen"] == [name] and not info["success"]
+    assert (terminated, truncated) == ((True, False) if ends else (False, True))
+
+
 def test_reset_follows_language_table_placement():
     env = LanguageTableEnv(task="all", blocks="block8", odd_objects=True)
     lo, hi = board.BOUNDS[0] + board.RESET_INSET, board.BOUNDS[1] - board.RESET_INSET

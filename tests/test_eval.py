@@ -74,14 +74,31 @@ def test_same_scenes_for_every_policy_and_split_settings():
     assert not {r.scene_sha for r in other} & {r.scene_sha for r in a}  # seed repeats differ
 
 
-@pytest.mark.parametrize("spec", ["oracle", "random"])
-def test_vector_rollout_equals_single_env_rollouts(spec):
+@pytest.mark.parametrize("spec, kw", [("oracle", {}), ("random", {}), ("oracle", {"noise": 0.01})])
+def test_vector_rollout_equals_single_env_rollouts(spec, kw):
+    """The same episodes whatever --num-envs; a noisy oracle's draws follow each episode, also in
+    a slot that a finished episode handed on (reset_slots)."""
     specs = episode_specs(FAMS, seeds=1, episodes=3)
-    single = [rollout(make_policy(spec), [s], CFG, num_envs=1, progress=False)[0] for s in specs]
-    batched = rollout(make_policy(spec), specs, CFG, num_envs=4, progress=False)
+    single = [rollout(make_policy(spec, **kw), [s], CFG, num_envs=1, progress=False)[0] for s in specs]
+    batched = rollout(make_policy(spec, **kw), specs, CFG, num_envs=4, progress=False)
     assert [r.to_dict() for r in batched] == [r.to_dict() for r in single]
     if spec == "oracle":
         assert len({r.steps for r in single}) > 1  # episodes ended at different steps
+
+
+def test_the_scene_digest_covers_the_task():
+    """compare pairs episodes by scene_sha: one layout posed with another instruction or goal is
+    another scene, not the same one."""
+    from eval.rollout import make_env, state_sha
+
+    env = make_env("block2block", split_config("seen"))
+    env.reset(seed=3)
+    s = env.unwrapped.get_state()
+    env.close()
+    other_words = {**s, "task": {**s["task"], "instruction": s["task"]["instruction"] + " please"}}
+    other_goal = {**s, "task": {**s["task"], "goal": [s["task"]["goal"][0] + 0.01, s["task"]["goal"][1]]}}
+    assert len({state_sha(s), state_sha(other_words), state_sha(other_goal)}) == 3
+    assert state_sha({**s, "step": 7}) == state_sha(s)  # the step count is not the scene
 
 
 def test_splits_set_the_env():
@@ -117,7 +134,9 @@ def test_resume_keeps_finished_episodes(tmp_path, capsys):
     assert res["episodes"] == first["episodes"]  # same episodes, same outcomes
     kept = [json.loads(x) for x in lines[:3]]
     assert all(k in res["episodes"] for k in kept)
-    assert len((out / "episodes.jsonl").read_text().splitlines()) == 8
+    stored = (out / "episodes.jsonl").read_text().splitlines()  # the torn bytes cut off, not glued on
+    assert len(stored) == 8 and sorted(json.loads(x)["episode"] for x in stored) == sorted(
+        e["episode"] for e in first["episodes"])
     with pytest.raises(SystemExit):  # --resume with another policy is refused, naming the policy
         run.main(["--policy", "random", "--tasks", ",".join(FAMS), "--episodes", "2", "--seeds", "2",
                   "--max-steps", "20", "--out", str(out), "--resume"])
@@ -493,7 +512,10 @@ def test_one_block_evals_run_the_one_block_families_and_refuse_the_others(tmp_pa
 def test_first_seed_runs_only_the_later_seed_repeats(tmp_path):
     common = ["--policy", "random", "--tasks", ",".join(FAMS), "--episodes", "2", "--max-steps", "5", "--no-progress"]
     assert run.main([*common, "--seeds", "3", "--out", str(tmp_path / "all")]) == 0
-    assert run.main([*common, "--seeds", "2", "--first-seed", "1", "--out", str(tmp_path / "late")]) == 0
+    assert run.main([*common, "--seeds", "2", "--first-seed", "1", "--video", "2", "--out", str(tmp_path / "late")]) == 0
+    # the films are of the run's first seed repeat, which is 1 here (none was filmed if 0 were assumed)
+    assert sorted(p.name for p in (tmp_path / "late" / "videos").glob("*_s*_e*.mp4")) == sorted(
+        f"{f}_s1_e000.mp4" for f in FAMS[:2])
     every = json.loads((tmp_path / "all" / "results.json").read_text())
     late = json.loads((tmp_path / "late" / "results.json").read_text())
     assert {e["seed"] for e in late["episodes"]} == {1, 2} and late["first_seed"] == 1
@@ -574,10 +596,11 @@ def test_resume_refuses_what_it_cannot_check(tmp_path, capsys):
     with pytest.raises(SystemExit):
         run.main([*base, "--out", str(out), "--resume"])
     assert "no run.json" in capsys.readouterr().err
-    (out / "run.json").write_text("{")
-    with pytest.raises(SystemExit):
-        run.main([*base, "--out", str(out), "--resume"])
-    assert "run.json is corrupt" in capsys.readouterr().err
+    for bad in ("{", '{"policy": "random", "split": "seen", "policy_kw": null}'):  # a traceback for the second
+        (out / "run.json").write_text(bad)
+        with pytest.raises(SystemExit):
+            run.main([*base, "--out", str(out), "--resume"])
+        assert "run.json is corrupt" in capsys.readouterr().err
     (tmp_path / "run.json").rename(out / "run.json")
     rec = json.loads(lines[0])
     (out / "episodes.jsonl").write_text("\n".join([json.dumps({**rec, "success": "no"}), lines[1]]) + "\n")

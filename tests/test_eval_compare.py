@@ -115,6 +115,13 @@ def test_refusals_name_the_problem():
         compare.compare(a, twice)
     with pytest.raises(ValueError, match="not a complete"):
         compare.compare(a, {"env": ENV})
+    from eval.metrics import check_episode
+
+    good = {**_result({"x": [True]})["episodes"][0], "steps": 12}
+    check_episode(good, "ok")
+    for key, bad in (("seed", True), ("success", 1), ("episode", 0.0), ("steps", -1)):  # true is an int in Python
+        with pytest.raises(ValueError, match=f"{key}|negative"):
+            check_episode({**good, key: bad}, "edited")
 
 
 def test_unequal_families_are_flagged():

@@ -146,6 +146,13 @@ def test_policy_bad_action_shape_is_an_error(fake_env):
     with pytest.raises(ValueError, match="shape"):
         R.rollout(Bad(), SPECS[:2], R.EnvConfig(), num_envs=2, progress=False)
 
+    class Bins(Bad):  # the oracle's integer bins returned as the action: 5 cm steps, silently, before
+        def __call__(self, obs, states):
+            return np.full((len(obs["instruction"]), 2), -7, np.int64)
+
+    with pytest.raises(ValueError, match="int64 actions, which look like action bins"):
+        R.rollout(Bins(), SPECS[:2], R.EnvConfig(), num_envs=2, progress=False)
+
 
 def test_wilson_and_seed_std():
     lo, hi = wilson(45, 50)
