@@ -186,21 +186,29 @@ def _zombie(pid: int) -> bool:
         return False
 
 
+def writer_gone(pid: int) -> bool:
+    """Whether the process that wrote a temporary file (its pid, from the file's name) is gone:
+    no such process, or a zombie. False for a live one, ours or another user's."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # a live process of another user
+        return False
+    return _zombie(pid)
+
+
 def remove_stale_temps(root: str | Path) -> list[Path]:
     """Delete temporary files left by killed writers (their pid, in the name, is gone)."""
     removed = []
     for p in [*Path(root).glob(".*.tmp"), *(Path(root) / SHARD_DIR).glob(".*.tmp")]:
         try:
-            pid = int(p.name.split(".")[-3])
-            os.kill(pid, 0)
-            if not _zombie(pid):
-                continue  # a live writer
-        except ProcessLookupError:
-            pass
-        except (ValueError, IndexError, PermissionError):
-            continue  # not ours, or a live process of another user
-        p.unlink(missing_ok=True)
-        removed.append(p)
+            gone = writer_gone(int(p.name.split(".")[-3]))
+        except (ValueError, IndexError):
+            continue  # not ours
+        if gone:
+            p.unlink(missing_ok=True)
+            removed.append(p)
     return removed
 
 

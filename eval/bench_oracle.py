@@ -66,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_steps < 1:  # before the pool, whose workers would raise it inside a traceback
         ap.error(f"--max-steps must be at least 1, got {args.max_steps}")
     try:  # the env settings too (a block mode, a family one block cannot pose), for the same reason
-        for f in families:
-            EnvConfig(task=f, blocks=args.blocks, max_steps=args.max_steps)
+        EnvConfig(blocks=args.blocks, max_steps=args.max_steps).require_families(families)
     except ValueError as e:
         ap.error(str(e))
 

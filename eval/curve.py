@@ -59,16 +59,21 @@ def _matches(results: Path, args: argparse.Namespace) -> bool:
             == (args.episodes, args.seeds, 0, args.split, families_from(args.tasks), args.escape, args.blocks))
 
 
+def eval_argv(args: argparse.Namespace, policy: Path | str, out: Path | str) -> list[str]:
+    """The `langtable eval` arguments that score one step's export `policy` into `out`."""
+    return ["--policy", str(policy), "--tasks", args.tasks, "--blocks", args.blocks,
+            "--episodes", str(args.episodes), "--seeds", str(args.seeds), "--split", args.split,
+            "--out", str(out), "--num-envs", str(args.num_envs), "--escape", str(args.escape),
+            "--no-progress"]
+
+
 def evaluate_step(run: Path, step: int, folder: Path, dest: Path, args: argparse.Namespace) -> int:
     """Export a step to dest/policy and evaluate it into dest/eval; an evaluation that was
     stopped (its run.json written, no results.json) is resumed, unless `langtable eval` refuses
     the resume (other settings), and then made afresh. -> eval's exit status."""
     from eval import run as eval_run
 
-    argv = ["--policy", str(dest / "policy"), "--tasks", args.tasks, "--blocks", args.blocks,
-            "--episodes", str(args.episodes), "--seeds", str(args.seeds), "--split", args.split,
-            "--out", str(dest / "eval"), "--num-envs", str(args.num_envs), "--escape", str(args.escape),
-            "--no-progress"]
+    argv = eval_argv(args, dest / "policy", dest / "eval")
     # the export's manifest.json is written last: with it, the policy folder is complete
     if (dest / "eval" / "run.json").exists() and (dest / "policy" / "manifest.json").exists():
         try:
@@ -135,22 +140,18 @@ def main(argv: list[str] | None = None) -> int:
                          "policy's exports use 1.0, so a curve of a run meant to ship that way wants 1.0)")
     args = ap.parse_args(argv)
     from eval import run as eval_run
-    from langtable import checks
-    from langtable.objects import MODES
 
-    try:  # before any step's folder is removed for re-evaluation (a usage error later would)
-        eval_run.families_from(args.tasks)
-        checks.nonneg("--escape", args.escape)
-        for flag in ("--episodes", "--seeds", "--num-envs"):  # every flag handed on to langtable eval
-            checks.integer(flag, getattr(args, flag[2:].replace("-", "_")), 1)
-        if args.blocks not in MODES:
-            raise ValueError(f"unknown --blocks {args.blocks!r}: expected one of {tuple(MODES)}")
+    try:  # eval's own checks, before any step's folder is removed for re-evaluation (the shipped
+        # checkpoint stands in for the steps' exports, which are made later)
+        eval_run.validate(eval_run.build_parser().parse_args(eval_argv(args, "default", args.run / "curve")))
     except ValueError as e:
         ap.error(str(e))
 
     if not args.run.is_dir():
         ap.error(f"{args.run}: no such run folder")
-    if (args.run / "params.msgpack").is_file() and not (args.run / "ckpt").is_dir():
+    from model.checkpoint import is_export
+
+    if is_export(args.run):
         ap.error(f"{args.run} is a policy export (one set of weights, no steps): give the run folder "
                  "it was exported from (langtable train --out)")
     steps = checkpoint_steps(args.run)

@@ -11,6 +11,10 @@ oracle and says so.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -32,13 +36,25 @@ def shipped_policy() -> str | None:
     return str(DEFAULT_CHECKPOINT) if DEFAULT_CHECKPOINT.exists() else None
 
 
+def _older_demo(out: Path) -> bool:
+    """Whether `out` holds a demo's finished evaluation from before the demo marked its folders:
+    results.json's command is the eval a demo runs (all families, one seed, one video each,
+    into this folder)."""
+    try:
+        argv = shlex.split(json.loads((out / "results.json").read_text())["command"])
+        with contextlib.redirect_stderr(io.StringIO()):  # a foreign command's usage error stays quiet
+            a = run.build_parser().parse_args(argv[2:]) if argv[:2] == ["langtable", "eval"] else None
+    except (OSError, ValueError, KeyError, TypeError, SystemExit):
+        return False
+    return a is not None and (a.tasks, a.seeds, a.video, Path(a.out)) == ("all", 1, len(run.families_from("all")), out)
+
+
 def _clear(out: Path) -> None:
     """Remove a previous demo's outputs from out; ValueError when out holds a `langtable eval`'s
     results that no demo wrote (rerun in place is the demo's, never another evaluation's)."""
-    if not (out / MARK).exists() and any((out / name).exists() for name in _OUTPUTS):
+    if not (out / MARK).exists() and not _older_demo(out) and any((out / name).exists() for name in _OUTPUTS):
         raise ValueError(f"--out {str(out)!r} holds a langtable eval's results that the demo did not write: "
-                         "name another folder (the demo replaces only its own outputs; a demo folder from before "
-                         f"session 37, which lacks {MARK}, is removed by hand)")
+                         "name another folder (the demo replaces only its own outputs)")
     for name in _OUTPUTS:
         (out / name).unlink(missing_ok=True)
     videos = out / "videos"

@@ -363,8 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         fams = parse_families(args.tasks)
         cfg = split_config(args.split, blocks=args.blocks)
-        for f in fams:  # a family the block mode cannot pose: named now, not inside the rollout
-            dataclasses.replace(cfg, task=f)
+        cfg.require_families(fams)  # a family the block mode cannot pose: named now, not inside the rollout
         controller = StateBCPolicy(Path(args.policy))
         if args.cmd == "noise":
             policy, what = MisplacedStatePolicy(controller, Misplacement(args.objects_mm, args.arm_mm, args.swap,

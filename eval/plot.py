@@ -73,8 +73,15 @@ def default_labels(results: list[dict], dirs: list[str]) -> list[str]:
     """default_label of each result; where two would read the same (one policy decoded two ways,
     say), each of those also names its eval folder (or results.json's folder)."""
     base = [default_label(r) for r in results]
-    folders = [Path(d).parent.name if Path(d).suffix == ".json" else Path(d).name for d in dirs]
-    return [f"{b}, {f}" if base.count(b) > 1 else b for b, f in zip(base, folders, strict=True)]
+    parts = [(Path(d).parent if Path(d).suffix == ".json" else Path(d)).resolve().parts for d in dirs]
+    out = []
+    for i, b in enumerate(base):
+        same = [j for j, c in enumerate(base) if c == b and parts[j] != parts[i]]
+        k = 1  # the fewest trailing folder names that tell this eval from the others labelled alike
+        while same and k < len(parts[i]) and any(parts[j][-k:] == parts[i][-k:] for j in same):
+            k += 1
+        out.append(f"{b}, {'/'.join(parts[i][-k:])}" if same else b)
+    return out
 
 
 def plot_success(results: list[dict], path: str | Path, labels: list[str] | None = None,

@@ -334,8 +334,7 @@ def validate(args: argparse.Namespace) -> tuple[list[str], EnvConfig]:
     if args.oracle_noise and args.policy != "oracle":
         raise ValueError(f"--oracle-noise applies to --policy oracle, not {args.policy!r}")
     env_cfg = split_config(args.split, blocks=args.blocks, max_steps=args.max_steps)
-    for family in families:  # a family the env cannot pose with these blocks fails before any work
-        replace(env_cfg, task=family)
+    env_cfg.require_families(families)  # a family the env cannot pose with these blocks fails before any work
     return families, env_cfg
 
 

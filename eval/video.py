@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from data.store import writer_gone
 from eval.rollout import EpisodeRecorder, EpisodeResult
 from langtable.render import webm_writer, wrap_text
 
@@ -36,12 +37,10 @@ def _tmp(path: Path) -> Path:
     one), keeping the suffix that the encoders read. Temporaries of this path left by killed
     writers (their pid, in the name, gone) are removed first."""
     for old in path.parent.glob(f".{path.stem}.*.tmp{path.suffix}"):
-        try:
-            os.kill(int(old.name[len(path.stem) + 2:].split(".")[0]), 0)
-        except ProcessLookupError:
+        # ".STEM.PID.TOKEN.tmp.SUFFIX", read from the end: another path's stem may hold dots
+        parts = old.name[:-len(".tmp" + path.suffix)].rsplit(".", 2)
+        if len(parts) == 3 and parts[0] == f".{path.stem}" and parts[1].isdigit() and writer_gone(int(parts[1])):
             old.unlink(missing_ok=True)
-        except (ValueError, PermissionError):  # not ours, or another user's live process
-            pass
     return path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
 
 

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import gymnasium as gym
 import numpy as np
@@ -115,6 +115,13 @@ class EnvConfig:
             raise ValueError(f"blocks='block1' puts one block on the table, but task={self.task!r} "
                              f"includes families that need two objects ({', '.join(sorted(two))}): "
                              f"use task {' or '.join(map(repr, one))} with block1, or another block mode")
+
+
+    def require_families(self, families) -> None:
+        """ValueError naming the first of `families` that this config cannot pose (as EnvConfig's
+        task): what an evaluation over several families checks before any work."""
+        for family in families:
+            replace(self, task=family)
 
 
 def sample_layout(names: tuple[str, ...], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -210,31 +210,38 @@ def _read_export(path: Path, like):
     return params
 
 
-EXPORT_FILES = ("params.msgpack", "config.json", "tokenizer.json", "manifest.json")
+# what other folders hold (a run, a dataset, an evaluation, a state-BC policy): an export written
+# among them would wreck them (a run's config.json replaced, and `load` reads params.msgpack first)
+NOT_AN_EXPORT = ("ckpt", "snapshots", "metrics.jsonl", "shards", "results.json", "episodes.jsonl", "run.json",
+                 "state_bc.json", "params.npz")
+
+
+def is_export(path: str | Path) -> bool:
+    """Whether `path` is an export folder (its weights in params.msgpack, no run's ckpt/)."""
+    return (Path(path) / "params.msgpack").is_file() and not (Path(path) / "ckpt").is_dir()
 
 
 def check_export_folder(out: Path) -> None:
-    """CheckpointError unless `out` is missing, empty or an export's own folder (a re-export, or
-    one a kill cut short): an export writes config.json and manifest.json, which would wreck a
-    run folder (its config, and `load` would read the export's weights before its ckpt/), a
-    dataset (its manifest) or anything else named by mistake, e.g. the two arguments swapped."""
+    """CheckpointError when `out` holds another kind of folder's files (NOT_AN_EXPORT, a manifest
+    that is not an export's, a config.json without params.msgpack: a run killed before its first
+    checkpoint), e.g. the two arguments swapped. A new or empty folder, an export (a re-export,
+    or one a kill cut short) and its notes (a model card) are fine."""
     if not out.is_dir():
         return
-    foreign = sorted(p.name for p in out.iterdir() if p.name not in EXPORT_FILES and not p.name.endswith(".tmp"))
+    foreign = [n for n in NOT_AN_EXPORT if (out / n).exists()]
+    if (out / "config.json").is_file() and not (out / "params.msgpack").is_file():
+        foreign.append("config.json without params.msgpack (an export writes its weights first: a run?)")
     manifest = out / "manifest.json"
-    if not foreign and (out / "config.json").is_file() and not (out / "params.msgpack").is_file():
-        foreign = ["config.json without params.msgpack (an export writes its weights first: a run?)"]
-    if not foreign and manifest.is_file():
+    if manifest.is_file():
         try:
             ours = "dtype" in json.loads(manifest.read_text())
         except (OSError, ValueError):
             ours = False
         if not ours:
-            foreign = ["manifest.json (not an export's)"]
+            foreign.append("manifest.json (not an export's)")
     if foreign:
-        raise CheckpointError(f"export folder {str(out)!r} holds {', '.join(foreign[:4])}"
-                              f"{' ...' if len(foreign) > 4 else ''}: it is not an export folder (a run, "
-                              "a dataset, an evaluation?); name a new folder (RUN first, then OUT)")
+        raise CheckpointError(f"export folder {str(out)!r} holds {', '.join(foreign)}: it is not an export "
+                              "folder (a run, a dataset, an evaluation?); name a new folder (RUN first, then OUT)")
 
 
 def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str = "float16",

@@ -571,7 +571,7 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                              f"(got chunk={cfg.chunk}, plan={cfg.plan!r})")
         from model.state_bc import Teacher
         teacher = Teacher(tcfg.distill)
-    if (Path(out) / "params.msgpack").is_file() and not (Path(out) / "ckpt").is_dir():
+    if ckpt_lib.is_export(out):
         raise ValueError(f"--out {out} is a policy export (params.msgpack, no ckpt/), not a run folder: "
                          "train into a new --out (to start from it: --init-from it)")
     init_params_from, origin = None, None

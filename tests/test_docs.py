@@ -188,14 +188,15 @@ def required_flags() -> dict[str, set[str]]:
 
 
 def incomplete_commands(text: str, required: dict[str, set[str]]) -> list[str]:
-    """'langtable SUB: missing --x' for each quoted command that gives some of its required flags
-    but not all (a bare mention, `langtable eval --escape T`, gives none and is left alone)."""
+    """'langtable SUB: missing --x' for each quoted command that gives some of its required flags,
+    or two or more flags in all, but not every required one (a mention of one option,
+    `langtable eval --escape T`, is left alone)."""
     bad = []
     for line in logical_lines(text):
         for m in COMMAND.finditer(line):
             need = required.get(m.group(1), set())
             given = set(FLAG.findall(re.split(r"`|&&|\||;|langtable |python -m ", line[m.end():])[0]))
-            if given & need and need - given:
+            if (given & need or len(given) >= 2) and need - given:
                 bad.append(f"{m.group(1)}: missing {' '.join(sorted(need - given))}")
     return bad
 
@@ -208,8 +209,10 @@ def required():
 def test_incomplete_command_checker(required):
     assert required["langtable eval"] == {"--policy", "--out"}
     text = ("`langtable eval --policy P --tasks all\n--seeds 3` and `langtable eval --escape T`\n\n"
-            "```bash\nlangtable eval --policy P \\\n    --out DIR\nlangtable train --data D --steps 3\n```\n")
-    assert incomplete_commands(text, required) == ["langtable eval: missing --out", "langtable train: missing --out"]
+            "```bash\nlangtable eval --policy P \\\n    --out DIR\nlangtable train --data D --steps 3\n"
+            "langtable eval --tasks all --seeds 3\n```\n")
+    assert incomplete_commands(text, required) == ["langtable eval: missing --out", "langtable train: missing --out",
+                                                   "langtable eval: missing --out --policy"]
 
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))

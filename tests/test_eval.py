@@ -248,8 +248,11 @@ def test_video_round_trip(tmp_path, suffix, capfd):
     dead.wait()
     stale = tmp_path / f".w.{dead.pid}.0000.tmp{suffix}"
     stale.write_bytes(b"torn")
+    other = tmp_path / f".w.{dead.pid}.{dead.pid}.0000.tmp{suffix}"  # w.PID's temporary, not w's: kept
+    other.write_bytes(b"theirs")
     a, b = VideoWriter(tmp_path / f"w{suffix}"), VideoWriter(tmp_path / f"w{suffix}")
-    assert not stale.exists()
+    assert not stale.exists() and other.exists()
+    other.unlink()
     for i, f in enumerate(frames):
         a.write(f)
         if i < 5:
@@ -307,6 +310,9 @@ def test_plot_groups_several_results(tmp_path, capsys):
     assert plot.default_labels([json.loads((d / "results.json").read_text()) for d in (a, b, c)],
                                [str(a), str(b), str(c / "results.json")]) == ["oracle (seen), a", "random (seen)",
                                                                             "oracle (seen), c"]
+    res = json.loads((a / "results.json").read_text())  # two recipes' eval/policy folders: the parent tells
+    assert plot.default_labels([res, res], ["r1/eval/policy", "r2/eval/policy"]) == [
+        "oracle (seen), r1/eval/policy", "oracle (seen), r2/eval/policy"]
 
 
 def test_a_killed_writers_temp_file_is_swept_by_the_next_run(tmp_path):

@@ -80,10 +80,12 @@ def test_a_stopped_step_resumes_and_a_curve_with_other_blocks_is_evaluated_again
     assert point["mean"] == done["overall"]["mean"] and point["families"] == {
         "block2block": done["summary"]["block2block"]["mean"]}
     # a flag langtable eval would refuse is refused before a finished step's folder is removed
-    for flag, bad in (("--episodes", "0"), ("--seeds", "0"), ("--num-envs", "0")):
+    for flag, bad, message in (("--episodes", "0", "--episodes must be >= 1"), ("--seeds", "0", "--seeds must be >= 1"),
+                               ("--num-envs", "0", "--num-envs must be >= 1"),
+                               ("--blocks", "block1", "puts one block on the table")):  # eval's own checks
         with pytest.raises(SystemExit):
             curve.main([str(run), "--tasks", "block2block", "--episodes", "1", "--num-envs", "1", flag, bad])
-        assert f"{flag} must be an integer >= 1" in capsys.readouterr().err
+        assert message in capsys.readouterr().err
         assert json.loads(results.read_text()) == done
 
 

@@ -20,7 +20,9 @@ def test_demo_one_episode_per_family(tmp_path, capsys):
     assert len(mp4s) == 5
     assert len(read_video(out / "videos" / "grid.mp4")) == max(e["steps"] for e in res["episodes"]) + 10
     assert 0 < (out / "videos" / "grid.gif").stat().st_size < 2_000_000
-    # rerunning in place replaces the previous demo instead of refusing the directory
+    # rerunning in place replaces the previous demo instead of refusing the directory, and so does
+    # a demo folder made before demos marked theirs (recognised by the eval command it ran)
+    (out / demo.MARK).unlink()
     assert demo.main(["--out", str(out), "--episodes", "1", "--max-steps", "5", "--no-progress"]) == 0
     assert json.loads((out / "results.json").read_text())["env"]["max_steps"] == 5
 

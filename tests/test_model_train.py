@@ -253,6 +253,7 @@ def test_checkpoint_load_export_and_errors(run, tmp_path):
         load_policy(tmp_path / "empty")
     # an export goes only into a new, empty or export folder: with the arguments swapped, an
     # export named as RUN and the run as OUT, the run's config.json was replaced and its weights shadowed
+    (exp / "MODEL_CARD.md").write_text("notes")  # an export's own notes, as the shipped folders hold
     ckpt_lib.export(params, cfg, tok, exp, dtype="float32")  # a re-export in place is fine (and mends exp)
     assert ckpt_lib.load(exp)[1] == cfg
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
