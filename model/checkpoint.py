@@ -28,7 +28,7 @@ from flax import serialization, traverse_util
 from data.store import atomic_write, remove_stale_temps, write_json
 from langtable import checks
 from langtable.checks import out_dir
-from model.tokenizer import Tokenizer
+from model.tokenizer import SPACE, Tokenizer, integer_layout
 from model.vla import VLAConfig, param_shapes
 
 # Where the shipped policy lives (an export folder); "default" names it from any folder.
@@ -122,6 +122,12 @@ def read_run_files(path: Path) -> tuple[VLAConfig, Tokenizer, dict]:
     if len(tok) != cfg.vocab_size:
         raise CheckpointError(f"checkpoint {path}: tokenizer has {len(tok)} tokens but the "
                               f"config says vocab_size={cfg.vocab_size}")
+    if cfg.num_embed:  # model.vla.integer_features reads each integer token's value from this code's layout
+        first, values = integer_layout()
+        if tok.pieces[first:first + len(values)] != [SPACE + str(v) for v in values]:
+            raise CheckpointError(f"checkpoint {path}: its tokenizer's integer tokens are not in this code's "
+                                  "layout (model.tokenizer.integer_layout), so num_embed would read them as "
+                                  "other values: use the code version that made it")
     return cfg, tok, conf
 
 

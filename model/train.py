@@ -50,6 +50,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import fcntl
 import functools
 import json
 import math
@@ -329,6 +330,23 @@ def _action_scores(answers: list[str], targets: list[str], cfg: VLAConfig) -> tu
     return exact, l1
 
 
+def eval_decode_shape(raw: dict, cfg: VLAConfig, tok: Tokenizer) -> tuple[int, int]:
+    """(prompt_len, max_new) that decode a held-out batch: room for its longest answer and one
+    token past it (enough to tell an exact answer from a longer one; at most EVAL_MAX_NEW), the
+    prompts padded to a multiple of 8 (fewer compiled shapes) where that room allows. ValueError
+    when the batch's longest prompt and longest answer do not fit max_text_len together."""
+    need = min(EVAL_MAX_NEW, max(len(tok.encode(t)) for t in raw["target"]) + 1)
+    longest = max(len(tok.encode(p)) for p in raw["prompt"])
+    prompt_len = max(32, 8 * math.ceil(longest / 8))
+    if prompt_len + 1 + need > cfg.max_text_len:  # the padding must not take the answer's room
+        prompt_len = longest
+    if prompt_len + 1 + need > cfg.max_text_len:
+        raise ValueError(f"held-out evaluation: a batch's longest prompt ({longest} tokens) and longest answer "
+                         f"({need - 1}) need max_text_len >= {longest + need + 1}, the model has "
+                         f"{cfg.max_text_len}: give --set max_text_len={longest + need + 1} or --eval-batches 0")
+    return prompt_len, need
+
+
 def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str, dict]:
     """Held-out metrics per task: loss, token_acc, exact (greedy answer == target), l1_bins.
 
@@ -339,8 +357,8 @@ def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str
     for raw in batches:
         arrays = to_device(tok, cfg, raw, mesh)
         per_ex, correct, count = (np.asarray(x) for x in eval_step(params, arrays))
-        longest = max(len(tok.encode(p)) for p in raw["prompt"])
-        dec = Decoder(params, cfg, tok, max_new=EVAL_MAX_NEW, prompt_len=max(32, 8 * math.ceil(longest / 8)))
+        prompt_len, max_new = eval_decode_shape(raw, cfg, tok)
+        dec = Decoder(params, cfg, tok, max_new=max_new, prompt_len=prompt_len)
         answers = dec(np.asarray(raw["frames"]), list(raw["prompt"]))
         for i, task in enumerate(raw["task"]):
             a = acc[task]
@@ -548,14 +566,54 @@ def _check_resume(out: Path, cfg: VLAConfig, tcfg: TrainConfig, teacher) -> tupl
     return cfg, tok, conf, tcfg, rewrite
 
 
+LOCK_FILE = ".train.lock"
+
+
+@contextlib.contextmanager
+def sole_writer(out: Path):
+    """Hold an exclusive lock on OUT/.train.lock while a run trains: a second `langtable train`
+    into the folder (a "resume" while the first still runs) is refused, not interleaved with it
+    (its checkpoints and metrics rows mixed into one run). A folder made here that holds nothing
+    else afterwards (the run failed its checks) is removed again."""
+    made = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with open(out / LOCK_FILE, "a+") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.seek(0)
+                who = f.read().strip() or "its pid unknown"
+                raise ValueError(f"another langtable train is writing {out} ({who}): let it finish or stop "
+                                 "it, then rerun to resume") from None
+            f.seek(0)
+            f.truncate()
+            f.write(f"pid {os.getpid()}\n")
+            f.flush()
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+    finally:
+        if made and [p.name for p in out.iterdir()] == [LOCK_FILE]:
+            (out / LOCK_FILE).unlink()
+            out.rmdir()
+
+
 def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
           tok: Tokenizer | None = None, progress: bool = True,
           init_from: str | Path | None = None, provenance: dict | None = None) -> dict:
-    """Train (or resume) into `out`. make_loader(split, seed) -> iterator of loader batches with
-    .state()/.restore() for resumption. init_from: a run or export folder whose parameters (and
-    tokenizer) start a new run, e.g. a DAgger round on relabelled data; the optimizer and the
-    data stream start fresh. provenance: extra facts for config.json (the data, the command).
-    Returns a summary dict (final step, last metrics)."""
+    """Train (or resume) into `out`, the one writer there (sole_writer). make_loader(split, seed)
+    -> iterator of loader batches with .state()/.restore() for resumption. init_from: a run or
+    export folder whose parameters (and tokenizer) start a new run, e.g. a DAgger round on
+    relabelled data; the optimizer and the data stream start fresh. provenance: extra facts for
+    config.json (the data, the command). Returns a summary dict (final step, last metrics)."""
+    with sole_writer(Path(out)):
+        return _train(cfg, tcfg, out, make_loader, tok, progress, init_from, provenance)
+
+
+def _train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
+           tok: Tokenizer | None, progress: bool, init_from: str | Path | None, provenance: dict | None) -> dict:
     if not 0.0 <= tcfg.ema < 1.0:
         raise ValueError(f"ema={tcfg.ema}: the moving average's decay must be in [0, 1) (0: off)")
     check_weights(dict(tcfg.weights))  # before the run folder is written
@@ -614,6 +672,8 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                                              strict=False)]
         except EmptySplitError as e:
             raise EmptySplitError(f"{e}, or train without held-out evaluation (--eval-batches 0)") from None
+        for b in val_batches:  # now, not at the first evaluation (after config.json and hours of steps)
+            eval_decode_shape(b, cfg, tok)
     # the checkpoint folder only once the data has loaded: a run that fails on it leaves none
     ck = ckpt_lib.Checkpointer(out, keep_period=tcfg.keep_every or None)
     start = ck.latest_step() or 0
@@ -717,10 +777,10 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
                 bar.set_postfix(loss=f"{loss:.3f}", ex_s=f"{seen / dt:.0f}")
                 sums.clear()
                 t0, seen = time.perf_counter(), 0
+            if step % tcfg.ckpt_every == 0 or step == tcfg.steps:
+                save(step)  # first: an evaluation that fails leaves the step saved, not lost
             if tcfg.eval_batches and (step % tcfg.eval_every == 0 or step == tcfg.steps):
                 last_val = run_eval(step)
-            if step % tcfg.ckpt_every == 0 or step == tcfg.steps:
-                save(step)
             if step == tcfg.steps or (step % tcfg.log_every == 0
                                       and time.perf_counter() - last_plot >= PLOT_EVERY_S):
                 t_plot = time.perf_counter()

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -1328,3 +1329,73 @@ def test_held_out_scores_are_computed_from_the_answers(run, tok, monkeypatch):
         assert out[task]["l1_bins"] == pytest.approx(np.mean([np.abs(b).mean() for b in bins]))
         assert out[task]["exact"] == np.mean([not b.any() for b in bins])
     assert all(out[t]["exact"] == 1.0 for t in out if t not in prompts.ACTION_TASKS)
+
+
+def test_held_out_decoding_fits_the_answers_not_a_fixed_budget(tok):
+    """A batch whose prompt is long (a cells prompt on `tiny`'s 48 tokens) is decoded with room for
+    its longest answer and one token more, not 20 tokens (which crashed the first evaluation);
+    a batch that cannot fit is named when the run starts."""
+    from model.train import eval_decode_shape
+
+    cfg = preset("tiny", vocab_size=len(tok))
+    long = "Q: arm at 10 20, red moon at 30 40, blue cube at 5 6. what action should the robot take to push the red moon?"
+    n = len(tok.encode(long))
+    assert 24 < n < cfg.max_text_len - 4, n
+    prompt_len, max_new = eval_decode_shape({"prompt": [long, "Q: where is the red moon? A:"],
+                                              "target": ["3 4", "1 2"]}, cfg, tok)
+    assert max_new == len(tok.encode("3 4")) + 1 and n <= prompt_len and prompt_len + 1 + max_new <= cfg.max_text_len
+    with pytest.raises(ValueError, match="--set max_text_len="):
+        eval_decode_shape({"prompt": [long], "target": [" ".join(["word"] * 30)]}, cfg, tok)
+
+
+def test_a_second_trainer_into_the_same_folder_is_refused(tmp_path, tok):
+    """While one run holds its folder, another `train` there (a 'resume' while it still runs) is
+    refused by name; once it is done, a resume goes on; a run that fails its checks leaves no folder."""
+    from model.train import LOCK_FILE, sole_writer
+
+    out = tmp_path / "run"
+    cfg, tcfg = preset("tiny"), TrainConfig(steps=2, batch=8, warmup=1, eval_batches=0, ckpt_every=2)
+    with sole_writer(out):  # the first trainer, still running
+        with pytest.raises(ValueError, match=f"another langtable train is writing {out} \\(pid {os.getpid()}\\)"):
+            train(cfg, tcfg, out, lambda split, seed: FakeLoader(8, seed), progress=False)
+    assert train(cfg, tcfg, out, lambda split, seed: FakeLoader(8, seed), progress=False)["step"] == 2
+    assert (out / LOCK_FILE).exists() and (out / "ckpt").is_dir()
+    with pytest.raises(ValueError, match="ema="):
+        train(cfg, dataclasses.replace(tcfg, ema=2.0), tmp_path / "bad", lambda s, d: FakeLoader(8, d), progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_a_num_embed_checkpoint_needs_the_codes_integer_layout(tmp_path, tok):
+    """num_embed reads each integer token's value from this code's layout: a tokenizer whose
+    integers sit elsewhere (another version's) is refused, not read as shifted values."""
+    cfg = preset("tiny", vocab_size=len(tok), num_embed=True)
+    ckpt_lib.export(init_params(cfg), cfg, tok, tmp_path / "ok")
+    assert ckpt_lib.load(tmp_path / "ok")[1].num_embed
+    pieces = list(tok.pieces)
+    pieces.insert(4, pieces.pop(pieces.index("▁Q:")))  # a word before the integers: each one id later
+    ckpt_lib.export(init_params(cfg), cfg, Tokenizer(pieces), tmp_path / "shifted")
+    with pytest.raises(ckpt_lib.CheckpointError, match="not in this code's layout"):
+        ckpt_lib.load(tmp_path / "shifted")
+
+
+def test_weight_decay_spares_biases_and_norms():
+    """AdamW's decay applies to matrices only: with zero gradients a matrix shrinks by the decay,
+    a bias or a scale (1-d) does not move."""
+    from model.train import make_optimizer
+
+    opt = make_optimizer(clip=1.0, weight_decay=0.5)
+    params = {"w": jnp.ones((2, 3)), "b": jnp.ones(3)}
+    updates, _ = opt.update(jax.tree_util.tree_map(jnp.zeros_like, params), opt.init(params), params)
+    np.testing.assert_allclose(updates["w"], 0.5 * np.ones((2, 3)))
+    np.testing.assert_allclose(updates["b"], np.zeros(3))
+
+
+def test_the_ema_ramps_its_decay_with_the_runs_steps(tmp_path, monkeypatch):
+    """Each step's average uses ema_decay(ema, step) for that step (0, 1, 2, ...), not a constant."""
+    import model.train as mt
+
+    seen, real = [], mt.ema_update
+    monkeypatch.setattr(mt, "ema_update", lambda avg, params, decay: seen.append(float(decay)) or real(avg, params, decay))
+    mt.train(preset("tiny"), TrainConfig(steps=4, batch=8, warmup=1, eval_batches=0, ckpt_every=4, ema=0.9),
+             tmp_path / "run", lambda split, seed: FakeLoader(8, seed), progress=False)
+    assert seen == pytest.approx([mt.ema_decay(0.9, t) for t in range(4)]) and len(set(seen)) == 4
