@@ -71,12 +71,15 @@ def test_a_stopped_step_resumes_and_a_curve_with_other_blocks_is_evaluated_again
     assert curve.main([*argv, "--blocks", "block8"]) == 130
     assert "rerun the same command to resume the curve" in capsys.readouterr().err
     monkeypatch.setattr(eval_run, "main", real)
+    rows = [json.loads(r) for r in (run / "metrics.jsonl").read_text().splitlines()]  # a slow machine's rates:
+    (run / "metrics.jsonl").write_text("".join(json.dumps({**r, "examples_per_s": 1.0} if r["split"] == "train" else r)
+                                               + "\n" for r in rows))  # minutes worth reading at 2 decimals
     assert curve.main([*argv, "--blocks", "block8"]) == 0
     done = json.loads(results.read_text())
     assert done["env"]["blocks"] == "block8"
     # curve.json: the step, its training minutes (from metrics.jsonl) and its evaluation's figures
     (point,) = json.loads((run / "curve" / "curve.json").read_text())
-    assert point["step"] == 4 and point["minutes"] == round(training_minutes(run)[4], 2) > 0
+    assert point["step"] == 4 and point["minutes"] == round(training_minutes(run)[4], 2) == round(4 * 8 / 60, 2)
     assert point["mean"] == done["overall"]["mean"] and point["families"] == {
         "block2block": done["summary"]["block2block"]["mean"]}
     # a flag langtable eval would refuse is refused before a finished step's folder is removed
