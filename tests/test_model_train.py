@@ -92,6 +92,12 @@ def test_training_lowers_loss_and_writes_metrics(run, tok):
     before = float(jax.jit(lambda p, b: loss_fn(p, cfg, b)[0])(fresh, arrays))
     after = float(jax.jit(lambda p, b: loss_fn(p, cfg, b)[0])(res["params"], arrays))
     assert after < before - 0.5
+    # every example weighs the same, whatever its answer's length (an instruction against "3 4"):
+    # the loss is the mean of per-example means, not a mean over all answer tokens
+    loss, (per_ex, _, count) = jax.jit(lambda p, b: loss_fn(p, cfg, b))(fresh, arrays)
+    per_ex, count = np.asarray(per_ex), np.asarray(count)
+    assert len(set(count.tolist())) > 1 and float(loss) == pytest.approx(per_ex.mean(), rel=1e-6)
+    assert abs(per_ex.mean() - (per_ex * count).sum() / count.sum()) > 1e-3
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     train_tasks = {r["task"] for r in rows if r["split"] == "train"}
     assert train_tasks == set(prompts.TASKS)

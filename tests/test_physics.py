@@ -94,6 +94,21 @@ def test_pen_rolls_across_its_axis_much_farther_than_along_it():
     assert abs(across.poses()[0][2]) < 1e-9  # a centred push does not turn it
 
 
+def test_a_spun_pen_stops_turning_as_a_block_does():
+    """The pen rolls across its axis almost freely, but turning it on the table drags it along its
+    length too: its turning friction is the larger of its two coefficients (with the smaller, a
+    4 rad/s spin turned it 1.2 rad over a second, against a block's 0.04)."""
+    def turned(name):
+        eff = np.array([0.2, 0.25])  # the pusher well away
+        poses, vel = np.array([[0.35, 0.0, 0.0]]), np.array([[0.0, 0.0, 4.0]])
+        scene = physics.Scene(physics.SceneState((name,), poses, vel, eff, np.zeros(2), eff))
+        for _ in range(10):
+            scene.step(eff)
+        assert scene.velocities()[0][2] == 0.0  # stopped within the second
+        return abs(scene.poses()[0][2])
+    assert turned("pen") < 3 * turned("blue_cube")
+
+
 def test_off_centre_push_turns_the_banana_and_a_centred_one_does_not():
     turns = {}
     for offset in (0.0, 0.03):
