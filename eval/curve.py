@@ -141,12 +141,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     from eval import run as eval_run
 
-    try:  # eval's own checks, before any step's folder is removed for re-evaluation (the shipped
-        # checkpoint stands in for the steps' exports, which are made later)
-        eval_run.validate(eval_run.build_parser().parse_args(eval_argv(args, "default", args.run / "curve")))
-    except ValueError as e:
-        ap.error(str(e))
-
     if not args.run.is_dir():
         ap.error(f"{args.run}: no such run folder")
     from model.checkpoint import is_export
@@ -154,6 +148,12 @@ def main(argv: list[str] | None = None) -> int:
     if is_export(args.run):
         ap.error(f"{args.run} is a policy export (one set of weights, no steps): give the run folder "
                  "it was exported from (langtable train --out)")
+    try:  # eval's own checks, before any step's folder is removed for re-evaluation (the run
+        # folder stands in for the steps' exports, which are made later: only its existence is read)
+        eval_run.validate(eval_run.build_parser().parse_args(eval_argv(args, args.run, args.run / "curve")))
+    except ValueError as e:
+        ap.error(str(e))
+
     steps = checkpoint_steps(args.run)
     if not steps:
         ap.error(f"{args.run}: no completed checkpoints in ckpt/ or snapshots/")

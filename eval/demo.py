@@ -11,8 +11,6 @@ oracle and says so.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import shlex
 import sys
@@ -36,17 +34,25 @@ def shipped_policy() -> str | None:
     return str(DEFAULT_CHECKPOINT) if DEFAULT_CHECKPOINT.exists() else None
 
 
+# the flags, in order, of the eval every demo before demo.txt ran (then --no-progress, or not)
+_DEMO_FLAGS = ("--policy", "--tasks", "--episodes", "--seeds", "--split", "--max-steps", "--out", "--video",
+               "--num-envs")
+
+
 def _older_demo(out: Path) -> bool:
     """Whether `out` holds a demo's finished evaluation from before the demo marked its folders:
-    results.json's command is the eval a demo runs (all families, one seed, one video each,
-    into this folder)."""
+    results.json's command is exactly the eval a demo ran (its flags in its order; all families,
+    one seed, one video each, into this folder), which a hand-typed eval does not spell so."""
     try:
         argv = shlex.split(json.loads((out / "results.json").read_text())["command"])
-        with contextlib.redirect_stderr(io.StringIO()):  # a foreign command's usage error stays quiet
-            a = run.build_parser().parse_args(argv[2:]) if argv[:2] == ["langtable", "eval"] else None
-    except (OSError, ValueError, KeyError, TypeError, SystemExit):
+    except (OSError, ValueError, KeyError, TypeError):
         return False
-    return a is not None and (a.tasks, a.seeds, a.video, Path(a.out)) == ("all", 1, len(run.families_from("all")), out)
+    rest = argv[2:-1] if argv[-1:] == ["--no-progress"] else argv[2:]
+    if argv[:2] != ["langtable", "eval"] or tuple(rest[0::2]) != _DEMO_FLAGS or len(rest) != 2 * len(_DEMO_FLAGS):
+        return False
+    value = dict(zip(rest[0::2], rest[1::2], strict=True))
+    return (value["--tasks"], value["--seeds"], value["--video"], Path(value["--out"])) == (
+        "all", "1", str(len(run.families_from("all"))), out)
 
 
 def _clear(out: Path) -> None:

@@ -216,10 +216,7 @@ def _read_export(path: Path, like):
     return params
 
 
-# what other folders hold (a run, a dataset, an evaluation, a state-BC policy): an export written
-# among them would wreck them (a run's config.json replaced, and `load` reads params.msgpack first)
-NOT_AN_EXPORT = ("ckpt", "snapshots", "metrics.jsonl", "shards", "results.json", "episodes.jsonl", "run.json",
-                 "state_bc.json", "params.npz")
+EXPORT_FILES = ("params.msgpack", "config.json", "tokenizer.json", "manifest.json")
 
 
 def is_export(path: str | Path) -> bool:
@@ -228,15 +225,19 @@ def is_export(path: str | Path) -> bool:
 
 
 def check_export_folder(out: Path) -> None:
-    """CheckpointError when `out` holds another kind of folder's files (NOT_AN_EXPORT, a manifest
-    that is not an export's, a config.json without params.msgpack: a run killed before its first
-    checkpoint), e.g. the two arguments swapped. A new or empty folder, an export (a re-export,
-    or one a kill cut short) and its notes (a model card) are fine."""
+    """CheckpointError unless `out` is missing, empty or an export's own folder: its files
+    (EXPORT_FILES), temporaries a killed write left, and notes (a model card, *.md). Anything else
+    (a run's ckpt/, a dataset's shards/, an evaluation, any subfolder) means another kind of
+    folder, named by mistake (the two arguments swapped, say), which an export would wreck: a
+    run's config.json replaced, its weights shadowed (`load` reads params.msgpack first). So is a
+    manifest that is not an export's, or a config.json without params.msgpack (a run killed
+    before its first checkpoint; an export writes its weights first)."""
     if not out.is_dir():
         return
-    foreign = [n for n in NOT_AN_EXPORT if (out / n).exists()]
+    foreign = sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir()
+                     if p.is_dir() or not (p.name in EXPORT_FILES or p.name.endswith((".tmp", ".md"))))
     if (out / "config.json").is_file() and not (out / "params.msgpack").is_file():
-        foreign.append("config.json without params.msgpack (an export writes its weights first: a run?)")
+        foreign.append("config.json without params.msgpack (a run?)")
     manifest = out / "manifest.json"
     if manifest.is_file():
         try:
@@ -246,8 +247,9 @@ def check_export_folder(out: Path) -> None:
         if not ours:
             foreign.append("manifest.json (not an export's)")
     if foreign:
-        raise CheckpointError(f"export folder {str(out)!r} holds {', '.join(foreign)}: it is not an export "
-                              "folder (a run, a dataset, an evaluation?); name a new folder (RUN first, then OUT)")
+        raise CheckpointError(f"export folder {str(out)!r} holds {', '.join(foreign[:4])}"
+                              f"{' ...' if len(foreign) > 4 else ''}: it is not an export folder (a run, a "
+                              "dataset, an evaluation?); name a new folder (RUN first, then OUT)")
 
 
 def export(params, cfg: VLAConfig, tok: Tokenizer, out: str | Path, dtype: str = "float16",

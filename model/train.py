@@ -331,20 +331,19 @@ def _action_scores(answers: list[str], targets: list[str], cfg: VLAConfig) -> tu
 
 
 def eval_decode_shape(raw: dict, cfg: VLAConfig, tok: Tokenizer) -> tuple[int, int]:
-    """(prompt_len, max_new) that decode a held-out batch: room for its longest answer and one
-    token past it (enough to tell an exact answer from a longer one; at most EVAL_MAX_NEW), the
-    prompts padded to a multiple of 8 (fewer compiled shapes) where that room allows. ValueError
-    when the batch's longest prompt and longest answer do not fit max_text_len together."""
+    """(prompt_len, max_new) that decode a held-out batch: EVAL_MAX_NEW answer tokens and the
+    prompts padded to a multiple of 8 (one compiled shape), as far as max_text_len allows; where
+    it does not (a long prompt on a short model), fewer, but never less than the batch's longest
+    answer and one token past it. ValueError when even that does not fit."""
     need = min(EVAL_MAX_NEW, max(len(tok.encode(t)) for t in raw["target"]) + 1)
     longest = max(len(tok.encode(p)) for p in raw["prompt"])
-    prompt_len = max(32, 8 * math.ceil(longest / 8))
-    if prompt_len + 1 + need > cfg.max_text_len:  # the padding must not take the answer's room
-        prompt_len = longest
-    if prompt_len + 1 + need > cfg.max_text_len:
-        raise ValueError(f"held-out evaluation: a batch's longest prompt ({longest} tokens) and longest answer "
-                         f"({need - 1}) need max_text_len >= {longest + need + 1}, the model has "
-                         f"{cfg.max_text_len}: give --set max_text_len={longest + need + 1} or --eval-batches 0")
-    return prompt_len, need
+    for prompt_len in (max(32, 8 * math.ceil(longest / 8)), longest):  # the padding must not take the answer's room
+        max_new = min(EVAL_MAX_NEW, cfg.max_text_len - prompt_len - 1)  # EVAL_MAX_NEW wherever it fits
+        if max_new >= need:
+            return prompt_len, max_new
+    raise ValueError(f"held-out evaluation: a batch's longest prompt ({longest} tokens) and longest answer "
+                     f"({need - 1}) need max_text_len >= {longest + need + 1}, the model has "
+                     f"{cfg.max_text_len}: give --set max_text_len={longest + need + 1} or --eval-batches 0")
 
 
 def evaluate(params, cfg, tok, eval_step, batches: list[dict], mesh) -> dict[str, dict]:
@@ -575,7 +574,7 @@ def sole_writer(out: Path):
     into the folder (a "resume" while the first still runs) is refused, not interleaved with it
     (its checkpoints and metrics rows mixed into one run). A folder made here that holds nothing
     else afterwards (the run failed its checks) is removed again."""
-    made = not out.exists()
+    made, had_lock = not out.exists(), (out / LOCK_FILE).exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
         with open(out / LOCK_FILE, "a+") as f:
@@ -594,10 +593,11 @@ def sole_writer(out: Path):
                 yield
             finally:
                 fcntl.flock(f, fcntl.LOCK_UN)
-    finally:
-        if made and [p.name for p in out.iterdir()] == [LOCK_FILE]:
-            (out / LOCK_FILE).unlink()
-            out.rmdir()
+    finally:  # a run that never started (no config.json) leaves no lock file, nor a folder it made
+        if not had_lock and not (out / "config.json").exists():
+            (out / LOCK_FILE).unlink(missing_ok=True)
+            if made and not any(out.iterdir()):
+                out.rmdir()
 
 
 def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
@@ -608,17 +608,25 @@ def train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Loade
     export folder whose parameters (and tokenizer) start a new run, e.g. a DAgger round on
     relabelled data; the optimizer and the data stream start fresh. provenance: extra facts for
     config.json (the data, the command). Returns a summary dict (final step, last metrics)."""
+    _check_args(tcfg, Path(out))  # before the lock: a refused run writes nothing into OUT
     with sole_writer(Path(out)):
         return _train(cfg, tcfg, out, make_loader, tok, progress, init_from, provenance)
 
 
-def _train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
-           tok: Tokenizer | None, progress: bool, init_from: str | Path | None, provenance: dict | None) -> dict:
+def _check_args(tcfg: TrainConfig, out: Path) -> None:
+    """The checks that need no data or weights, ValueError naming the setting."""
     if not 0.0 <= tcfg.ema < 1.0:
         raise ValueError(f"ema={tcfg.ema}: the moving average's decay must be in [0, 1) (0: off)")
-    check_weights(dict(tcfg.weights))  # before the run folder is written
+    check_weights(dict(tcfg.weights))
     if tcfg.keep_every % tcfg.ckpt_every:
         raise ValueError(f"keep_every={tcfg.keep_every} must be a multiple of ckpt_every={tcfg.ckpt_every}")
+    if ckpt_lib.is_export(out):
+        raise ValueError(f"--out {out} is a policy export (params.msgpack, no ckpt/), not a run folder: "
+                         "train into a new --out (to start from it: --init-from it)")
+
+
+def _train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: LoaderFactory,
+           tok: Tokenizer | None, progress: bool, init_from: str | Path | None, provenance: dict | None) -> dict:
     teacher = None
     if tcfg.distill:
         if not 0.0 < tcfg.distill_weight <= 1.0:
@@ -629,9 +637,6 @@ def _train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Load
                              f"(got chunk={cfg.chunk}, plan={cfg.plan!r})")
         from model.state_bc import Teacher
         teacher = Teacher(tcfg.distill)
-    if ckpt_lib.is_export(out):
-        raise ValueError(f"--out {out} is a policy export (params.msgpack, no ckpt/), not a run folder: "
-                         "train into a new --out (to start from it: --init-from it)")
     init_params_from, origin = None, None
     if init_from is not None and not (Path(out) / "config.json").exists():
         init_params_from, tok, origin = _load_init(init_from, cfg, tcfg.seed)
@@ -739,6 +744,11 @@ def _train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Load
     if start:
         sums.update({t: np.asarray(v, np.float64) for t, v in (meta.get("log_sums") or {}).items()})
     t0, seen, last_val = time.perf_counter(), 0, {}
+    if start and tcfg.eval_batches and (start % tcfg.eval_every == 0 or start == tcfg.steps):
+        # a step is saved before it is evaluated: a run stopped during that evaluation has it to do
+        rows = [json.loads(r) for r in _metric_rows(metrics_path)] if metrics_path.exists() else []
+        if not any(r.get("split") == "val" and r["step"] == start for r in rows):
+            last_val = run_eval(start)
     last_plot = -math.inf
     it = iter(loader)
     step = start

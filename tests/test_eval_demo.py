@@ -44,3 +44,11 @@ def test_demo_never_clears_another_evaluation_or_clears_before_its_policy_loads(
         demo.main(["--out", str(ev), "--policy", str(empty), "--episodes", "1", "--no-progress"])
     assert e.value.code == 2 and "config.json" in capsys.readouterr().err
     assert all((ev / n).read_text() == "mine" for n in ("episodes.jsonl", "results.json", "videos/block2block_s0_e3.mp4"))
+    # a hand-typed eval with the demo's seeds, videos and folder is still not a demo's
+    (ev / demo.MARK).unlink()
+    (ev / "results.json").write_text(json.dumps({"command": f"langtable eval --policy runs/train/big --episodes 100 "
+                                                            f"--seeds 1 --video 5 --split unseen_objects --out {ev}"}))
+    assert not demo._older_demo(ev)
+    with pytest.raises(SystemExit):
+        demo.main(["--out", str(ev), "--episodes", "1", "--no-progress"])
+    assert "that the demo did not write" in capsys.readouterr().err and (ev / "episodes.jsonl").exists()

@@ -266,8 +266,8 @@ def test_checkpoint_load_export_and_errors(run, tmp_path):
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     assert ckpt_lib.main([str(exp), str(out)]) == 1
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
-    for foreign in ("shards", "ckpt", "results.json"):
-        folder = tmp_path / f"not_an_export_{foreign}"
+    for foreign in ("shards", "ckpt", "results.json", "curve/curve.json"):  # a run's curve/ folder too
+        folder = tmp_path / f"not_an_export_{foreign.replace('/', '_')}"
         (folder / foreign).parent.mkdir(parents=True, exist_ok=True)
         (folder / foreign).write_text("x")
         with pytest.raises(ckpt_lib.CheckpointError, match="not an export folder"):
@@ -284,6 +284,7 @@ def test_checkpoint_load_export_and_errors(run, tmp_path):
         ckpt_lib.export(params, cfg, tok, killed)
     with pytest.raises(ValueError, match="is a policy export"):  # nor does a run train into an export
         train(cfg, TrainConfig(steps=1), exp, lambda split, seed: FakeLoader(8, seed), progress=False)
+    assert not (exp / ".train.lock").exists()  # refused before the lock: the export is left as it was
 
 
 def test_an_export_refuses_an_edited_config_or_tokenizer(tmp_path, tok):
@@ -1338,9 +1339,9 @@ def test_held_out_scores_are_computed_from_the_answers(run, tok, monkeypatch):
 
 
 def test_held_out_decoding_fits_the_answers_not_a_fixed_budget(tok):
-    """A batch whose prompt is long (a cells prompt on `tiny`'s 48 tokens) is decoded with room for
-    its longest answer and one token more, not 20 tokens (which crashed the first evaluation);
-    a batch that cannot fit is named when the run starts."""
+    """A batch whose prompt is long (a cells prompt on `tiny`'s 48 tokens) is decoded with fewer than
+    20 answer tokens, but room for its longest answer and one more (20 crashed the first
+    evaluation); a batch that cannot fit is named when the run starts."""
     from model.train import eval_decode_shape
 
     cfg = preset("tiny", vocab_size=len(tok))
@@ -1349,7 +1350,10 @@ def test_held_out_decoding_fits_the_answers_not_a_fixed_budget(tok):
     assert 24 < n < cfg.max_text_len - 4, n
     prompt_len, max_new = eval_decode_shape({"prompt": [long, "Q: where is the red moon? A:"],
                                               "target": ["3 4", "1 2"]}, cfg, tok)
-    assert max_new == len(tok.encode("3 4")) + 1 and n <= prompt_len and prompt_len + 1 + max_new <= cfg.max_text_len
+    assert len(tok.encode("3 4")) + 1 <= max_new < 20 and n <= prompt_len and prompt_len + 1 + max_new <= cfg.max_text_len
+    # where the old budget fits, it is kept (the same answers, so the same held-out figures)
+    assert eval_decode_shape({"prompt": ["Q: where is the red moon? A:"], "target": ["1 2"]},
+                             preset("small", vocab_size=len(tok)), tok) == (32, 20)
     with pytest.raises(ValueError, match="--set max_text_len="):
         eval_decode_shape({"prompt": [long], "target": [" ".join(["word"] * 30)]}, cfg, tok)
 
@@ -1369,6 +1373,11 @@ def test_a_second_trainer_into_the_same_folder_is_refused(tmp_path, tok):
     with pytest.raises(ValueError, match="ema="):
         train(cfg, dataclasses.replace(tcfg, ema=2.0), tmp_path / "bad", lambda s, d: FakeLoader(8, d), progress=False)
     assert not (tmp_path / "bad").exists()
+    (tmp_path / "mine").mkdir()  # a folder of the user's, refused on the data: no lock file left in it
+    with pytest.raises(ValueError):
+        train(cfg, tcfg, tmp_path / "mine", lambda split, seed: (_ for _ in ()).throw(ValueError("no data")),
+              progress=False)
+    assert list((tmp_path / "mine").iterdir()) == []
 
 
 def test_a_num_embed_checkpoint_needs_the_codes_integer_layout(tmp_path, tok):
@@ -1405,3 +1414,32 @@ def test_the_ema_ramps_its_decay_with_the_runs_steps(tmp_path, monkeypatch):
     mt.train(preset("tiny"), TrainConfig(steps=4, batch=8, warmup=1, eval_batches=0, ckpt_every=4, ema=0.9),
              tmp_path / "run", lambda split, seed: FakeLoader(8, seed), progress=False)
     assert seen == pytest.approx([mt.ema_decay(0.9, t) for t in range(4)]) and len(set(seen)) == 4
+
+
+def test_a_run_stopped_during_a_steps_evaluation_evaluates_it_on_resume(tmp_path, monkeypatch):
+    """A step is saved before it is evaluated; stopped during that evaluation, the resumed run
+    evaluates it first, so its held-out rows are an uninterrupted run's."""
+    import model.train as mt
+
+    tcfg = TrainConfig(steps=8, batch=8, warmup=1, eval_batches=1, eval_every=4, ckpt_every=4, log_every=4)
+    make = lambda split, seed: FakeLoader(8, seed)  # noqa: E731
+    whole = mt.train(preset("tiny"), tcfg, tmp_path / "whole", make, progress=False)
+    calls, real = [], mt.evaluate
+
+    def stopped_at_step_8(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(mt, "evaluate", stopped_at_step_8)
+    with pytest.raises(KeyboardInterrupt):
+        mt.train(preset("tiny"), tcfg, tmp_path / "cut", make, progress=False)
+    monkeypatch.setattr(mt, "evaluate", real)
+    resumed = mt.train(preset("tiny"), tcfg, tmp_path / "cut", make, progress=False)
+
+    def val_rows(run):
+        return [r for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if r["split"] == "val"]
+
+    assert [r["step"] for r in val_rows(tmp_path / "cut")] == [r["step"] for r in val_rows(tmp_path / "whole")]
+    assert {r["step"] for r in val_rows(tmp_path / "cut")} == {4, 8} and resumed["val"] == whole["val"]
