@@ -81,7 +81,6 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
     err = {k: [] for k in ("as_trained", "vs_previous_label", "vs_previous_motion", "without_history",
                            "repeat_previous_label", "answer_zero",
                            *(("true_plan", "true_plan_blank_frames") if cfg.plan else ()))}
-    current = []
     used = skipped = 0
     for k in sorted(int(k) for k in man["shards"]):
         if used >= episodes:
@@ -114,7 +113,6 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
             err["vs_previous_label"].append(np.abs(seen[1:] - lab[:-1]))
             moved = lab[:-1] if ep.executed is None else codec.to_bins(ep.executed[:-1]).astype(np.int64)
             err["vs_previous_motion"].append(np.abs(seen[1:] - moved))
-            current.append(np.abs(seen[1:] - lab[1:]))  # as_trained over the same steps, for copycat
             err["without_history"].append(np.abs((seen if not cfg.history else
                                                   _answers(dec, np.stack([cur, cur], 1), texts, cfg)) - lab))
             err["repeat_previous_label"].append(np.abs(lab[:-1] - lab[1:]))
@@ -134,7 +132,8 @@ def agreement(policy, data: str | Path, episodes: int, families: tuple[str, ...]
     res = {k: float(np.concatenate(v).mean()) for k, v in err.items()}
     res.update(episodes=used, with_failed=with_failed, skipped_failed=skipped, steps=int(sum(len(v) for v in err["as_trained"])),
                history=cfg.history)
-    res["copycat"] = bool(cfg.history and res["vs_previous_motion"] < float(np.concatenate(current).mean()))
+    current = np.concatenate([e[1:] for e in err["as_trained"]]).mean()  # as_trained over the steps t >= 1
+    res["copycat"] = bool(cfg.history and res["vs_previous_motion"] < float(current))
     return res
 
 

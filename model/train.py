@@ -746,8 +746,7 @@ def _train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Load
     t0, seen, last_val = time.perf_counter(), 0, {}
     if start and tcfg.eval_batches and (start % tcfg.eval_every == 0 or start == tcfg.steps):
         # a step is saved before it is evaluated: a run stopped during that evaluation has it to do
-        rows = [json.loads(r) for r in _metric_rows(metrics_path)] if metrics_path.exists() else []
-        if not any(r.get("split") == "val" and r["step"] == start for r in rows):
+        if not any(r["step"] == start for r in _val_rows(metrics_path)):
             last_val = run_eval(start)
     last_plot = -math.inf
     it = iter(loader)
@@ -816,10 +815,14 @@ def _train(cfg: VLAConfig, tcfg: TrainConfig, out: str | Path, make_loader: Load
             "params": params if avg is None else avg, "cfg": cfg, "tok": tok}
 
 
+def _val_rows(path: Path) -> list[dict]:
+    """metrics.jsonl's held-out rows ([] without the file)."""
+    return [r for r in map(json.loads, _metric_rows(path)) if r.get("split") == "val"] if path.exists() else []
+
+
 def _last_val(path: Path) -> dict:
     """{task: metrics} of metrics.jsonl's last held-out evaluation ({} when it has none)."""
-    rows = [json.loads(r) for r in _metric_rows(path)] if path.exists() else []
-    val = [r for r in rows if r.get("split") == "val"]
+    val = _val_rows(path)
     last = max((r["step"] for r in val), default=None)
     return {r["task"]: {k: v for k, v in r.items() if k not in ("step", "split", "task")}
             for r in val if r["step"] == last}
